@@ -1,0 +1,95 @@
+//! The library's one error type.
+//!
+//! Every fallible function of `p2v-core` returns [`Result<T>`]. An [`Error`] carries a
+//! [`ErrorKind`] (what went wrong, for programs), a one-line message (for people) and, where one
+//! exists, the underlying error as its `source`.
+
+use std::fmt;
+
+/// What kind of failure an [`Error`] is. New kinds may be added.
+#[non_exhaustive]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ErrorKind {
+    /// Reading or writing a file failed.
+    Io,
+    /// A mesh file could not be parsed (truncated, garbage, wrong format).
+    MeshFormat,
+    /// The file is valid but uses a feature we do not support (e.g. Draco compression).
+    Unsupported,
+    /// The mesh parsed but cannot be tokenized (no triangles, NaN coordinates, bad indices).
+    InvalidMesh,
+    /// An option is out of range (resolution 0, unknown preset, ...).
+    InvalidOptions,
+    /// A `.p2v` token file is malformed, of another version, or inconsistent.
+    TokenFormat,
+    /// The work would need more memory than allowed.
+    ResourceLimit,
+}
+
+impl fmt::Display for ErrorKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            ErrorKind::Io => "I/O error",
+            ErrorKind::MeshFormat => "malformed mesh file",
+            ErrorKind::Unsupported => "unsupported input",
+            ErrorKind::InvalidMesh => "invalid mesh",
+            ErrorKind::InvalidOptions => "invalid options",
+            ErrorKind::TokenFormat => "invalid token file",
+            ErrorKind::ResourceLimit => "resource limit",
+        })
+    }
+}
+
+/// An error of `p2v-core`: a kind, a message and an optional source.
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct Error {
+    kind: ErrorKind,
+    message: String,
+    #[source]
+    source: Option<Box<dyn std::error::Error + Send + Sync + 'static>>,
+}
+
+/// `Result` with the library's [`Error`].
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// An error of `kind` with a one-line `message`.
+    pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
+        Error { kind, message: message.into(), source: None }
+    }
+
+    /// An error of `kind` with a `message` and the underlying `source`.
+    pub fn with_source(
+        kind: ErrorKind,
+        message: impl Into<String>,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        Error { kind, message: message.into(), source: Some(Box::new(source)) }
+    }
+
+    /// What kind of failure this is.
+    pub fn kind(&self) -> ErrorKind {
+        self.kind
+    }
+
+    /// Shorthand for an [`ErrorKind::InvalidOptions`] error.
+    pub fn options(message: impl Into<String>) -> Self {
+        Error::new(ErrorKind::InvalidOptions, message)
+    }
+
+    /// Shorthand for an [`ErrorKind::InvalidMesh`] error.
+    pub fn mesh(message: impl Into<String>) -> Self {
+        Error::new(ErrorKind::InvalidMesh, message)
+    }
+
+    /// Shorthand for an [`ErrorKind::TokenFormat`] error.
+    pub fn token(message: impl Into<String>) -> Self {
+        Error::new(ErrorKind::TokenFormat, message)
+    }
+
+    /// An [`ErrorKind::Io`] error about `path`.
+    pub fn io(path: &std::path::Path, source: std::io::Error) -> Self {
+        Error::with_source(ErrorKind::Io, format!("{}: {source}", path.display()), source)
+    }
+}

@@ -1,0 +1,1 @@
+//! Mesh file formats: the only module that touches files of meshes.

@@ -1,0 +1,1 @@
+//! GPU twins of the decoder stages (see issue: GPU decode).
