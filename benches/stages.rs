@@ -1,1 +1,64 @@
-fn main() {}
+//! Criterion benchmarks of each pipeline stage on real meshes, ids sized by resolution.
+//!
+//! `cargo bench -p p2v-benches` (set `P2V_BENCH_MESH=name` to bench another shared mesh; the
+//! default is igea.ply, 268k triangles).
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use p2v_core::active::ActiveVoxels;
+use p2v_core::field::{FieldOptions, vertex_field};
+use p2v_core::grid::Grid;
+use p2v_core::lift::lift;
+use p2v_core::mc::sparse_mc;
+use p2v_core::normalize::{DEFAULT_MARGIN, Normalization};
+use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
+use p2v_core::pivot::{PivotOptions, compute_pivots};
+use p2v_core::sign::Pseudonormals;
+use p2v_benches::mesh_name;
+use p2v_tests::load;
+
+fn stages(c: &mut Criterion) {
+    let name = mesh_name();
+    let mesh = load(&name);
+    let unit = Normalization::fit(&mesh, DEFAULT_MARGIN).expect("fit").apply(&mesh);
+    let mut g = c.benchmark_group(format!("encode/{name}"));
+    g.sample_size(10);
+    g.bench_function("pseudonormals", |b| b.iter(|| Pseudonormals::new(&unit)));
+    let normals = Pseudonormals::new(&unit);
+    for res in [256u32, 512] {
+        let grid = Grid::new(res).expect("grid");
+        g.bench_with_input(BenchmarkId::new("active_voxels", res), &grid, |b, &grid| {
+            b.iter(|| ActiveVoxels::find(&unit, grid))
+        });
+        let active = ActiveVoxels::find(&unit, grid);
+        g.bench_with_input(BenchmarkId::new("pivots", res), &active, |b, active| {
+            b.iter(|| compute_pivots(&unit, active, &normals, &PivotOptions::default()))
+        });
+        let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
+        g.bench_with_input(BenchmarkId::new("total", res), &opts, |b, opts| {
+            b.iter(|| encode(&mesh, opts, None, &mut Stages::default()).expect("encode"))
+        });
+    }
+    g.finish();
+
+    let mut g = c.benchmark_group(format!("decode/{name}"));
+    g.sample_size(10);
+    for res in [256u32, 512] {
+        let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
+        let tokens = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
+        let grid = Grid::new(res).expect("grid");
+        g.bench_with_input(BenchmarkId::new("lift", res), &tokens, |b, t| b.iter(|| lift(t, grid).expect("lift")));
+        let lifted = lift(&tokens, grid).expect("lift");
+        g.bench_with_input(BenchmarkId::new("field", res), &lifted, |b, l| {
+            b.iter(|| vertex_field(l, grid, &FieldOptions::default()))
+        });
+        let field = vertex_field(&lifted, grid, &FieldOptions::default());
+        g.bench_with_input(BenchmarkId::new("marching_cubes", res), &field, |b, f| b.iter(|| sparse_mc(f)));
+        g.bench_with_input(BenchmarkId::new("total", res), &tokens, |b, t| {
+            b.iter(|| decode(t, &DecodeOptions::default(), &mut Stages::default()).expect("decode"))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, stages);
+criterion_main!(benches);

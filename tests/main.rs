@@ -1,1 +1,5 @@
-//! Integration tests.
+//! Integration tests of the library on the real meshes of `shared/meshes` (one test binary).
+
+mod decode_quality;
+mod loading;
+mod planes;

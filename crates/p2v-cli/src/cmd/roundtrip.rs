@@ -1,0 +1,80 @@
+//! `p2v roundtrip`: encode and decode in memory, and report what came back.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use p2v_core::io::{self, MeshFormat};
+use p2v_core::pipeline::{decode, encode};
+use p2v_core::token::SourceInfo;
+
+use super::{DecodeArgs, EncodeArgs, check_mesh_output, load_mesh, report_mesh};
+use crate::Global;
+use crate::report::{Progress, Report};
+
+/// The mesh bundled in the binary: Spot, by Keenan Crane (CC0), 5,856 triangles.
+const BUNDLED: &[u8] = include_bytes!("../../assets/spot.obj");
+const BUNDLED_NAME: &str = "spot.obj (bundled)";
+
+/// Encode a mesh and decode it again in memory; report tokens, topology and timings.
+#[derive(Debug, clap::Args)]
+#[command(after_help = "Examples:\n  p2v roundtrip\n  p2v roundtrip fandisk.obj -o fandisk.decoded.glb --preset pivot-256")]
+pub struct Args {
+    /// Input mesh (default: a mesh bundled in the binary).
+    input: Option<PathBuf>,
+    /// Write the decoded mesh here (.obj, .ply or .glb).
+    #[arg(short, long)]
+    output: Option<PathBuf>,
+    #[command(flatten)]
+    encode: EncodeArgs,
+    #[command(flatten)]
+    decode: DecodeArgs,
+}
+
+pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
+    if let Some(out) = &args.output {
+        check_mesh_output(out)?;
+    }
+    let opts = args.encode.options()?;
+    let dopts = args.decode.options();
+    let progress = Progress::new(global, "roundtrip");
+    let mut stages = progress.stages();
+    let (mesh, clean, source) = match &args.input {
+        Some(path) => {
+            let (mesh, clean) = load_mesh(path, &mut stages)?;
+            (mesh, clean, SourceInfo::of_file(path)?)
+        }
+        None => {
+            let raw = stages.run("read", || io::read_mesh_bytes(BUNDLED, MeshFormat::Obj))?;
+            let (mesh, clean) = stages.run("clean", || raw.clean())?;
+            (mesh, clean, SourceInfo::of_bytes(BUNDLED_NAME, BUNDLED))
+        }
+    };
+    let name = source.name.clone();
+    let encoded = encode(&mesh, &opts, Some(source), &mut stages).with_context(|| format!("cannot encode {name}"))?;
+    let encode_times = std::mem::take(&mut stages.times);
+    let decoded = decode(&encoded.tokens, &dopts, &mut stages).context("cannot decode the tokens")?;
+    if let Some(out) = &args.output {
+        stages
+            .run("write", || io::write_mesh(&decoded.mesh, out))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    progress.finish();
+
+    let mut report = Report::default();
+    report.set("input", name);
+    report.set("preset", &encoded.tokens.meta.preset);
+    report_mesh(&mut report, "input_mesh", &mesh);
+    report.set("clean", clean);
+    report.set("tokens", encoded.tokens.len());
+    report.set("token_bytes", encoded.tokens.to_bytes()?.len());
+    report.set("pivots_moved", encoded.pivot_stats);
+    report.set("field", decoded.field);
+    report_mesh(&mut report, "decoded_mesh", &decoded.mesh);
+    if let Some(out) = &args.output {
+        report.set("output", out.display().to_string());
+    }
+    report.timings("encode_timings", &encode_times);
+    report.timings("decode_timings", &stages.times);
+    report.print(global);
+    Ok(())
+}

@@ -1,0 +1,102 @@
+//! Progress display and the report every command prints: human-readable on stdout by default,
+//! one JSON object with `--json`.
+
+use std::time::Duration;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use p2v_core::pipeline::{StageTime, Stages};
+use serde_json::{Map, Value, json};
+
+use crate::Global;
+
+/// A spinner on stderr naming the running stage; hidden with `--quiet`, `--json`, or when
+/// stderr is not a terminal.
+pub struct Progress {
+    bar: ProgressBar,
+}
+
+impl Progress {
+    /// A spinner for a command titled `title`.
+    pub fn new(global: &Global, title: &str) -> Progress {
+        let bar = if global.quiet || global.json { ProgressBar::hidden() } else { ProgressBar::new_spinner() };
+        bar.set_style(
+            ProgressStyle::with_template("{spinner} {prefix} {msg} [{elapsed}]")
+                .unwrap_or_else(|_| ProgressStyle::default_spinner()),
+        );
+        bar.set_prefix(title.to_string());
+        bar.enable_steady_tick(Duration::from_millis(100));
+        Progress { bar }
+    }
+
+    /// A stage runner that shows each stage's name as it starts.
+    pub fn stages(&self) -> Stages<'_> {
+        Stages::with_observer(move |stage| self.bar.set_message(stage))
+    }
+
+    /// Removes the spinner.
+    pub fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}
+
+/// An ordered report: sections of key/value pairs, printed as text or JSON.
+#[derive(Default)]
+pub struct Report {
+    root: Map<String, Value>,
+}
+
+impl Report {
+    /// Adds a top-level entry.
+    pub fn set(&mut self, key: &str, value: impl serde::Serialize) {
+        self.root.insert(key.to_string(), serde_json::to_value(value).unwrap_or(Value::Null));
+    }
+
+    /// Adds the stage times as `timings` (seconds) with their total.
+    pub fn timings(&mut self, key: &str, times: &[StageTime]) {
+        let mut m = Map::new();
+        for t in times {
+            let entry = m.entry(t.stage.to_string()).or_insert(json!(0.0));
+            *entry = json!(entry.as_f64().unwrap_or(0.0) + t.seconds);
+        }
+        m.insert("total".into(), json!(times.iter().map(|t| t.seconds).sum::<f64>()));
+        self.root.insert(key.to_string(), Value::Object(m));
+    }
+
+    /// Prints the report on stdout.
+    pub fn print(&self, global: &Global) {
+        if global.json {
+            println!("{}", Value::Object(self.root.clone()));
+        } else {
+            let mut out = String::new();
+            write_text(&mut out, &self.root, 0, false);
+            print!("{out}");
+        }
+    }
+}
+
+fn write_text(out: &mut String, map: &Map<String, Value>, depth: usize, seconds: bool) {
+    let pad = "  ".repeat(depth);
+    let width = map.keys().map(String::len).max().unwrap_or(0);
+    for (k, v) in map {
+        match v {
+            Value::Object(inner) => {
+                out.push_str(&format!("{pad}{k}:\n"));
+                write_text(out, inner, depth + 1, k.ends_with("timings"));
+            }
+            _ => out.push_str(&format!("{pad}{k:<width$}  {}\n", scalar(v, seconds))),
+        }
+    }
+}
+
+fn scalar(v: &Value, seconds: bool) -> String {
+    match v {
+        Value::Number(n) if seconds => format!("{:.3} s", n.as_f64().unwrap_or(0.0)),
+        Value::Number(n) if n.is_f64() => {
+            let x = n.as_f64().unwrap_or(0.0);
+            if x != 0.0 && (x.abs() < 1e-3 || x.abs() >= 1e6) { format!("{x:.4e}") } else { format!("{x:.6}") }
+        }
+        Value::String(s) => s.clone(),
+        Value::Array(items) => items.iter().map(|i| scalar(i, false)).collect::<Vec<_>>().join(", "),
+        other => other.to_string(),
+    }
+}

@@ -1,0 +1,369 @@
+//! The vertex-consistent field (SPEC §3) and crack closing: plane values averaged per grid
+//! vertex over the covered cells that touch it, then the set of meshed cells grown until the
+//! surface can no longer leave it.
+//!
+//! **Averaging.** `D(v)` is the mean of `(v - p_i)·n_i` over the covered cells incident to `v`.
+//! With [`Averaging::PreferUnmoved`] (default) a vertex that touches any cell whose pivot the
+//! encoder did not move averages over those cells only: their planes are the true tangent
+//! planes, a moved pivot's plane is not (see [`crate::pivot`]). A prototype measured this close
+//! to exact signed distances on the same cells.
+//!
+//! **Cracks.** Wherever the averaged field changes sign across a face between a meshed and an
+//! unmeshed cell, marching cubes would stop at that face and leave a hole. Each round adds every
+//! unmeshed cell across such a face; a corner of an added cell that no covered cell touches gets
+//! the mean plane value of the covered cells in the nearest ring around it (ring 1, 2, … up to
+//! [`FieldOptions::max_ring`]), a function of the vertex alone, so every cell reads the same
+//! value there. When a round adds nothing, no sign change faces an unmeshed cell and the marching
+//! cubes surface is closed. Growth is bounded (rounds and added cells): planes extrapolated past
+//! a sharp edge or a sign-inconsistent region can otherwise grow sheets without end; hitting a
+//! bound is reported in [`FieldStats::growth_capped`].
+//!
+//! Cost: `O(C log C)` for `C` cells (one sort of the corner keys), lookups through
+//! [`CellIndex`] rows; parallel and deterministic.
+
+use glam::{IVec3, UVec3};
+use rayon::prelude::*;
+use rustc_hash::{FxHashMap, FxHashSet};
+use serde::{Deserialize, Serialize};
+
+use crate::active::CellIndex;
+use crate::grid::{Grid, pack, unpack};
+use crate::lift::LiftedCells;
+use crate::mc::tables::CORNER_OFFSETS;
+
+/// How plane values are averaged at a vertex.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Averaging {
+    /// The paper: the mean over every covered cell touching the vertex.
+    Plain,
+    /// The mean over cells with unmoved pivots where any touch the vertex, else over all.
+    #[default]
+    PreferUnmoved,
+}
+
+/// Options of the field and crack-closing step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FieldOptions {
+    /// Averaging rule.
+    pub averaging: Averaging,
+    /// Close cracks at all (the paper's literal decoder does not).
+    pub close_cracks: bool,
+    /// Most growth rounds.
+    pub max_rounds: u32,
+    /// Most added cells, as a fraction of the covered cells.
+    pub max_grown_fraction: f64,
+    /// Farthest ring searched for planes to extrapolate to a new vertex.
+    pub max_ring: u32,
+}
+
+impl Default for FieldOptions {
+    fn default() -> Self {
+        FieldOptions {
+            averaging: Averaging::PreferUnmoved,
+            close_cracks: true,
+            max_rounds: 16,
+            max_grown_fraction: 0.25,
+            max_ring: 4,
+        }
+    }
+}
+
+/// What the field step did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct FieldStats {
+    /// Cells covered by tokens.
+    pub covered_cells: usize,
+    /// Cells added by crack closing.
+    pub grown_cells: usize,
+    /// Growth rounds that added cells.
+    pub rounds: u32,
+    /// Whether growth stopped at a bound with cracks left open. Best: false.
+    pub growth_capped: bool,
+    /// Cells that crack closing wanted but could not value (no plane within `max_ring`).
+    pub unvalued_cells: usize,
+}
+
+/// A scalar field on the vertices of a sparse set of cells: the input of sparse marching cubes.
+#[derive(Debug, Clone)]
+pub struct Field {
+    /// The grid.
+    pub grid: Grid,
+    /// Packed keys of the cells to mesh, ascending.
+    pub cells: Vec<u64>,
+    /// Per cell, the indices into `vertices` of its 8 corners ([`CORNER_OFFSETS`] order).
+    pub cell_vertices: Vec<[u32; 8]>,
+    /// Packed keys of the grid vertices of those cells, ascending.
+    pub vertices: Vec<u64>,
+    /// Field value per vertex: signed distance, normalized units, negative inside.
+    pub values: Vec<f32>,
+    /// How the field was made.
+    pub stats: FieldStats,
+    vertex_index: CellIndex,
+}
+
+impl Field {
+    /// The position of grid vertex `v` in `vertices`.
+    #[inline]
+    pub fn vertex(&self, v: UVec3) -> Option<usize> {
+        self.vertex_index.find(&self.vertices, v)
+    }
+
+    /// A field on `cells` (sorted, unique keys) with the value of each vertex from `value`.
+    pub fn from_fn(grid: Grid, cells: Vec<u64>, value: impl Fn(UVec3) -> f32 + Sync) -> Field {
+        let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells);
+        let values = vertices.par_iter().map(|&v| value(unpack(v))).collect();
+        Field { grid, cells, cell_vertices, vertices, values, stats: FieldStats::default(), vertex_index }
+    }
+}
+
+/// The sorted unique corner vertices of `cells`, their index, and each cell's 8 corner indices.
+fn corner_table(grid: Grid, cells: &[u64]) -> (Vec<u64>, CellIndex, Vec<[u32; 8]>) {
+    let mut vertices: Vec<u64> = cells
+        .par_iter()
+        .flat_map_iter(|&c| {
+            let idx = unpack(c);
+            CORNER_OFFSETS.map(|o| pack(idx + UVec3::from(o.map(u32::from))))
+        })
+        .collect();
+    vertices.par_sort_unstable();
+    vertices.dedup();
+    let vertex_index = CellIndex::new(grid.res() + 1, &vertices);
+    let cell_vertices = cells
+        .par_iter()
+        .map(|&c| {
+            let idx = unpack(c);
+            CORNER_OFFSETS.map(|o| {
+                let v = idx + UVec3::from(o.map(u32::from));
+                // Every corner was inserted above.
+                vertex_index.find(&vertices, v).map_or(u32::MAX, |i| i as u32)
+            })
+        })
+        .collect();
+    (vertices, vertex_index, cell_vertices)
+}
+
+/// Running sums for [`Averaging`].
+#[derive(Default, Clone, Copy)]
+struct Mean {
+    all: f64,
+    all_n: u32,
+    unmoved: f64,
+    unmoved_n: u32,
+}
+
+impl Mean {
+    fn add(&mut self, value: f32, moved: bool) {
+        self.all += f64::from(value);
+        self.all_n += 1;
+        if !moved {
+            self.unmoved += f64::from(value);
+            self.unmoved_n += 1;
+        }
+    }
+
+    fn get(&self, averaging: Averaging) -> Option<f32> {
+        match averaging {
+            Averaging::PreferUnmoved if self.unmoved_n > 0 => Some((self.unmoved / f64::from(self.unmoved_n)) as f32),
+            _ if self.all_n > 0 => Some((self.all / f64::from(self.all_n)) as f32),
+            _ => None,
+        }
+    }
+}
+
+/// Corner indices of the 6 faces of a cell, with the neighbour offset across each.
+const FACES: [([usize; 4], [i32; 3]); 6] = [
+    ([0, 2, 4, 6], [-1, 0, 0]),
+    ([1, 3, 5, 7], [1, 0, 0]),
+    ([0, 1, 4, 5], [0, -1, 0]),
+    ([2, 3, 6, 7], [0, 1, 0]),
+    ([0, 1, 2, 3], [0, 0, -1]),
+    ([4, 5, 6, 7], [0, 0, 1]),
+];
+
+/// The vertex-consistent field of the lifted cells on `grid`, with cracks closed.
+pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
+    let h = grid.h() as f32;
+    let cell_index = CellIndex::new(grid.res(), &lifted.keys);
+    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &lifted.keys);
+    let values: Vec<f32> = vertices
+        .par_iter()
+        .map(|&vk| {
+            let v = unpack(vk);
+            let mut mean = Mean::default();
+            for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
+                let o = UVec3::from(o.map(u32::from));
+                if v.cmplt(o).any() {
+                    continue;
+                }
+                if let Some(c) = cell_index.find(&lifted.keys, v - o) {
+                    mean.add(corner_value(lifted, c, corner, h), lifted.moved[c]);
+                }
+            }
+            mean.get(opts.averaging).unwrap_or(0.0)
+        })
+        .collect();
+    let mut field = Field {
+        grid,
+        cells: lifted.keys.clone(),
+        cell_vertices,
+        vertices,
+        values,
+        stats: FieldStats { covered_cells: lifted.len(), ..FieldStats::default() },
+        vertex_index,
+    };
+    if opts.close_cracks {
+        close_cracks(&mut field, lifted, &cell_index, opts);
+    }
+    field
+}
+
+#[inline]
+fn corner_value(lifted: &LiftedCells, cell: usize, corner: usize, h: f32) -> f32 {
+    let o = CORNER_OFFSETS[corner];
+    let off = glam::Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5;
+    lifted.center_values[cell] + h * off.dot(lifted.normals[cell])
+}
+
+/// Grows `field` across every sign-changing face that looks at an unmeshed cell (module docs).
+fn close_cracks(field: &mut Field, lifted: &LiftedCells, cell_index: &CellIndex, opts: &FieldOptions) {
+    let grid = field.grid;
+    let res = grid.res() as i32;
+    let cap = ((lifted.len() as f64 * opts.max_grown_fraction) as usize).max(1024);
+    let mut grown: FxHashSet<u64> = FxHashSet::default();
+    let mut new_values: FxHashMap<u64, f32> = FxHashMap::default();
+    let mut frontier: Vec<(u64, [f32; 8])> = field
+        .cells
+        .par_iter()
+        .zip(&field.cell_vertices)
+        .map(|(&c, cv)| (c, cv.map(|v| field.values[v as usize])))
+        .collect();
+    let mut unvalued: FxHashSet<u64> = FxHashSet::default();
+
+    loop {
+        let mut candidates: Vec<u64> = frontier
+            .par_iter()
+            .flat_map_iter(|(key, vals)| {
+                let idx = unpack(*key).as_ivec3();
+                FACES.iter().filter_map(move |(corners, off)| {
+                    let neg = corners.iter().filter(|&&c| vals[c] < 0.0).count();
+                    if neg == 0 || neg == 4 {
+                        return None;
+                    }
+                    let n = idx + IVec3::from(*off);
+                    if n.min_element() < 0 || n.max_element() >= res {
+                        return None;
+                    }
+                    Some(n.as_uvec3())
+                })
+            })
+            .filter(|&n| cell_index.find(&lifted.keys, n).is_none())
+            .map(pack)
+            .collect();
+        candidates.sort_unstable();
+        candidates.dedup();
+        candidates.retain(|k| !grown.contains(k) && !unvalued.contains(k));
+        if candidates.is_empty() {
+            break;
+        }
+        if field.stats.rounds >= opts.max_rounds || grown.len() + candidates.len() > cap {
+            field.stats.growth_capped = true;
+            break;
+        }
+        // Values of the new corners first (in parallel), then the cells that can be valued.
+        let mut missing: Vec<u64> = candidates
+            .iter()
+            .flat_map(|&k| {
+                let idx = unpack(k);
+                CORNER_OFFSETS.map(|o| pack(idx + UVec3::from(o.map(u32::from))))
+            })
+            .filter(|v| field.vertex(unpack(*v)).is_none() && !new_values.contains_key(v))
+            .collect();
+        missing.sort_unstable();
+        missing.dedup();
+        let extrapolated: Vec<(u64, Option<f32>)> = missing
+            .par_iter()
+            .map(|&v| (v, ring_value(lifted, cell_index, grid, unpack(v), opts)))
+            .collect();
+        let mut no_value: FxHashSet<u64> = FxHashSet::default();
+        for (v, value) in extrapolated {
+            match value {
+                Some(x) => {
+                    new_values.insert(v, x);
+                }
+                None => {
+                    no_value.insert(v);
+                }
+            }
+        }
+        let mut next = Vec::with_capacity(candidates.len());
+        for k in candidates {
+            let idx = unpack(k);
+            let corners = CORNER_OFFSETS.map(|o| pack(idx + UVec3::from(o.map(u32::from))));
+            if corners.iter().any(|v| no_value.contains(v)) {
+                unvalued.insert(k);
+                continue;
+            }
+            let vals = corners.map(|v| match field.vertex(unpack(v)) {
+                Some(i) => field.values[i],
+                None => new_values.get(&v).copied().unwrap_or(0.0),
+            });
+            grown.insert(k);
+            next.push((k, vals));
+        }
+        field.stats.rounds += 1;
+        frontier = next;
+    }
+    field.stats.grown_cells = grown.len();
+    field.stats.unvalued_cells = unvalued.len();
+    if grown.is_empty() {
+        return;
+    }
+
+    let mut cells = field.cells.clone();
+    cells.extend(grown.iter().copied());
+    cells.par_sort_unstable();
+    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells);
+    let values = vertices
+        .par_iter()
+        .map(|&v| match field.vertex(unpack(v)) {
+            Some(i) => field.values[i],
+            None => new_values.get(&v).copied().unwrap_or(0.0),
+        })
+        .collect();
+    *field = Field { grid, cells, cell_vertices, vertices, values, stats: field.stats, vertex_index };
+}
+
+/// The mean plane value at vertex `v` of the covered cells in the nearest non-empty ring
+/// around it; ring `k` is the shell of cells at Chebyshev distance `k` from the 8 cells that
+/// touch `v`.
+fn ring_value(
+    lifted: &LiftedCells,
+    cell_index: &CellIndex,
+    grid: Grid,
+    v: UVec3,
+    opts: &FieldOptions,
+) -> Option<f32> {
+    let v = v.as_ivec3();
+    let res = grid.res() as i32;
+    for k in 1..=opts.max_ring as i32 {
+        let mut mean = Mean::default();
+        for i in (v.x - 1 - k)..=(v.x + k) {
+            for j in (v.y - 1 - k)..=(v.y + k) {
+                for l in (v.z - 1 - k)..=(v.z + k) {
+                    let c = IVec3::new(i, j, l);
+                    let ring = ((v - 1 - c).max(c - v)).max(IVec3::ZERO).max_element();
+                    if ring != k || c.min_element() < 0 || c.max_element() >= res {
+                        continue;
+                    }
+                    if let Some(ci) = cell_index.find(&lifted.keys, c.as_uvec3()) {
+                        mean.add(lifted.value_at(ci, &grid, v.as_uvec3()), lifted.moved[ci]);
+                    }
+                }
+            }
+        }
+        if let Some(x) = mean.get(opts.averaging) {
+            return Some(x);
+        }
+    }
+    None
+}

@@ -1,0 +1,36 @@
+//! The grid-SDF baseline decoder (SPEC §6): exact signed distances at the corners of the same
+//! active cells as the tokens, then the same sparse marching cubes.
+//!
+//! It needs the mesh at decode time and stores 8 shared floats per cell where a token stores 4
+//! numbers, so it is a reference, not a tokenizer: the quality that pivot tokens should come
+//! close to, and the test oracle of the decoder. With exact values no crack can appear (a sign
+//! change across a face means the surface crosses that face, so the cell behind it is active).
+//!
+//! Cost: one closest-point query per grid vertex, `O(V log T)`, parallel.
+
+use crate::active::ActiveVoxels;
+use crate::closest::MeshBvh;
+use crate::field::Field;
+use crate::mc::sparse_mc;
+use crate::mesh::TriMesh;
+use crate::sign::Pseudonormals;
+
+/// The exact signed-distance field (normalized units, negative inside) of the mesh behind `bvh`
+/// and `normals` (normalized frame) on the corners of the active voxels `active`.
+pub fn grid_sdf_field(active: &ActiveVoxels, bvh: &MeshBvh, normals: &Pseudonormals) -> Field {
+    let grid = active.grid;
+    // A corner of an active voxel is within one voxel diagonal of the surface.
+    let reach = (3.0 * grid.h() * grid.h() * 1.01) as f32;
+    Field::from_fn(grid, active.keys.clone(), |v| {
+        let x = grid.vertex_pos(v).as_vec3();
+        match bvh.closest(x, reach).or_else(|| bvh.closest(x, f32::INFINITY)) {
+            Some(hit) => normals.sign(x, &hit) * hit.dist_sq.sqrt(),
+            None => f32::INFINITY,
+        }
+    })
+}
+
+/// Decodes with exact signed distances: the baseline mesh, normalized frame.
+pub fn grid_sdf_mesh(active: &ActiveVoxels, bvh: &MeshBvh, normals: &Pseudonormals) -> TriMesh {
+    sparse_mc(&grid_sdf_field(active, bvh, normals))
+}

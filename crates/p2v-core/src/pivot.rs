@@ -1,0 +1,205 @@
+//! Pivots (SPEC §2, paper §3.1): per active voxel, the closest surface point `p` of its centre
+//! `c`, moved strictly inside the voxel, and the sign `s` of `c` (+1 outside, -1 inside).
+//!
+//! The decoder reads a token as the plane whose foot from `c` is `p`:
+//! `{x : (x - p)·n = 0}` with `n = s (c - p) / |c - p|`. When the closest point `p0` lies inside
+//! the voxel this is exactly the tangent plane at `p0`, so planar surfaces are reproduced
+//! exactly. Two cases need the feasibility rules:
+//!
+//! - `p0` outside the voxel (the surface grazes an edge or corner of it): the tangent plane
+//!   cannot be represented, because a plane's foot from `c` is unique. Following the paper, `p`
+//!   comes from alternating projections (POCS) between the tangent plane and the voxel box shrunk
+//!   by `wall_eps · h`, then a hard clamp into that box. Such a pivot ends on the shrunk box's
+//!   wall, which is how the decoder recognizes a moved pivot from the token alone.
+//! - `|c - p| < center_eps · h` (the centre is on the surface): `n` would be undefined, so `p`
+//!   moves to `c - s · center_eps · h · n_out` along the outward pseudonormal, which makes the
+//!   decoded normal equal to it; the plane shifts by at most `center_eps · h`.
+//!
+//! Cost: `O(V · t)` for `V` active voxels with `t` triangles each; parallel over voxels, results
+//! in voxel order (deterministic).
+
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::active::ActiveVoxels;
+use crate::error::{Error, Result};
+use crate::grid::{Grid, unpack};
+use crate::mesh::TriMesh;
+use crate::sign::Pseudonormals;
+
+/// How pivots are made feasible. Stored in token files so that decoders know.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PivotOptions {
+    /// Distance kept from the voxel walls, as a fraction of `h`.
+    pub wall_eps: f64,
+    /// Smallest distance of a pivot from its voxel centre, as a fraction of `h`. Below about
+    /// `1e-2` the `f32` pivot no longer fixes the normal well (at `r = 1024`, `f32` resolves
+    /// `3e-5 h` near the cube's faces).
+    pub center_eps: f64,
+    /// POCS iterations before the final clamp.
+    pub pocs_iterations: u32,
+}
+
+impl Default for PivotOptions {
+    fn default() -> Self {
+        PivotOptions { wall_eps: 1e-3, center_eps: 1e-2, pocs_iterations: 8 }
+    }
+}
+
+impl PivotOptions {
+    /// Rejects values that would let pivots leave their voxel.
+    pub fn validate(&self) -> Result<()> {
+        let ok = self.wall_eps > 0.0
+            && self.wall_eps < 0.25
+            && self.center_eps > 0.0
+            && self.center_eps < 0.25
+            && self.pocs_iterations <= 1000;
+        if ok {
+            Ok(())
+        } else {
+            Err(Error::options(format!("pivot options out of range: {self:?}")))
+        }
+    }
+}
+
+/// Counts of what the feasibility rules did. Best value of each: 0.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PivotStats {
+    /// Pivots whose closest point was outside the voxel and were moved by POCS + clamp.
+    pub moved_outside: usize,
+    /// Pivots that were too close to the voxel centre and were pushed along the normal.
+    pub moved_off_center: usize,
+}
+
+/// The pivot tokens of one grid, in voxel-key order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pivots {
+    /// The grid of the voxels.
+    pub grid: Grid,
+    /// Packed voxel keys, ascending.
+    pub keys: Vec<u64>,
+    /// The pivot of each voxel, normalized frame, strictly inside its voxel.
+    pub points: Vec<Vec3>,
+    /// The sign of each voxel centre: +1 outside, -1 inside.
+    pub signs: Vec<i8>,
+    /// What feasibility did.
+    pub stats: PivotStats,
+}
+
+/// The pivots of every active voxel of `mesh` (normalized frame).
+pub fn compute_pivots(
+    mesh: &TriMesh,
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    opts: &PivotOptions,
+) -> Pivots {
+    let grid = active.grid;
+    let results: Vec<(Vec3, i8, u8)> = (0..active.len())
+        .into_par_iter()
+        .map(|v| {
+            let hit = active.closest_hit(mesh, v);
+            let idx = unpack(active.keys[v]);
+            let c = grid.cell_center(idx);
+            let s = normals.sign(c.as_vec3(), &hit);
+            let lo = grid.vertex_pos(idx);
+            let (p, moved) = feasible_pivot(
+                c,
+                hit.point.as_dvec3(),
+                s,
+                normals.normal(&hit).as_dvec3(),
+                lo,
+                grid.h(),
+                opts,
+            );
+            (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, moved)
+        })
+        .collect();
+    let mut stats = PivotStats::default();
+    for r in &results {
+        stats.moved_outside += usize::from(r.2 & MOVED_OUTSIDE != 0);
+        stats.moved_off_center += usize::from(r.2 & MOVED_OFF_CENTER != 0);
+    }
+    Pivots {
+        grid,
+        keys: active.keys.clone(),
+        points: results.iter().map(|r| r.0).collect(),
+        signs: results.iter().map(|r| r.1).collect(),
+        stats,
+    }
+}
+
+const MOVED_OUTSIDE: u8 = 1;
+const MOVED_OFF_CENTER: u8 = 2;
+
+/// Applies the feasibility rules to closest point `p0` of voxel centre `c` (voxel min corner
+/// `lo`, size `h`, sign `s`, outward normal `n_out` of the feature `p0` lies on).
+/// Returns the pivot and which rules moved it.
+pub fn feasible_pivot(
+    c: DVec3,
+    p0: DVec3,
+    s: f32,
+    n_out: DVec3,
+    lo: DVec3,
+    h: f64,
+    opts: &PivotOptions,
+) -> (DVec3, u8) {
+    let box_lo = lo + opts.wall_eps * h;
+    let box_hi = lo + (1.0 - opts.wall_eps) * h;
+    let inside = p0.cmpge(box_lo).all() && p0.cmple(box_hi).all();
+    let mut moved = 0;
+    let n_out = n_out.try_normalize().unwrap_or(DVec3::Z);
+    let mut p = p0;
+    if !inside {
+        moved |= MOVED_OUTSIDE;
+        let tangent = (c - p0).try_normalize().filter(|_| (c - p0).length() > 1e-9 * h);
+        let n = tangent.unwrap_or(n_out);
+        for _ in 0..opts.pocs_iterations {
+            p = p.clamp(box_lo, box_hi);
+            p -= (p - p0).dot(n) * n;
+        }
+        p = p.clamp(box_lo, box_hi);
+    }
+    if (c - p).length() < opts.center_eps * h {
+        moved |= MOVED_OFF_CENTER;
+        let s = f64::from(s.signum());
+        p = c - s * opts.center_eps * h * n_out;
+    }
+    (p, moved)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const H: f64 = 1.0 / 256.0;
+
+    #[test]
+    fn inside_points_stay_and_outside_points_land_on_the_shrunk_wall() {
+        let opts = PivotOptions::default();
+        let lo = DVec3::splat(0.1);
+        let c = lo + 0.5 * H;
+        let p0 = c + DVec3::new(0.2, -0.1, 0.3) * H;
+        assert_eq!(feasible_pivot(c, p0, 1.0, DVec3::X, lo, H, &opts), (p0, 0));
+
+        let far = c + DVec3::new(0.9, 0.1, 0.0) * H;
+        let (p, moved) = feasible_pivot(c, far, 1.0, DVec3::X, lo, H, &opts);
+        assert_eq!(moved, MOVED_OUTSIDE);
+        assert!((p.x - (lo.x + (1.0 - opts.wall_eps) * H)).abs() < 1e-15);
+        assert!(p.cmpgt(lo).all() && p.cmplt(lo + H).all());
+    }
+
+    #[test]
+    fn a_centre_on_the_surface_decodes_the_surface_normal() {
+        let opts = PivotOptions::default();
+        let lo = DVec3::ZERO;
+        let c = lo + 0.5 * H;
+        let n_out = DVec3::new(1.0, 2.0, 2.0) / 3.0;
+        for s in [1.0f32, -1.0] {
+            let (p, moved) = feasible_pivot(c, c, s, n_out, lo, H, &opts);
+            assert_eq!(moved, MOVED_OFF_CENTER);
+            let decoded = f64::from(s) * (c - p).normalize();
+            assert!((decoded - n_out).length() < 1e-12);
+        }
+    }
+}
