@@ -14,6 +14,7 @@
 pub mod error;
 pub mod grid;
 pub mod io;
+pub mod mc;
 pub mod mesh;
 pub mod normalize;
 
