@@ -1,12 +1,130 @@
 //! Mesh file formats: the only module that touches files of meshes.
 //!
-//! Files are written through [`write_atomic`] so that a failed write never leaves a partial
+//! Reading: OBJ and STL (binary and ASCII) into one [`TriMesh`] in the file's own frame and
+//! units. Every object and group of a file is merged into that one mesh; polygons become
+//! triangles. Nothing is welded or dropped here beyond what the format forces; callers run
+//! [`TriMesh::clean`].
+//!
+//! Writing: OBJ, always through [`write_atomic`] so that a failed write never leaves a partial
 //! file behind.
+//!
+//! The readers never panic on any input: truncated files, garbage and absurd counts in headers
+//! are errors ([`ErrorKind::MeshFormat`]), and allocations are bounded by the input's size.
 
+mod obj;
+mod stl;
+
+use std::fmt;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use crate::error::{Error, Result};
+use crate::error::{Error, ErrorKind, Result};
+use crate::mesh::TriMesh;
+
+/// A mesh file format, chosen by file extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum MeshFormat {
+    /// Wavefront OBJ (`.obj`), text.
+    Obj,
+    /// STL (`.stl`), binary or ASCII.
+    Stl,
+}
+
+/// The extensions [`MeshFormat::from_path`] knows, for error messages.
+const READ_EXTENSIONS: &str = ".obj, .stl";
+
+/// The extensions [`write_mesh`] can write, for error messages.
+const WRITE_EXTENSIONS: &str = ".obj";
+
+impl MeshFormat {
+    /// The format named by `path`'s extension, compared case-insensitively.
+    ///
+    /// Fails with [`ErrorKind::Unsupported`] for a missing or unknown extension.
+    pub fn from_path(path: &Path) -> Result<MeshFormat> {
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        match ext.as_deref() {
+            Some("obj") => Ok(MeshFormat::Obj),
+            Some("stl") => Ok(MeshFormat::Stl),
+            Some(other) => Err(Error::new(
+                ErrorKind::Unsupported,
+                format!(
+                    "{}: unknown mesh file extension '.{other}' (supported: {READ_EXTENSIONS})",
+                    path.display()
+                ),
+            )),
+            None => Err(Error::new(
+                ErrorKind::Unsupported,
+                format!(
+                    "{}: no file extension to tell the mesh format (supported: {READ_EXTENSIONS})",
+                    path.display()
+                ),
+            )),
+        }
+    }
+}
+
+impl fmt::Display for MeshFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            MeshFormat::Obj => "OBJ",
+            MeshFormat::Stl => "STL",
+        })
+    }
+}
+
+/// Reads the mesh file at `path`, its format chosen by extension (see [`MeshFormat::from_path`]).
+///
+/// The mesh is validated ([`TriMesh::new`]) but not cleaned. Positions are in the file's frame
+/// and units.
+pub fn read_mesh(path: &Path) -> Result<TriMesh> {
+    let format = MeshFormat::from_path(path)?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let label = path.display().to_string();
+    read_labeled(&bytes, format, &label)
+}
+
+/// Reads a mesh of `format` from memory, as [`read_mesh`] does from a file.
+pub fn read_mesh_bytes(bytes: &[u8], format: MeshFormat) -> Result<TriMesh> {
+    read_labeled(bytes, format, &format!("in-memory {format} data"))
+}
+
+/// Reads `bytes`; `label` names the source in messages.
+fn read_labeled(bytes: &[u8], format: MeshFormat, label: &str) -> Result<TriMesh> {
+    if bytes.is_empty() {
+        return Err(Error::new(ErrorKind::MeshFormat, format!("{label}: empty {format} file")));
+    }
+    match format {
+        MeshFormat::Obj => obj::read(bytes, label),
+        MeshFormat::Stl => stl::read(bytes, label),
+    }
+}
+
+/// Writes `mesh` to `path` in the format of its extension: `.obj` (text). Positions are written
+/// bit-exactly, so [`read_mesh`] gives the mesh back; OBJ readers renumber vertices by first
+/// use, so that holds for meshes numbered that way with no unused vertices (as
+/// [`TriMesh::clean`] leaves them).
+///
+/// The file is replaced atomically ([`write_atomic`]). Other extensions fail with
+/// [`ErrorKind::Unsupported`]; an invalid mesh fails with [`ErrorKind::InvalidMesh`].
+pub fn write_mesh(mesh: &TriMesh, path: &Path) -> Result<()> {
+    let unsupported = || {
+        Error::new(
+            ErrorKind::Unsupported,
+            format!(
+                "{}: cannot write this mesh format (writable: {WRITE_EXTENSIONS})",
+                path.display()
+            ),
+        )
+    };
+    let format = MeshFormat::from_path(path).map_err(|_| unsupported())?;
+    mesh.validate()?;
+    match format {
+        MeshFormat::Obj => {
+            write_atomic(path, |w| obj::write(mesh, w).map_err(|e| Error::io(path, e)))
+        }
+        MeshFormat::Stl => Err(unsupported()),
+    }
+}
 
 /// Writes a file atomically: `f` writes into a buffered temporary file in `path`'s directory,
 /// which replaces `path` only once `f` succeeded and the data is flushed and synced. On any
@@ -35,9 +153,144 @@ pub fn write_atomic(path: &Path, f: impl FnOnce(&mut dyn Write) -> Result<()>) -
     Ok(())
 }
 
+/// A [`ErrorKind::MeshFormat`] error: `label: what`.
+fn malformed(label: &str, what: impl fmt::Display) -> Error {
+    Error::new(ErrorKind::MeshFormat, format!("{label}: {what}"))
+}
+
+/// A [`ErrorKind::MeshFormat`] error wrapping a parser library's error `e`.
+fn malformed_by<E>(label: &str, what: impl fmt::Display, e: E) -> Error
+where
+    E: std::error::Error + Send + Sync + 'static,
+{
+    Error::with_source(ErrorKind::MeshFormat, format!("{label}: {what}: {}", one_line(&e)), e)
+}
+
+/// A [`ErrorKind::Unsupported`] error: `label: what`.
+fn unsupported(label: &str, what: impl fmt::Display) -> Error {
+    Error::new(ErrorKind::Unsupported, format!("{label}: {what}"))
+}
+
+/// Builds the mesh, naming the source when validation fails.
+fn finish(positions: Vec<glam::Vec3>, triangles: Vec<[u32; 3]>, label: &str) -> Result<TriMesh> {
+    TriMesh::new(positions, triangles).map_err(|e| Error::new(e.kind(), format!("{label}: {e}")))
+}
+
+/// `e`'s message on one short line: parser messages quote whole input lines, tabs and all.
+fn one_line(e: &dyn fmt::Display) -> String {
+    const MAX_CHARS: usize = 200;
+    let text = e.to_string();
+    let mut out = String::new();
+    let mut chars = 0;
+    for word in text.split_whitespace() {
+        if chars > 0 {
+            out.push(' ');
+            chars += 1;
+        }
+        for c in word.chars() {
+            if chars == MAX_CHARS {
+                out.push('…');
+                return out;
+            }
+            out.push(c);
+            chars += 1;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
+    use std::panic::{AssertUnwindSafe, catch_unwind};
+    use std::path::PathBuf;
+
+    use glam::Vec3;
+
     use super::*;
+
+    /// The shared folder of real test meshes, found above this crate.
+    pub(crate) fn meshes_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .ancestors()
+            .map(|dir| dir.join("shared/meshes"))
+            .find(|dir| dir.is_dir())
+            .expect("a shared/meshes folder above CARGO_MANIFEST_DIR")
+    }
+
+    /// The bytes of test mesh `name`.
+    pub(crate) fn mesh_bytes(name: &str) -> Vec<u8> {
+        std::fs::read(meshes_dir().join(name)).expect("readable test mesh")
+    }
+
+    /// A unit cube as 12 outward triangles over 8 vertices, numbered by first use.
+    pub(crate) fn cube() -> TriMesh {
+        let positions = (0..8)
+            .map(|i| Vec3::new((i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32))
+            .collect();
+        let quads =
+            [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+        let triangles =
+            quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
+        let (mesh, _) = TriMesh::new(positions, triangles).and_then(TriMesh::clean).expect("cube");
+        mesh
+    }
+
+    /// A mesh with values that stress float formatting: signed zero, subnormal, huge, thirds.
+    fn awkward_floats() -> TriMesh {
+        let positions = vec![
+            Vec3::new(-0.0, 1e-40, 3.4e38),
+            Vec3::new(0.1, 1.0 / 3.0, -7.25),
+            Vec3::new(1e-7, 123_456.79, -0.0),
+            Vec3::new(f32::MIN_POSITIVE, -1.0e-30, 2.0 / 3.0),
+        ];
+        TriMesh::new(positions, vec![[0, 1, 2], [2, 1, 3]]).expect("valid mesh")
+    }
+
+    /// Reads `bytes` as `format`, failing the test if the reader panics.
+    pub(crate) fn read_no_panic(bytes: &[u8], format: MeshFormat) -> Result<TriMesh> {
+        catch_unwind(AssertUnwindSafe(|| read_mesh_bytes(bytes, format)))
+            .unwrap_or_else(|_| panic!("{format} reader panicked on {} bytes", bytes.len()))
+    }
+
+    #[test]
+    fn format_from_extension_ignores_case() {
+        let f = |p: &str| MeshFormat::from_path(Path::new(p));
+        assert_eq!(f("a/b.OBJ").expect("obj"), MeshFormat::Obj);
+        assert_eq!(f("ADIS16480.STL").expect("stl"), MeshFormat::Stl);
+        for bad in ["mesh.off", "mesh", "archive.obj.gz", "mesh.ply"] {
+            let e = f(bad).expect_err("unknown extension");
+            assert_eq!(e.kind(), ErrorKind::Unsupported);
+            assert!(e.to_string().contains(".stl"), "{e}");
+        }
+    }
+
+    #[test]
+    fn writes_read_back_bit_exactly() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let (spot, _) =
+            read_mesh(&meshes_dir().join("spot.obj")).expect("spot").clean().expect("clean");
+        for mesh in [awkward_floats(), spot] {
+            let path = dir.path().join("out.obj");
+            write_mesh(&mesh, &path).expect("write");
+            let back = read_mesh(&path).expect("read");
+            let bits = |m: &TriMesh| -> Vec<[u32; 3]> {
+                m.positions.iter().map(|p| p.to_array().map(f32::to_bits)).collect()
+            };
+            assert_eq!(bits(&back), bits(&mesh), "positions");
+            assert_eq!(back.triangles, mesh.triangles, "triangles");
+        }
+    }
+
+    #[test]
+    fn writing_other_formats_is_refused() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        for name in ["out.stl", "out.ply", "out"] {
+            let e = write_mesh(&cube(), &dir.path().join(name)).expect_err(name);
+            assert_eq!(e.kind(), ErrorKind::Unsupported, "{name}");
+            assert!(e.to_string().contains(".obj"), "{e}");
+        }
+        assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 0);
+    }
 
     #[test]
     fn failed_atomic_write_leaves_no_trace() {
