@@ -1,17 +1,18 @@
 //! Mesh file formats: the only module that touches files of meshes.
 //!
-//! Reading: OBJ and STL (binary and ASCII) into one [`TriMesh`] in the file's own frame and
-//! units. Every object and group of a file is merged into that one mesh; polygons become
-//! triangles. Nothing is welded or dropped here beyond what the format forces; callers run
-//! [`TriMesh::clean`].
+//! Reading: OBJ, STL (binary and ASCII) and PLY (ASCII and binary) into one [`TriMesh`] in the
+//! file's own frame and units. Every object and group of a file is merged into that one mesh;
+//! polygons and strips become triangles. Nothing is welded or dropped here beyond what the
+//! format forces; callers run [`TriMesh::clean`].
 //!
-//! Writing: OBJ, always through [`write_atomic`] so that a failed write never leaves a partial
-//! file behind.
+//! Writing: OBJ and binary little-endian PLY, always through [`write_atomic`] so that a failed
+//! write never leaves a partial file behind.
 //!
 //! The readers never panic on any input: truncated files, garbage and absurd counts in headers
 //! are errors ([`ErrorKind::MeshFormat`]), and allocations are bounded by the input's size.
 
 mod obj;
+mod ply;
 mod stl;
 
 use std::fmt;
@@ -28,13 +29,15 @@ pub enum MeshFormat {
     Obj,
     /// STL (`.stl`), binary or ASCII.
     Stl,
+    /// Stanford PLY (`.ply`), ASCII or binary of either endianness.
+    Ply,
 }
 
 /// The extensions [`MeshFormat::from_path`] knows, for error messages.
-const READ_EXTENSIONS: &str = ".obj, .stl";
+const READ_EXTENSIONS: &str = ".obj, .stl, .ply";
 
 /// The extensions [`write_mesh`] can write, for error messages.
-const WRITE_EXTENSIONS: &str = ".obj";
+const WRITE_EXTENSIONS: &str = ".obj, .ply";
 
 impl MeshFormat {
     /// The format named by `path`'s extension, compared case-insensitively.
@@ -45,6 +48,7 @@ impl MeshFormat {
         match ext.as_deref() {
             Some("obj") => Ok(MeshFormat::Obj),
             Some("stl") => Ok(MeshFormat::Stl),
+            Some("ply") => Ok(MeshFormat::Ply),
             Some(other) => Err(Error::new(
                 ErrorKind::Unsupported,
                 format!(
@@ -68,6 +72,7 @@ impl fmt::Display for MeshFormat {
         f.write_str(match self {
             MeshFormat::Obj => "OBJ",
             MeshFormat::Stl => "STL",
+            MeshFormat::Ply => "PLY",
         })
     }
 }
@@ -96,12 +101,14 @@ fn read_labeled(bytes: &[u8], format: MeshFormat, label: &str) -> Result<TriMesh
     match format {
         MeshFormat::Obj => obj::read(bytes, label),
         MeshFormat::Stl => stl::read(bytes, label),
+        MeshFormat::Ply => ply::read(bytes, label),
     }
 }
 
-/// Writes `mesh` to `path` in the format of its extension: `.obj` (text). Positions are written
+/// Writes `mesh` to `path` in the format of its extension: `.obj` (text) or `.ply` (binary
+/// little-endian, float `x y z`, `list uchar int vertex_indices`). Positions are written
 /// bit-exactly, so [`read_mesh`] gives the mesh back; OBJ readers renumber vertices by first
-/// use, so that holds for meshes numbered that way with no unused vertices (as
+/// use, so for OBJ that holds for meshes numbered that way with no unused vertices (as
 /// [`TriMesh::clean`] leaves them).
 ///
 /// The file is replaced atomically ([`write_atomic`]). Other extensions fail with
@@ -121,6 +128,9 @@ pub fn write_mesh(mesh: &TriMesh, path: &Path) -> Result<()> {
     match format {
         MeshFormat::Obj => {
             write_atomic(path, |w| obj::write(mesh, w).map_err(|e| Error::io(path, e)))
+        }
+        MeshFormat::Ply => {
+            write_atomic(path, |w| ply::write(mesh, w).map_err(|e| Error::io(path, e)))
         }
         MeshFormat::Stl => Err(unsupported()),
     }
@@ -199,6 +209,25 @@ fn one_line(e: &dyn fmt::Display) -> String {
     out
 }
 
+/// Appends the triangles of one triangle strip to `out`, with every odd triangle's first two
+/// corners swapped so that all keep the strip's winding. Triangles that repeat a vertex are the
+/// strip's stitching, not surface, and are skipped; they still count for the parity.
+fn push_strip(strip: &[u32], out: &mut Vec<[u32; 3]>) {
+    for (i, w) in strip.windows(3).enumerate() {
+        let t = if i % 2 == 0 { [w[0], w[1], w[2]] } else { [w[1], w[0], w[2]] };
+        if t[0] != t[1] && t[1] != t[2] && t[0] != t[2] {
+            out.push(t);
+        }
+    }
+}
+
+/// Appends the fan triangulation of a convex polygon to `out`.
+fn push_fan(polygon: &[u32], out: &mut Vec<[u32; 3]>) {
+    if let Some((&first, rest)) = polygon.split_first() {
+        out.extend(rest.windows(2).map(|w| [first, w[0], w[1]]));
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -257,10 +286,11 @@ pub(crate) mod tests {
         let f = |p: &str| MeshFormat::from_path(Path::new(p));
         assert_eq!(f("a/b.OBJ").expect("obj"), MeshFormat::Obj);
         assert_eq!(f("ADIS16480.STL").expect("stl"), MeshFormat::Stl);
-        for bad in ["mesh.off", "mesh", "archive.obj.gz", "mesh.ply"] {
+        assert_eq!(f("x.ply").expect("ply"), MeshFormat::Ply);
+        for bad in ["mesh.off", "mesh", "archive.obj.gz"] {
             let e = f(bad).expect_err("unknown extension");
             assert_eq!(e.kind(), ErrorKind::Unsupported);
-            assert!(e.to_string().contains(".stl"), "{e}");
+            assert!(e.to_string().contains(".ply"), "{e}");
         }
     }
 
@@ -270,24 +300,39 @@ pub(crate) mod tests {
         let (spot, _) =
             read_mesh(&meshes_dir().join("spot.obj")).expect("spot").clean().expect("clean");
         for mesh in [awkward_floats(), spot] {
-            let path = dir.path().join("out.obj");
-            write_mesh(&mesh, &path).expect("write");
-            let back = read_mesh(&path).expect("read");
-            let bits = |m: &TriMesh| -> Vec<[u32; 3]> {
-                m.positions.iter().map(|p| p.to_array().map(f32::to_bits)).collect()
-            };
-            assert_eq!(bits(&back), bits(&mesh), "positions");
-            assert_eq!(back.triangles, mesh.triangles, "triangles");
+            for ext in ["obj", "ply"] {
+                let path = dir.path().join(format!("out.{ext}"));
+                write_mesh(&mesh, &path).expect(ext);
+                let back = read_mesh(&path).expect(ext);
+                let bits = |m: &TriMesh| -> Vec<[u32; 3]> {
+                    m.positions.iter().map(|p| p.to_array().map(f32::to_bits)).collect()
+                };
+                assert_eq!(bits(&back), bits(&mesh), "{ext} positions");
+                assert_eq!(back.triangles, mesh.triangles, "{ext} triangles");
+            }
         }
+    }
+
+    #[test]
+    fn ply_keeps_vertex_order_and_unused_vertices() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let mut mesh = cube();
+        mesh.positions.reverse();
+        let n = mesh.positions.len() as u32;
+        mesh.triangles.iter_mut().flatten().for_each(|i| *i = n - 1 - *i);
+        mesh.positions.push(Vec3::splat(9.0));
+        let path = dir.path().join("out.ply");
+        write_mesh(&mesh, &path).expect("write");
+        assert_eq!(read_mesh(&path).expect("read"), mesh);
     }
 
     #[test]
     fn writing_other_formats_is_refused() {
         let dir = tempfile::tempdir().expect("temp dir");
-        for name in ["out.stl", "out.ply", "out"] {
+        for name in ["out.stl", "out.off", "out"] {
             let e = write_mesh(&cube(), &dir.path().join(name)).expect_err(name);
             assert_eq!(e.kind(), ErrorKind::Unsupported, "{name}");
-            assert!(e.to_string().contains(".obj"), "{e}");
+            assert!(e.to_string().contains(".ply"), "{e}");
         }
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 0);
     }
@@ -312,5 +357,15 @@ pub(crate) mod tests {
             .expect("write new");
         assert_eq!(std::fs::read(&path).expect("read new"), b"new");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+    }
+
+    #[test]
+    fn strips_alternate_winding_and_skip_stitches() {
+        let mut out = Vec::new();
+        push_strip(&[0, 1, 2, 3, 3, 4, 4, 5, 6], &mut out);
+        assert_eq!(out, vec![[0, 1, 2], [2, 1, 3], [4, 5, 6]]);
+        out.clear();
+        push_fan(&[0, 1, 2, 3, 4], &mut out);
+        assert_eq!(out, vec![[0, 1, 2], [0, 2, 3], [0, 3, 4]]);
     }
 }

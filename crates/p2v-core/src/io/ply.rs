@@ -1,0 +1,405 @@
+//! Stanford PLY, ASCII and binary, through `ply-rs-bw`: `vertex` positions, `face` polygons and
+//! `tristrips` strips.
+
+use std::io::{BufRead, Write};
+
+use glam::Vec3;
+use ply_rs_bw::parser::{Parser, Reader};
+use ply_rs_bw::ply::{
+    ElementDef, Encoding, KeyMap, PropertyAccess, PropertyAccessResult, PropertyType, ScalarType,
+};
+
+use super::{finish, malformed, malformed_by, push_fan, push_strip, unsupported};
+use crate::error::Result;
+use crate::mesh::TriMesh;
+
+/// Names PLY writers use for a face's corner list.
+const FACE_LISTS: [&str; 2] = ["vertex_indices", "vertex_index"];
+
+/// Reads PLY: `x y z` (float or double) of the `vertex` element, the `face` element's corner
+/// list (polygons fan-triangulated) and the `tristrips` element's strips (`-1` restarts a
+/// strip). Other elements and properties are read past and ignored.
+pub(super) fn read(bytes: &[u8], label: &str) -> Result<TriMesh> {
+    let mut reader = Reader::new(bytes);
+    let header = Parser::<Ignored>::new()
+        .read_header(&mut reader)
+        .map_err(|e| malformed_by(label, "not a valid PLY header", e))?;
+    let mut payload: &[u8] = reader.into_inner();
+    check_sizes(&header.elements, header.encoding, payload.len(), label)?;
+    check_vertices(&header.elements, label)?;
+    let has_faces = check_faces(&header.elements, label)?;
+
+    let mut positions = Vec::new();
+    let mut triangles = Vec::new();
+    let mut corners = Vec::new();
+    let encoding = header.encoding;
+    for (name, def) in &header.elements {
+        match name.as_str() {
+            "vertex" => {
+                // `check_sizes` bounds the count by the file's size.
+                positions.reserve_exact(def.count);
+                for_each(&mut payload, encoding, def, label, |v: Vertex| {
+                    positions.push(Vec3::from_array(v.0));
+                    Ok(())
+                })?
+            }
+            "face" => {
+                for_each(&mut payload, encoding, def, label, |list: CornerList| {
+                    corners.clear();
+                    for &i in &list.0 {
+                        corners.push(u32::try_from(i).map_err(|_| {
+                            malformed(label, format!("PLY face has vertex index {i}"))
+                        })?);
+                    }
+                    push_fan(&corners, &mut triangles);
+                    Ok(())
+                })?
+            }
+            "tristrips" => for_each(&mut payload, encoding, def, label, |list: CornerList| {
+                corners.clear();
+                for &i in &list.0 {
+                    // -1 ends a strip; u32::MAX can never be a vertex index here.
+                    corners.push(match i {
+                        -1 => u32::MAX,
+                        i => u32::try_from(i).ok().filter(|&i| i != u32::MAX).ok_or_else(|| {
+                            malformed(label, format!("PLY triangle strip has vertex index {i}"))
+                        })?,
+                    });
+                }
+                corners
+                    .split(|&i| i == u32::MAX)
+                    .for_each(|strip| push_strip(strip, &mut triangles));
+                Ok(())
+            })?,
+            _ => for_each(&mut payload, encoding, def, label, |_: Ignored| Ok(()))?,
+        }
+    }
+    if !has_faces && !header.elements.contains_key("tristrips") {
+        return Err(unsupported(label, "PLY has no face or tristrips element (a point cloud?)"));
+    }
+    finish(positions, triangles, label)
+}
+
+/// Rejects headers whose element counts the rest of the file cannot hold, before anything is
+/// allocated for them: a binary element takes at least its fixed-size properties and list
+/// lengths, an ASCII element a line with a character and a separator per property.
+fn check_sizes(
+    elements: &KeyMap<ElementDef>,
+    encoding: Encoding,
+    payload_len: usize,
+    label: &str,
+) -> Result<()> {
+    let mut needed: u128 = 0;
+    for def in elements.values() {
+        let min_size = match encoding {
+            Encoding::Ascii => (2 * def.properties.len()).max(1),
+            Encoding::BinaryBigEndian | Encoding::BinaryLittleEndian => def
+                .properties
+                .values()
+                .map(|p| match &p.data_type {
+                    PropertyType::Scalar(t) | PropertyType::List(t, _) => scalar_size(t),
+                })
+                .sum::<usize>()
+                .max(1),
+        };
+        needed += def.count as u128 * min_size as u128;
+    }
+    // An ASCII file may lack the final newline.
+    let available = payload_len as u128 + u128::from(encoding == Encoding::Ascii);
+    if needed > available {
+        let counts: Vec<String> =
+            elements.values().map(|d| format!("{} {}", d.count, d.name)).collect();
+        return Err(malformed(
+            label,
+            format!(
+                "PLY header declares {} but only {payload_len} bytes follow it (truncated file?)",
+                counts.join(", ")
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Size in bytes of a binary PLY scalar.
+fn scalar_size(t: &ScalarType) -> usize {
+    match t {
+        ScalarType::Char | ScalarType::UChar => 1,
+        ScalarType::Short | ScalarType::UShort => 2,
+        ScalarType::Int | ScalarType::UInt | ScalarType::Float => 4,
+        ScalarType::Double => 8,
+    }
+}
+
+/// Requires a `vertex` element with float or double `x`, `y`, `z`.
+fn check_vertices(elements: &KeyMap<ElementDef>, label: &str) -> Result<()> {
+    let vertex =
+        elements.get("vertex").ok_or_else(|| malformed(label, "PLY has no vertex element"))?;
+    for axis in ["x", "y", "z"] {
+        match vertex.properties.get(axis).map(|p| &p.data_type) {
+            Some(PropertyType::Scalar(ScalarType::Float | ScalarType::Double)) => {}
+            Some(other) => {
+                return Err(unsupported(
+                    label,
+                    format!(
+                        "PLY vertex property {axis} is {other:?}; only float and double are supported"
+                    ),
+                ));
+            }
+            None => return Err(malformed(label, format!("PLY vertex element has no {axis}"))),
+        }
+    }
+    Ok(())
+}
+
+/// Requires the `face` element, if there is one, to have an integer corner list.
+fn check_faces(elements: &KeyMap<ElementDef>, label: &str) -> Result<bool> {
+    let Some(face) = elements.get("face") else { return Ok(false) };
+    let list = FACE_LISTS
+        .into_iter()
+        .find_map(|n| face.properties.get(n))
+        .ok_or_else(|| malformed(label, "PLY face element has no vertex_indices list"))?;
+    match &list.data_type {
+        PropertyType::List(_, ScalarType::Float | ScalarType::Double) | PropertyType::Scalar(_) => {
+            Err(malformed(
+                label,
+                format!("PLY face property {} is not a list of integers", list.name),
+            ))
+        }
+        PropertyType::List(..) => Ok(true),
+    }
+}
+
+/// Parses the `def.count` elements of `def` from the front of `payload`, one at a time so that
+/// nothing but our own arrays grows with the file.
+fn for_each<E: PropertyAccess>(
+    payload: &mut &[u8],
+    encoding: Encoding,
+    def: &ElementDef,
+    label: &str,
+    mut f: impl FnMut(E) -> Result<()>,
+) -> Result<()> {
+    let parser = Parser::<E>::new();
+    let mut line = String::new();
+    for i in 0..def.count {
+        let element = match encoding {
+            Encoding::Ascii => {
+                line.clear();
+                match payload.read_line(&mut line) {
+                    Ok(0) => return Err(truncated(label, def, i)),
+                    Ok(_) => parser.read_ascii_element(&line, def),
+                    Err(e) => return Err(malformed_by(label, "PLY data is not text", e)),
+                }
+            }
+            Encoding::BinaryLittleEndian => parser.read_little_endian_element(payload, def),
+            Encoding::BinaryBigEndian => parser.read_big_endian_element(payload, def),
+        };
+        let element = element.map_err(|e| {
+            if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                truncated(label, def, i)
+            } else {
+                let what = format!("bad PLY {} {i} of {}", def.name, def.count);
+                malformed_by(label, what, e)
+            }
+        })?;
+        f(element)?;
+    }
+    Ok(())
+}
+
+/// The error for a file that ends inside element `i` of `def`.
+fn truncated(label: &str, def: &ElementDef, i: usize) -> crate::error::Error {
+    malformed(label, format!("PLY file ends in {} {i} of {} (truncated?)", def.name, def.count))
+}
+
+/// A vertex's position; other vertex properties are ignored.
+struct Vertex([f32; 3]);
+
+impl Vertex {
+    fn set(&mut self, name: &str, value: f32) -> PropertyAccessResult {
+        let axis = match name {
+            "x" => 0,
+            "y" => 1,
+            "z" => 2,
+            _ => return PropertyAccessResult::Ignored,
+        };
+        self.0[axis] = value;
+        PropertyAccessResult::Set
+    }
+}
+
+impl PropertyAccess for Vertex {
+    fn new() -> Self {
+        Vertex([0.0; 3])
+    }
+
+    fn set_float(&mut self, name: &str, value: f32) -> PropertyAccessResult {
+        self.set(name, value)
+    }
+
+    fn set_double(&mut self, name: &str, value: f64) -> PropertyAccessResult {
+        self.set(name, value as f32)
+    }
+}
+
+/// The corner list of a face or the strips of a tristrips element, of any integer type.
+struct CornerList(Vec<i64>);
+
+impl CornerList {
+    fn set<T: Into<i64>>(&mut self, name: &str, values: Vec<T>) -> PropertyAccessResult {
+        if !FACE_LISTS.contains(&name) {
+            return PropertyAccessResult::Ignored;
+        }
+        self.0 = values.into_iter().map(Into::into).collect();
+        PropertyAccessResult::Set
+    }
+}
+
+impl PropertyAccess for CornerList {
+    fn new() -> Self {
+        CornerList(Vec::new())
+    }
+
+    fn set_list_char(&mut self, name: &str, values: Vec<i8>) -> PropertyAccessResult {
+        self.set(name, values)
+    }
+
+    fn set_list_uchar(&mut self, name: &str, values: Vec<u8>) -> PropertyAccessResult {
+        self.set(name, values)
+    }
+
+    fn set_list_short(&mut self, name: &str, values: Vec<i16>) -> PropertyAccessResult {
+        self.set(name, values)
+    }
+
+    fn set_list_ushort(&mut self, name: &str, values: Vec<u16>) -> PropertyAccessResult {
+        self.set(name, values)
+    }
+
+    fn set_list_int(&mut self, name: &str, values: Vec<i32>) -> PropertyAccessResult {
+        self.set(name, values)
+    }
+
+    fn set_list_uint(&mut self, name: &str, values: Vec<u32>) -> PropertyAccessResult {
+        self.set(name, values)
+    }
+}
+
+/// An element we only read past.
+struct Ignored;
+
+impl PropertyAccess for Ignored {
+    fn new() -> Self {
+        Ignored
+    }
+}
+
+/// Writes binary little-endian PLY: float `x y z` and `list uchar int vertex_indices`.
+pub(super) fn write(mesh: &TriMesh, w: &mut dyn Write) -> std::io::Result<()> {
+    if i32::try_from(mesh.positions.len()).is_err() {
+        return Err(std::io::Error::other("more than 2^31 vertices do not fit PLY int indices"));
+    }
+    write!(
+        w,
+        "ply\nformat binary_little_endian 1.0\ncomment written by p2voxel\n\
+         element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
+         element face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        mesh.positions.len(),
+        mesh.triangles.len()
+    )?;
+    for p in &mesh.positions {
+        for x in p.to_array() {
+            w.write_all(&x.to_le_bytes())?;
+        }
+    }
+    for t in &mesh.triangles {
+        w.write_all(&[3])?;
+        for i in t {
+            w.write_all(&i.to_le_bytes())?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::MeshFormat;
+    use super::super::tests::read_no_panic;
+    use crate::error::ErrorKind;
+
+    const HEAD: &str = "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty double z\n";
+    const VERTICES: &str = "0 0 0\n1 0 0\n0 1 0\n1 1 0\n2 2 0\n";
+
+    fn ply(tail_header: &str, body: &str) -> Vec<u8> {
+        format!("{HEAD}{tail_header}end_header\n{VERTICES}{body}").into_bytes()
+    }
+
+    #[test]
+    fn tristrips_restart_and_alternate() {
+        let bytes = ply(
+            "element tristrips 1\nproperty list int int vertex_indices\n",
+            "9 0 1 2 3 -1 2 3 4 -1\n",
+        );
+        let mesh = read_no_panic(&bytes, MeshFormat::Ply).expect("strips");
+        assert_eq!(mesh.triangles, vec![[0, 1, 2], [2, 1, 3], [2, 3, 4]]);
+    }
+
+    #[test]
+    fn faces_of_any_integer_type_and_other_elements() {
+        let bytes = ply(
+            "element edge 1\nproperty int vertex1\nproperty int vertex2\n\
+             element face 2\nproperty uchar flags\nproperty list uchar ushort vertex_index\n",
+            "0 1\n7 4 0 1 3 2\n0 3 1 4 3\n",
+        );
+        let mesh = read_no_panic(&bytes, MeshFormat::Ply).expect("faces");
+        assert_eq!(mesh.triangles, vec![[0, 1, 3], [0, 3, 2], [1, 4, 3]]);
+    }
+
+    #[test]
+    fn big_endian_binary_reads() {
+        let mut bytes = b"ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\n\
+            property double y\nproperty double z\nelement face 1\nproperty list uchar uint vertex_indices\nend_header\n"
+            .to_vec();
+        for x in [0.0f64, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0] {
+            bytes.extend_from_slice(&x.to_be_bytes());
+        }
+        bytes.push(3);
+        for i in [0u32, 1, 2] {
+            bytes.extend_from_slice(&i.to_be_bytes());
+        }
+        let mesh = read_no_panic(&bytes, MeshFormat::Ply).expect("big endian");
+        assert_eq!(mesh.positions[1], glam::Vec3::X);
+        assert_eq!(mesh.triangles, vec![[0, 1, 2]]);
+    }
+
+    #[test]
+    fn huge_counts_and_bad_indices_are_errors() {
+        let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 1099511627776\nproperty float x\n\
+            property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n";
+        let e = read_no_panic(huge, MeshFormat::Ply).expect_err("2^40 vertices");
+        assert_eq!(e.kind(), ErrorKind::MeshFormat);
+        let empty_elements =
+            b"ply\nformat binary_little_endian 1.0\nelement nothing 1099511627776\nend_header\n";
+        read_no_panic(empty_elements, MeshFormat::Ply).expect_err("2^40 empty elements");
+        let huge_list = b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\n\
+            property float y\nproperty float z\nelement face 1\nproperty list uint int vertex_indices\nend_header\n\xff\xff\xff\xff";
+        read_no_panic(huge_list, MeshFormat::Ply).expect_err("2^32 corners");
+
+        let negative =
+            ply("element face 1\nproperty list uchar int vertex_indices\n", "3 0 -2 1\n");
+        let e = read_no_panic(&negative, MeshFormat::Ply).expect_err("negative index");
+        assert_eq!(e.kind(), ErrorKind::MeshFormat);
+        let out_of_range =
+            ply("element face 1\nproperty list uchar int vertex_indices\n", "3 0 1 5\n");
+        let e = read_no_panic(&out_of_range, MeshFormat::Ply).expect_err("index 5 of 5");
+        assert_eq!(e.kind(), ErrorKind::InvalidMesh);
+    }
+
+    #[test]
+    fn point_clouds_and_integer_coordinates_are_unsupported() {
+        let e = read_no_panic(&ply("", ""), MeshFormat::Ply).expect_err("points only");
+        assert_eq!(e.kind(), ErrorKind::Unsupported);
+        let ints = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty int x\nproperty int y\nproperty int z\nend_header\n0 0 0\n";
+        let e = read_no_panic(ints, MeshFormat::Ply).expect_err("int coordinates");
+        assert_eq!(e.kind(), ErrorKind::Unsupported);
+    }
+}
