@@ -1,16 +1,18 @@
 //! Mesh file formats: the only module that touches files of meshes.
 //!
-//! Reading: OBJ, STL (binary and ASCII) and PLY (ASCII and binary) into one [`TriMesh`] in the
-//! file's own frame and units. Every object and group of a file is merged into that one mesh;
-//! polygons and strips become triangles. Nothing is welded or dropped here beyond what the
-//! format forces; callers run [`TriMesh::clean`].
+//! Reading: OBJ, glTF 2.0 (`.gltf` and `.glb`), STL (binary and ASCII) and PLY (ASCII and binary)
+//! into one [`TriMesh`] in the file's own frame and units (for glTF: the scene's world frame,
+//! node transforms applied). Every object, group, primitive and instance of a file is merged
+//! into that one mesh; polygons, strips and fans become triangles. Nothing is welded or dropped
+//! here beyond what the format forces; callers run [`TriMesh::clean`].
 //!
-//! Writing: OBJ and binary little-endian PLY, always through [`write_atomic`] so that a failed
-//! write never leaves a partial file behind.
+//! Writing: OBJ, binary little-endian PLY and GLB, always through [`write_atomic`] so that a
+//! failed write never leaves a partial file behind.
 //!
 //! The readers never panic on any input: truncated files, garbage and absurd counts in headers
 //! are errors ([`ErrorKind::MeshFormat`]), and allocations are bounded by the input's size.
 
+mod gltf;
 mod obj;
 mod ply;
 mod stl;
@@ -27,6 +29,10 @@ use crate::mesh::TriMesh;
 pub enum MeshFormat {
     /// Wavefront OBJ (`.obj`), text.
     Obj,
+    /// glTF 2.0 JSON (`.gltf`); buffers may be embedded (`data:` URIs) or separate files.
+    Gltf,
+    /// Binary glTF 2.0 (`.glb`).
+    Glb,
     /// STL (`.stl`), binary or ASCII.
     Stl,
     /// Stanford PLY (`.ply`), ASCII or binary of either endianness.
@@ -34,10 +40,10 @@ pub enum MeshFormat {
 }
 
 /// The extensions [`MeshFormat::from_path`] knows, for error messages.
-const READ_EXTENSIONS: &str = ".obj, .stl, .ply";
+const READ_EXTENSIONS: &str = ".obj, .gltf, .glb, .stl, .ply";
 
 /// The extensions [`write_mesh`] can write, for error messages.
-const WRITE_EXTENSIONS: &str = ".obj, .ply";
+const WRITE_EXTENSIONS: &str = ".obj, .ply, .glb";
 
 impl MeshFormat {
     /// The format named by `path`'s extension, compared case-insensitively.
@@ -47,6 +53,8 @@ impl MeshFormat {
         let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
         match ext.as_deref() {
             Some("obj") => Ok(MeshFormat::Obj),
+            Some("gltf") => Ok(MeshFormat::Gltf),
+            Some("glb") => Ok(MeshFormat::Glb),
             Some("stl") => Ok(MeshFormat::Stl),
             Some("ply") => Ok(MeshFormat::Ply),
             Some(other) => Err(Error::new(
@@ -71,6 +79,8 @@ impl fmt::Display for MeshFormat {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(match self {
             MeshFormat::Obj => "OBJ",
+            MeshFormat::Gltf => "glTF",
+            MeshFormat::Glb => "GLB",
             MeshFormat::Stl => "STL",
             MeshFormat::Ply => "PLY",
         })
@@ -80,36 +90,47 @@ impl fmt::Display for MeshFormat {
 /// Reads the mesh file at `path`, its format chosen by extension (see [`MeshFormat::from_path`]).
 ///
 /// The mesh is validated ([`TriMesh::new`]) but not cleaned. Positions are in the file's frame
-/// and units.
+/// and units; glTF node transforms are applied. A `.gltf` file's external buffers are resolved
+/// relative to the file's directory.
 pub fn read_mesh(path: &Path) -> Result<TriMesh> {
     let format = MeshFormat::from_path(path)?;
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let label = path.display().to_string();
-    read_labeled(&bytes, format, &label)
+    read_labeled(&bytes, format, &label, path.parent())
 }
 
 /// Reads a mesh of `format` from memory, as [`read_mesh`] does from a file.
+///
+/// `Gltf` and `Glb` are both accepted for either kind of glTF data, but only with embedded
+/// buffers: external buffer files need [`read_mesh`] and fail here with
+/// [`ErrorKind::Unsupported`].
 pub fn read_mesh_bytes(bytes: &[u8], format: MeshFormat) -> Result<TriMesh> {
-    read_labeled(bytes, format, &format!("in-memory {format} data"))
+    read_labeled(bytes, format, &format!("in-memory {format} data"), None)
 }
 
-/// Reads `bytes`; `label` names the source in messages.
-fn read_labeled(bytes: &[u8], format: MeshFormat, label: &str) -> Result<TriMesh> {
+/// Reads `bytes`; `label` names the source in messages, `base` is where external files live.
+fn read_labeled(
+    bytes: &[u8],
+    format: MeshFormat,
+    label: &str,
+    base: Option<&Path>,
+) -> Result<TriMesh> {
     if bytes.is_empty() {
         return Err(Error::new(ErrorKind::MeshFormat, format!("{label}: empty {format} file")));
     }
     match format {
         MeshFormat::Obj => obj::read(bytes, label),
+        MeshFormat::Gltf | MeshFormat::Glb => gltf::read(bytes, base, label),
         MeshFormat::Stl => stl::read(bytes, label),
         MeshFormat::Ply => ply::read(bytes, label),
     }
 }
 
-/// Writes `mesh` to `path` in the format of its extension: `.obj` (text) or `.ply` (binary
-/// little-endian, float `x y z`, `list uchar int vertex_indices`). Positions are written
-/// bit-exactly, so [`read_mesh`] gives the mesh back; OBJ readers renumber vertices by first
-/// use, so for OBJ that holds for meshes numbered that way with no unused vertices (as
-/// [`TriMesh::clean`] leaves them).
+/// Writes `mesh` to `path` in the format of its extension: `.obj` (text), `.ply` (binary
+/// little-endian, float `x y z`, `list uchar int vertex_indices`) or `.glb` (one mesh, one node,
+/// no transform). Positions are written bit-exactly, so [`read_mesh`] gives the mesh back; OBJ
+/// readers renumber vertices by first use, so for OBJ that holds for meshes numbered that way
+/// with no unused vertices (as [`TriMesh::clean`] leaves them).
 ///
 /// The file is replaced atomically ([`write_atomic`]). Other extensions fail with
 /// [`ErrorKind::Unsupported`]; an invalid mesh fails with [`ErrorKind::InvalidMesh`].
@@ -132,7 +153,8 @@ pub fn write_mesh(mesh: &TriMesh, path: &Path) -> Result<()> {
         MeshFormat::Ply => {
             write_atomic(path, |w| ply::write(mesh, w).map_err(|e| Error::io(path, e)))
         }
-        MeshFormat::Stl => Err(unsupported()),
+        MeshFormat::Glb => write_atomic(path, |w| gltf::write_glb(mesh, w, path)),
+        MeshFormat::Gltf | MeshFormat::Stl => Err(unsupported()),
     }
 }
 
@@ -285,6 +307,8 @@ pub(crate) mod tests {
     fn format_from_extension_ignores_case() {
         let f = |p: &str| MeshFormat::from_path(Path::new(p));
         assert_eq!(f("a/b.OBJ").expect("obj"), MeshFormat::Obj);
+        assert_eq!(f("x.Gltf").expect("gltf"), MeshFormat::Gltf);
+        assert_eq!(f("x.glb").expect("glb"), MeshFormat::Glb);
         assert_eq!(f("ADIS16480.STL").expect("stl"), MeshFormat::Stl);
         assert_eq!(f("x.ply").expect("ply"), MeshFormat::Ply);
         for bad in ["mesh.off", "mesh", "archive.obj.gz"] {
@@ -300,7 +324,7 @@ pub(crate) mod tests {
         let (spot, _) =
             read_mesh(&meshes_dir().join("spot.obj")).expect("spot").clean().expect("clean");
         for mesh in [awkward_floats(), spot] {
-            for ext in ["obj", "ply"] {
+            for ext in ["obj", "ply", "glb"] {
                 let path = dir.path().join(format!("out.{ext}"));
                 write_mesh(&mesh, &path).expect(ext);
                 let back = read_mesh(&path).expect(ext);
@@ -314,25 +338,27 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn ply_keeps_vertex_order_and_unused_vertices() {
+    fn ply_and_glb_keep_vertex_order_and_unused_vertices() {
         let dir = tempfile::tempdir().expect("temp dir");
         let mut mesh = cube();
         mesh.positions.reverse();
         let n = mesh.positions.len() as u32;
         mesh.triangles.iter_mut().flatten().for_each(|i| *i = n - 1 - *i);
         mesh.positions.push(Vec3::splat(9.0));
-        let path = dir.path().join("out.ply");
-        write_mesh(&mesh, &path).expect("write");
-        assert_eq!(read_mesh(&path).expect("read"), mesh);
+        for ext in ["ply", "glb"] {
+            let path = dir.path().join(format!("out.{ext}"));
+            write_mesh(&mesh, &path).expect(ext);
+            assert_eq!(read_mesh(&path).expect(ext), mesh, "{ext}");
+        }
     }
 
     #[test]
     fn writing_other_formats_is_refused() {
         let dir = tempfile::tempdir().expect("temp dir");
-        for name in ["out.stl", "out.off", "out"] {
+        for name in ["out.stl", "out.gltf", "out.off", "out"] {
             let e = write_mesh(&cube(), &dir.path().join(name)).expect_err(name);
             assert_eq!(e.kind(), ErrorKind::Unsupported, "{name}");
-            assert!(e.to_string().contains(".ply"), "{e}");
+            assert!(e.to_string().contains(".glb"), "{e}");
         }
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 0);
     }
