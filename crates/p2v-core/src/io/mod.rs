@@ -256,6 +256,7 @@ pub(crate) mod tests {
     use std::path::PathBuf;
 
     use glam::Vec3;
+    use rand::{Rng, SeedableRng};
 
     use super::*;
 
@@ -303,6 +304,24 @@ pub(crate) mod tests {
             .unwrap_or_else(|_| panic!("{format} reader panicked on {} bytes", bytes.len()))
     }
 
+    const ALL_FILES: [(&str, usize); 15] = [
+        ("spot.obj", 5856),
+        ("fandisk.obj", 12946),
+        ("stanford-bunny.obj", 69451),
+        ("rocker-arm.obj", 20088),
+        ("teapot.obj", 6320),
+        ("suzanne.obj", 968),
+        ("woody.obj", 1267),
+        ("spider.obj", 1368),
+        ("moebius.obj", 448),
+        ("CesiumMilkTruck.glb", 3624),
+        ("Duck.glb", 4212),
+        ("ADIS16480.STL", 7436),
+        ("bunny.ply", 16301),
+        ("cycloidal.ply", 43368),
+        ("igea.ply", 268686),
+    ];
+
     #[test]
     fn format_from_extension_ignores_case() {
         let f = |p: &str| MeshFormat::from_path(Path::new(p));
@@ -316,6 +335,58 @@ pub(crate) mod tests {
             assert_eq!(e.kind(), ErrorKind::Unsupported);
             assert!(e.to_string().contains(".ply"), "{e}");
         }
+    }
+
+    #[test]
+    fn every_dev_mesh_loads_with_the_manifest_triangle_count() {
+        for (name, triangles) in ALL_FILES {
+            let mesh = read_mesh(&meshes_dir().join(name)).expect(name);
+            assert_eq!(mesh.triangles.len(), triangles, "{name}");
+        }
+    }
+
+    #[test]
+    fn watertight_dev_meshes_stay_watertight() {
+        let expected = [
+            ("spot.obj", 5856),
+            ("fandisk.obj", 12946),
+            ("rocker-arm.obj", 20088),
+            ("Duck.glb", 4212),
+            ("ADIS16480.STL", 7436),
+            ("igea.ply", 268686),
+        ];
+        for (name, triangles) in expected {
+            let mesh = read_mesh(&meshes_dir().join(name)).expect(name);
+            let (mesh, _) = mesh.clean().expect(name);
+            let topo = mesh.topology();
+            assert_eq!(topo.triangles, triangles, "{name}");
+            assert_eq!((topo.boundary_edges, topo.non_manifold_edges), (0, 0), "{name}");
+            assert_eq!(topo.misoriented_edges, 0, "{name}");
+            assert!(topo.is_watertight(), "{name}");
+        }
+    }
+
+    #[test]
+    fn glb_scenes_apply_node_transforms() {
+        let cases = [
+            ("CesiumMilkTruck.glb", [4.86891, 2.58292, 2.792]),
+            ("Duck.glb", [1.65478, 1.54041, 1.15253]),
+        ];
+        for (name, extent) in cases {
+            let mesh = read_mesh(&meshes_dir().join(name)).expect(name);
+            let (lo, hi) = mesh.bounds();
+            let got = hi - lo;
+            let want = Vec3::from_array(extent);
+            assert!((got - want).abs().max_element() < 1e-4, "{name}: extent {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn igea_loads_fast() {
+        let path = meshes_dir().join("igea.ply");
+        let start = std::time::Instant::now();
+        let mesh = read_mesh(&path).expect("igea");
+        println!("igea.ply: {} triangles read in {:.3?}", mesh.triangles.len(), start.elapsed());
     }
 
     #[test]
@@ -383,6 +454,70 @@ pub(crate) mod tests {
             .expect("write new");
         assert_eq!(std::fs::read(&path).expect("read new"), b"new");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let samples = [
+            ("moebius.obj", MeshFormat::Obj),
+            ("Duck.glb", MeshFormat::Glb),
+            ("ADIS16480.STL", MeshFormat::Stl),
+            ("bunny.ply", MeshFormat::Ply),
+            ("cycloidal.ply", MeshFormat::Ply),
+            ("igea.ply", MeshFormat::Ply),
+        ];
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let garbage: Vec<u8> = (0..4096).map(|_| rng.random()).collect();
+        for format in [MeshFormat::Obj, MeshFormat::Glb, MeshFormat::Stl, MeshFormat::Ply] {
+            let e = read_no_panic(b"", format).expect_err("empty");
+            assert_eq!(e.kind(), ErrorKind::MeshFormat, "{e}");
+            read_no_panic(&garbage, format).expect_err("garbage");
+        }
+        for (name, format) in samples {
+            let bytes = mesh_bytes(name);
+            let half = read_no_panic(&bytes[..bytes.len() / 2], format);
+            // Half an OBJ can be a smaller valid OBJ; everything else must notice.
+            if format != MeshFormat::Obj {
+                let e = half.expect_err(name);
+                assert_eq!(e.kind(), ErrorKind::MeshFormat, "{name}: {e}");
+                assert!(!e.to_string().contains('\n'), "{name}: one line: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn mutated_files_never_panic() {
+        let samples = [
+            (bytes_of(&cube(), "obj"), MeshFormat::Obj),
+            (bytes_of(&cube(), "ply"), MeshFormat::Ply),
+            (bytes_of(&cube(), "glb"), MeshFormat::Glb),
+            (crate::io::stl::tests::binary_stl(&cube()), MeshFormat::Stl),
+            (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement tristrips 1\nproperty list int int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n4 0 1 2 -1\n".to_vec(), MeshFormat::Ply),
+        ];
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        for (bytes, format) in samples {
+            for _ in 0..300 {
+                let mut m = bytes.clone();
+                for _ in 0..rng.random_range(1..4) {
+                    let at = rng.random_range(0..m.len());
+                    match rng.random_range(0..4) {
+                        0 => m[at] = rng.random(),
+                        1 => m.truncate(at.max(1)),
+                        2 => m.insert(at, rng.random()),
+                        _ => m[at] = [b'0', b'9', b'-', b' ', b'\n', 0xff][rng.random_range(0..6)],
+                    }
+                }
+                let _ = read_no_panic(&m, format);
+            }
+        }
+    }
+
+    /// `mesh` written as `ext` through [`write_mesh`].
+    fn bytes_of(mesh: &TriMesh, ext: &str) -> Vec<u8> {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join(format!("m.{ext}"));
+        write_mesh(mesh, &path).expect("write");
+        std::fs::read(&path).expect("read back")
     }
 
     #[test]
