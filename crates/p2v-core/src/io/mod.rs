@@ -1,1 +1,532 @@
 //! Mesh file formats: the only module that touches files of meshes.
+//!
+//! Reading: OBJ, glTF 2.0 (`.gltf` and `.glb`), STL (binary and ASCII) and PLY (ASCII and binary)
+//! into one [`TriMesh`] in the file's own frame and units (for glTF: the scene's world frame,
+//! node transforms applied). Every object, group, primitive and instance of a file is merged
+//! into that one mesh; polygons, strips and fans become triangles. Nothing is welded or dropped
+//! here beyond what the format forces; callers run [`TriMesh::clean`].
+//!
+//! Writing: OBJ, binary little-endian PLY and GLB, always through [`write_atomic`] so that a
+//! failed write never leaves a partial file behind.
+//!
+//! The readers never panic on any input: truncated files, garbage and absurd counts in headers
+//! are errors ([`ErrorKind::MeshFormat`]), and allocations are bounded by the input's size.
+
+mod gltf;
+mod obj;
+mod ply;
+mod stl;
+
+use std::fmt;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use crate::error::{Error, ErrorKind, Result};
+use crate::mesh::TriMesh;
+
+/// A mesh file format, chosen by file extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum MeshFormat {
+    /// Wavefront OBJ (`.obj`), text.
+    Obj,
+    /// glTF 2.0 JSON (`.gltf`); buffers may be embedded (`data:` URIs) or separate files.
+    Gltf,
+    /// Binary glTF 2.0 (`.glb`).
+    Glb,
+    /// STL (`.stl`), binary or ASCII.
+    Stl,
+    /// Stanford PLY (`.ply`), ASCII or binary of either endianness.
+    Ply,
+}
+
+/// The extensions [`MeshFormat::from_path`] knows, for error messages.
+const READ_EXTENSIONS: &str = ".obj, .gltf, .glb, .stl, .ply";
+
+/// The extensions [`write_mesh`] can write, for error messages.
+const WRITE_EXTENSIONS: &str = ".obj, .ply, .glb";
+
+impl MeshFormat {
+    /// The format named by `path`'s extension, compared case-insensitively.
+    ///
+    /// Fails with [`ErrorKind::Unsupported`] for a missing or unknown extension.
+    pub fn from_path(path: &Path) -> Result<MeshFormat> {
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        match ext.as_deref() {
+            Some("obj") => Ok(MeshFormat::Obj),
+            Some("gltf") => Ok(MeshFormat::Gltf),
+            Some("glb") => Ok(MeshFormat::Glb),
+            Some("stl") => Ok(MeshFormat::Stl),
+            Some("ply") => Ok(MeshFormat::Ply),
+            Some(other) => Err(Error::new(
+                ErrorKind::Unsupported,
+                format!(
+                    "{}: unknown mesh file extension '.{other}' (supported: {READ_EXTENSIONS})",
+                    path.display()
+                ),
+            )),
+            None => Err(Error::new(
+                ErrorKind::Unsupported,
+                format!(
+                    "{}: no file extension to tell the mesh format (supported: {READ_EXTENSIONS})",
+                    path.display()
+                ),
+            )),
+        }
+    }
+}
+
+impl fmt::Display for MeshFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            MeshFormat::Obj => "OBJ",
+            MeshFormat::Gltf => "glTF",
+            MeshFormat::Glb => "GLB",
+            MeshFormat::Stl => "STL",
+            MeshFormat::Ply => "PLY",
+        })
+    }
+}
+
+/// Reads the mesh file at `path`, its format chosen by extension (see [`MeshFormat::from_path`]).
+///
+/// The mesh is validated ([`TriMesh::new`]) but not cleaned. Positions are in the file's frame
+/// and units; glTF node transforms are applied. A `.gltf` file's external buffers are resolved
+/// relative to the file's directory.
+pub fn read_mesh(path: &Path) -> Result<TriMesh> {
+    let format = MeshFormat::from_path(path)?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let label = path.display().to_string();
+    read_labeled(&bytes, format, &label, path.parent())
+}
+
+/// Reads a mesh of `format` from memory, as [`read_mesh`] does from a file.
+///
+/// `Gltf` and `Glb` are both accepted for either kind of glTF data, but only with embedded
+/// buffers: external buffer files need [`read_mesh`] and fail here with
+/// [`ErrorKind::Unsupported`].
+pub fn read_mesh_bytes(bytes: &[u8], format: MeshFormat) -> Result<TriMesh> {
+    read_labeled(bytes, format, &format!("in-memory {format} data"), None)
+}
+
+/// Reads `bytes`; `label` names the source in messages, `base` is where external files live.
+fn read_labeled(
+    bytes: &[u8],
+    format: MeshFormat,
+    label: &str,
+    base: Option<&Path>,
+) -> Result<TriMesh> {
+    if bytes.is_empty() {
+        return Err(Error::new(ErrorKind::MeshFormat, format!("{label}: empty {format} file")));
+    }
+    match format {
+        MeshFormat::Obj => obj::read(bytes, label),
+        MeshFormat::Gltf | MeshFormat::Glb => gltf::read(bytes, base, label),
+        MeshFormat::Stl => stl::read(bytes, label),
+        MeshFormat::Ply => ply::read(bytes, label),
+    }
+}
+
+/// Writes `mesh` to `path` in the format of its extension: `.obj` (text), `.ply` (binary
+/// little-endian, float `x y z`, `list uchar int vertex_indices`) or `.glb` (one mesh, one node,
+/// no transform). Positions are written bit-exactly, so [`read_mesh`] gives the mesh back; OBJ
+/// readers renumber vertices by first use, so for OBJ that holds for meshes numbered that way
+/// with no unused vertices (as [`TriMesh::clean`] leaves them).
+///
+/// The file is replaced atomically ([`write_atomic`]). Other extensions fail with
+/// [`ErrorKind::Unsupported`]; an invalid mesh fails with [`ErrorKind::InvalidMesh`].
+pub fn write_mesh(mesh: &TriMesh, path: &Path) -> Result<()> {
+    let unsupported = || {
+        Error::new(
+            ErrorKind::Unsupported,
+            format!(
+                "{}: cannot write this mesh format (writable: {WRITE_EXTENSIONS})",
+                path.display()
+            ),
+        )
+    };
+    let format = MeshFormat::from_path(path).map_err(|_| unsupported())?;
+    mesh.validate()?;
+    match format {
+        MeshFormat::Obj => {
+            write_atomic(path, |w| obj::write(mesh, w).map_err(|e| Error::io(path, e)))
+        }
+        MeshFormat::Ply => {
+            write_atomic(path, |w| ply::write(mesh, w).map_err(|e| Error::io(path, e)))
+        }
+        MeshFormat::Glb => write_atomic(path, |w| gltf::write_glb(mesh, w, path)),
+        MeshFormat::Gltf | MeshFormat::Stl => Err(unsupported()),
+    }
+}
+
+/// Writes a file atomically: `f` writes into a buffered temporary file in `path`'s directory,
+/// which replaces `path` only once `f` succeeded and the data is flushed and synced. On any
+/// failure the temporary file is removed and an existing file at `path` is left untouched.
+///
+/// On Unix the new file gets the usual permissions (`0o666` less the umask), not the private
+/// mode of temporary files.
+pub fn write_atomic(path: &Path, f: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
+    let dir = match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir,
+        _ => Path::new("."),
+    };
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(".p2v-").suffix(".tmp");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        builder.permissions(std::fs::Permissions::from_mode(0o666));
+    }
+    let tmp = builder.tempfile_in(dir).map_err(|e| Error::io(path, e))?;
+    let mut out = BufWriter::new(tmp);
+    f(&mut out)?;
+    let tmp = out.into_inner().map_err(|e| Error::io(path, e.into_error()))?;
+    tmp.as_file().sync_all().map_err(|e| Error::io(path, e))?;
+    tmp.persist(path).map_err(|e| Error::io(path, e.error))?;
+    Ok(())
+}
+
+/// A [`ErrorKind::MeshFormat`] error: `label: what`.
+fn malformed(label: &str, what: impl fmt::Display) -> Error {
+    Error::new(ErrorKind::MeshFormat, format!("{label}: {what}"))
+}
+
+/// A [`ErrorKind::MeshFormat`] error wrapping a parser library's error `e`.
+fn malformed_by<E>(label: &str, what: impl fmt::Display, e: E) -> Error
+where
+    E: std::error::Error + Send + Sync + 'static,
+{
+    Error::with_source(ErrorKind::MeshFormat, format!("{label}: {what}: {}", one_line(&e)), e)
+}
+
+/// A [`ErrorKind::Unsupported`] error: `label: what`.
+fn unsupported(label: &str, what: impl fmt::Display) -> Error {
+    Error::new(ErrorKind::Unsupported, format!("{label}: {what}"))
+}
+
+/// Builds the mesh, naming the source when validation fails.
+fn finish(positions: Vec<glam::Vec3>, triangles: Vec<[u32; 3]>, label: &str) -> Result<TriMesh> {
+    TriMesh::new(positions, triangles).map_err(|e| Error::new(e.kind(), format!("{label}: {e}")))
+}
+
+/// `e`'s message on one short line: parser messages quote whole input lines, tabs and all.
+fn one_line(e: &dyn fmt::Display) -> String {
+    const MAX_CHARS: usize = 200;
+    let text = e.to_string();
+    let mut out = String::new();
+    let mut chars = 0;
+    for word in text.split_whitespace() {
+        if chars > 0 {
+            out.push(' ');
+            chars += 1;
+        }
+        for c in word.chars() {
+            if chars == MAX_CHARS {
+                out.push('…');
+                return out;
+            }
+            out.push(c);
+            chars += 1;
+        }
+    }
+    out
+}
+
+/// Appends the triangles of one triangle strip to `out`, with every odd triangle's first two
+/// corners swapped so that all keep the strip's winding. Triangles that repeat a vertex are the
+/// strip's stitching, not surface, and are skipped; they still count for the parity.
+fn push_strip(strip: &[u32], out: &mut Vec<[u32; 3]>) {
+    for (i, w) in strip.windows(3).enumerate() {
+        let t = if i % 2 == 0 { [w[0], w[1], w[2]] } else { [w[1], w[0], w[2]] };
+        if t[0] != t[1] && t[1] != t[2] && t[0] != t[2] {
+            out.push(t);
+        }
+    }
+}
+
+/// Appends the fan triangulation of a convex polygon to `out`.
+fn push_fan(polygon: &[u32], out: &mut Vec<[u32; 3]>) {
+    if let Some((&first, rest)) = polygon.split_first() {
+        out.extend(rest.windows(2).map(|w| [first, w[0], w[1]]));
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use std::panic::{AssertUnwindSafe, catch_unwind};
+    use std::path::PathBuf;
+
+    use glam::Vec3;
+    use rand::{Rng, SeedableRng};
+
+    use super::*;
+
+    /// The shared folder of real test meshes, found above this crate.
+    pub(crate) fn meshes_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .ancestors()
+            .map(|dir| dir.join("shared/meshes"))
+            .find(|dir| dir.is_dir())
+            .expect("a shared/meshes folder above CARGO_MANIFEST_DIR")
+    }
+
+    /// The bytes of test mesh `name`.
+    pub(crate) fn mesh_bytes(name: &str) -> Vec<u8> {
+        std::fs::read(meshes_dir().join(name)).expect("readable test mesh")
+    }
+
+    /// A unit cube as 12 outward triangles over 8 vertices, numbered by first use.
+    pub(crate) fn cube() -> TriMesh {
+        let positions = (0..8)
+            .map(|i| Vec3::new((i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32))
+            .collect();
+        let quads =
+            [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+        let triangles =
+            quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
+        let (mesh, _) = TriMesh::new(positions, triangles).and_then(TriMesh::clean).expect("cube");
+        mesh
+    }
+
+    /// A mesh with values that stress float formatting: signed zero, subnormal, huge, thirds.
+    fn awkward_floats() -> TriMesh {
+        let positions = vec![
+            Vec3::new(-0.0, 1e-40, 3.4e38),
+            Vec3::new(0.1, 1.0 / 3.0, -7.25),
+            Vec3::new(1e-7, 123_456.79, -0.0),
+            Vec3::new(f32::MIN_POSITIVE, -1.0e-30, 2.0 / 3.0),
+        ];
+        TriMesh::new(positions, vec![[0, 1, 2], [2, 1, 3]]).expect("valid mesh")
+    }
+
+    /// Reads `bytes` as `format`, failing the test if the reader panics.
+    pub(crate) fn read_no_panic(bytes: &[u8], format: MeshFormat) -> Result<TriMesh> {
+        catch_unwind(AssertUnwindSafe(|| read_mesh_bytes(bytes, format)))
+            .unwrap_or_else(|_| panic!("{format} reader panicked on {} bytes", bytes.len()))
+    }
+
+    const ALL_FILES: [(&str, usize); 15] = [
+        ("spot.obj", 5856),
+        ("fandisk.obj", 12946),
+        ("stanford-bunny.obj", 69451),
+        ("rocker-arm.obj", 20088),
+        ("teapot.obj", 6320),
+        ("suzanne.obj", 968),
+        ("woody.obj", 1267),
+        ("spider.obj", 1368),
+        ("moebius.obj", 448),
+        ("CesiumMilkTruck.glb", 3624),
+        ("Duck.glb", 4212),
+        ("ADIS16480.STL", 7436),
+        ("bunny.ply", 16301),
+        ("cycloidal.ply", 43368),
+        ("igea.ply", 268686),
+    ];
+
+    #[test]
+    fn format_from_extension_ignores_case() {
+        let f = |p: &str| MeshFormat::from_path(Path::new(p));
+        assert_eq!(f("a/b.OBJ").expect("obj"), MeshFormat::Obj);
+        assert_eq!(f("x.Gltf").expect("gltf"), MeshFormat::Gltf);
+        assert_eq!(f("x.glb").expect("glb"), MeshFormat::Glb);
+        assert_eq!(f("ADIS16480.STL").expect("stl"), MeshFormat::Stl);
+        assert_eq!(f("x.ply").expect("ply"), MeshFormat::Ply);
+        for bad in ["mesh.off", "mesh", "archive.obj.gz"] {
+            let e = f(bad).expect_err("unknown extension");
+            assert_eq!(e.kind(), ErrorKind::Unsupported);
+            assert!(e.to_string().contains(".ply"), "{e}");
+        }
+    }
+
+    #[test]
+    fn every_dev_mesh_loads_with_the_manifest_triangle_count() {
+        for (name, triangles) in ALL_FILES {
+            let mesh = read_mesh(&meshes_dir().join(name)).expect(name);
+            assert_eq!(mesh.triangles.len(), triangles, "{name}");
+        }
+    }
+
+    #[test]
+    fn watertight_dev_meshes_stay_watertight() {
+        let expected = [
+            ("spot.obj", 5856),
+            ("fandisk.obj", 12946),
+            ("rocker-arm.obj", 20088),
+            ("Duck.glb", 4212),
+            ("ADIS16480.STL", 7436),
+            ("igea.ply", 268686),
+        ];
+        for (name, triangles) in expected {
+            let mesh = read_mesh(&meshes_dir().join(name)).expect(name);
+            let (mesh, _) = mesh.clean().expect(name);
+            let topo = mesh.topology();
+            assert_eq!(topo.triangles, triangles, "{name}");
+            assert_eq!((topo.boundary_edges, topo.non_manifold_edges), (0, 0), "{name}");
+            assert_eq!(topo.misoriented_edges, 0, "{name}");
+            assert!(topo.is_watertight(), "{name}");
+        }
+    }
+
+    #[test]
+    fn glb_scenes_apply_node_transforms() {
+        let cases = [
+            ("CesiumMilkTruck.glb", [4.86891, 2.58292, 2.792]),
+            ("Duck.glb", [1.65478, 1.54041, 1.15253]),
+        ];
+        for (name, extent) in cases {
+            let mesh = read_mesh(&meshes_dir().join(name)).expect(name);
+            let (lo, hi) = mesh.bounds();
+            let got = hi - lo;
+            let want = Vec3::from_array(extent);
+            assert!((got - want).abs().max_element() < 1e-4, "{name}: extent {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn igea_loads_fast() {
+        let path = meshes_dir().join("igea.ply");
+        let start = std::time::Instant::now();
+        let mesh = read_mesh(&path).expect("igea");
+        println!("igea.ply: {} triangles read in {:.3?}", mesh.triangles.len(), start.elapsed());
+    }
+
+    #[test]
+    fn writes_read_back_bit_exactly() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let (spot, _) =
+            read_mesh(&meshes_dir().join("spot.obj")).expect("spot").clean().expect("clean");
+        for mesh in [awkward_floats(), spot] {
+            for ext in ["obj", "ply", "glb"] {
+                let path = dir.path().join(format!("out.{ext}"));
+                write_mesh(&mesh, &path).expect(ext);
+                let back = read_mesh(&path).expect(ext);
+                let bits = |m: &TriMesh| -> Vec<[u32; 3]> {
+                    m.positions.iter().map(|p| p.to_array().map(f32::to_bits)).collect()
+                };
+                assert_eq!(bits(&back), bits(&mesh), "{ext} positions");
+                assert_eq!(back.triangles, mesh.triangles, "{ext} triangles");
+            }
+        }
+    }
+
+    #[test]
+    fn ply_and_glb_keep_vertex_order_and_unused_vertices() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let mut mesh = cube();
+        mesh.positions.reverse();
+        let n = mesh.positions.len() as u32;
+        mesh.triangles.iter_mut().flatten().for_each(|i| *i = n - 1 - *i);
+        mesh.positions.push(Vec3::splat(9.0));
+        for ext in ["ply", "glb"] {
+            let path = dir.path().join(format!("out.{ext}"));
+            write_mesh(&mesh, &path).expect(ext);
+            assert_eq!(read_mesh(&path).expect(ext), mesh, "{ext}");
+        }
+    }
+
+    #[test]
+    fn writing_other_formats_is_refused() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        for name in ["out.stl", "out.gltf", "out.off", "out"] {
+            let e = write_mesh(&cube(), &dir.path().join(name)).expect_err(name);
+            assert_eq!(e.kind(), ErrorKind::Unsupported, "{name}");
+            assert!(e.to_string().contains(".glb"), "{e}");
+        }
+        assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 0);
+    }
+
+    #[test]
+    fn failed_atomic_write_leaves_no_trace() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("out.p2v");
+        let fail = |w: &mut dyn Write| -> Result<()> {
+            w.write_all(b"partial").map_err(|e| Error::io(Path::new("out.p2v"), e))?;
+            Err(Error::token("deliberate failure"))
+        };
+        assert!(write_atomic(&path, fail).is_err());
+        assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 0);
+
+        std::fs::write(&path, b"old").expect("write old");
+        assert!(write_atomic(&path, fail).is_err());
+        assert_eq!(std::fs::read(&path).expect("read old"), b"old");
+        assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+
+        write_atomic(&path, |w| w.write_all(b"new").map_err(|e| Error::io(&path, e)))
+            .expect("write new");
+        assert_eq!(std::fs::read(&path).expect("read new"), b"new");
+        assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let samples = [
+            ("moebius.obj", MeshFormat::Obj),
+            ("Duck.glb", MeshFormat::Glb),
+            ("ADIS16480.STL", MeshFormat::Stl),
+            ("bunny.ply", MeshFormat::Ply),
+            ("cycloidal.ply", MeshFormat::Ply),
+            ("igea.ply", MeshFormat::Ply),
+        ];
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let garbage: Vec<u8> = (0..4096).map(|_| rng.random()).collect();
+        for format in [MeshFormat::Obj, MeshFormat::Glb, MeshFormat::Stl, MeshFormat::Ply] {
+            let e = read_no_panic(b"", format).expect_err("empty");
+            assert_eq!(e.kind(), ErrorKind::MeshFormat, "{e}");
+            read_no_panic(&garbage, format).expect_err("garbage");
+        }
+        for (name, format) in samples {
+            let bytes = mesh_bytes(name);
+            let half = read_no_panic(&bytes[..bytes.len() / 2], format);
+            // Half an OBJ can be a smaller valid OBJ; everything else must notice.
+            if format != MeshFormat::Obj {
+                let e = half.expect_err(name);
+                assert_eq!(e.kind(), ErrorKind::MeshFormat, "{name}: {e}");
+                assert!(!e.to_string().contains('\n'), "{name}: one line: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn mutated_files_never_panic() {
+        let samples = [
+            (bytes_of(&cube(), "obj"), MeshFormat::Obj),
+            (bytes_of(&cube(), "ply"), MeshFormat::Ply),
+            (bytes_of(&cube(), "glb"), MeshFormat::Glb),
+            (crate::io::stl::tests::binary_stl(&cube()), MeshFormat::Stl),
+            (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement tristrips 1\nproperty list int int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n4 0 1 2 -1\n".to_vec(), MeshFormat::Ply),
+        ];
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+        for (bytes, format) in samples {
+            for _ in 0..300 {
+                let mut m = bytes.clone();
+                for _ in 0..rng.random_range(1..4) {
+                    let at = rng.random_range(0..m.len());
+                    match rng.random_range(0..4) {
+                        0 => m[at] = rng.random(),
+                        1 => m.truncate(at.max(1)),
+                        2 => m.insert(at, rng.random()),
+                        _ => m[at] = [b'0', b'9', b'-', b' ', b'\n', 0xff][rng.random_range(0..6)],
+                    }
+                }
+                let _ = read_no_panic(&m, format);
+            }
+        }
+    }
+
+    /// `mesh` written as `ext` through [`write_mesh`].
+    fn bytes_of(mesh: &TriMesh, ext: &str) -> Vec<u8> {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join(format!("m.{ext}"));
+        write_mesh(mesh, &path).expect("write");
+        std::fs::read(&path).expect("read back")
+    }
+
+    #[test]
+    fn strips_alternate_winding_and_skip_stitches() {
+        let mut out = Vec::new();
+        push_strip(&[0, 1, 2, 3, 3, 4, 4, 5, 6], &mut out);
+        assert_eq!(out, vec![[0, 1, 2], [2, 1, 3], [4, 5, 6]]);
+        out.clear();
+        push_fan(&[0, 1, 2, 3, 4], &mut out);
+        assert_eq!(out, vec![[0, 1, 2], [0, 2, 3], [0, 3, 4]]);
+    }
+}
