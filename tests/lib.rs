@@ -43,7 +43,7 @@ pub struct P2s {
 pub fn p2s(a: &TriMesh, b: &TriMesh, n: usize) -> P2s {
     let one_way = |from: &TriMesh, to: &TriMesh| {
         let bvh = MeshBvh::build(to);
-        let samples = sample_surface(from, n, 7);
+        let samples = sample_surface(from, n, 7).expect("samples");
         let d: Vec<f64> = bvh
             .closest_many(&samples, f32::INFINITY)
             .iter()

@@ -101,7 +101,7 @@ impl ActiveVoxels {
         let h = self.grid.h();
         let c = self.grid.cell_center(idx).as_vec3();
         let mut best = Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
-        let mut consider = |tris: &[u32], best: &mut Hit| {
+        let consider = |tris: &[u32], best: &mut Hit| {
             for &t in tris {
                 let (p, feature) = closest_on_triangle(c, mesh.corners(t as usize));
                 let d = (p - c).length_squared();

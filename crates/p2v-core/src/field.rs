@@ -31,6 +31,21 @@ use crate::grid::{Grid, pack, unpack};
 use crate::lift::LiftedCells;
 use crate::mc::tables::CORNER_OFFSETS;
 
+/// Field values closer to zero than this fraction of `h` become exactly zero (outside).
+///
+/// A surface that passes through grid vertices (a CAD face on a grid plane: with the default
+/// margin the extreme faces of the longest axis always lie on one) gives those vertices values
+/// that are zero up to `f32` rounding of pivots and distances, about `1e-5`–`1e-4 h`. Their
+/// signs are noise, and marching cubes turns sign noise into specks and tunnels; made exactly
+/// zero they all count as outside and the surface stays one sheet. The shift is below `1e-4 h`.
+pub const ZERO_SNAP: f32 = 1e-4;
+
+/// `value` with magnitudes below [`ZERO_SNAP`]` · h` set to zero.
+#[inline]
+pub fn snap_zero(value: f32, h: f32) -> f32 {
+    if value.abs() < ZERO_SNAP * h { 0.0 } else { value }
+}
+
 /// How plane values are averaged at a vertex.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum Averaging {
@@ -90,6 +105,9 @@ pub struct Field {
     pub grid: Grid,
     /// Packed keys of the cells to mesh, ascending.
     pub cells: Vec<u64>,
+    /// Per cell, whether it carries data (a token, or an active voxel) rather than having been
+    /// added by crack closing.
+    pub covered: Vec<bool>,
     /// Per cell, the indices into `vertices` of its 8 corners ([`CORNER_OFFSETS`] order).
     pub cell_vertices: Vec<[u32; 8]>,
     /// Packed keys of the grid vertices of those cells, ascending.
@@ -108,11 +126,15 @@ impl Field {
         self.vertex_index.find(&self.vertices, v)
     }
 
-    /// A field on `cells` (sorted, unique keys) with the value of each vertex from `value`.
+    /// A field on `cells` (sorted, unique keys, all covered) with the value of each vertex from
+    /// `value`, snapped by [`snap_zero`].
     pub fn from_fn(grid: Grid, cells: Vec<u64>, value: impl Fn(UVec3) -> f32 + Sync) -> Field {
         let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells);
-        let values = vertices.par_iter().map(|&v| value(unpack(v))).collect();
-        Field { grid, cells, cell_vertices, vertices, values, stats: FieldStats::default(), vertex_index }
+        let h = grid.h() as f32;
+        let values = vertices.par_iter().map(|&v| snap_zero(value(unpack(v)), h)).collect();
+        let covered = vec![true; cells.len()];
+        let stats = FieldStats { covered_cells: cells.len(), ..FieldStats::default() };
+        Field { grid, cells, covered, cell_vertices, vertices, values, stats, vertex_index }
     }
 }
 
@@ -199,12 +221,13 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
                     mean.add(corner_value(lifted, c, corner, h), lifted.moved[c]);
                 }
             }
-            mean.get(opts.averaging).unwrap_or(0.0)
+            snap_zero(mean.get(opts.averaging).unwrap_or(0.0), h)
         })
         .collect();
     let mut field = Field {
         grid,
         cells: lifted.keys.clone(),
+        covered: vec![true; lifted.len()],
         cell_vertices,
         vertices,
         values,
@@ -212,7 +235,7 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
         vertex_index,
     };
     if opts.close_cracks {
-        close_cracks(&mut field, lifted, &cell_index, opts);
+        close_cracks(&mut field, opts, |v| ring_value(lifted, &cell_index, grid, v, opts));
     }
     field
 }
@@ -225,10 +248,15 @@ fn corner_value(lifted: &LiftedCells, cell: usize, corner: usize, h: f32) -> f32
 }
 
 /// Grows `field` across every sign-changing face that looks at an unmeshed cell (module docs).
-fn close_cracks(field: &mut Field, lifted: &LiftedCells, cell_index: &CellIndex, opts: &FieldOptions) {
+///
+/// `new_value` gives the value of a grid vertex that no meshed cell touches yet (`None`: no
+/// value can be had there, and the cell that needs it is not added).
+pub fn close_cracks(field: &mut Field, opts: &FieldOptions, new_value: impl Fn(UVec3) -> Option<f32> + Sync) {
     let grid = field.grid;
     let res = grid.res() as i32;
-    let cap = ((lifted.len() as f64 * opts.max_grown_fraction) as usize).max(1024);
+    let covered_count = field.cells.len();
+    let cap = ((covered_count as f64 * opts.max_grown_fraction) as usize).max(1024);
+    let cell_index = CellIndex::new(grid.res(), &field.cells);
     let mut grown: FxHashSet<u64> = FxHashSet::default();
     let mut new_values: FxHashMap<u64, f32> = FxHashMap::default();
     let mut frontier: Vec<(u64, [f32; 8])> = field
@@ -256,7 +284,7 @@ fn close_cracks(field: &mut Field, lifted: &LiftedCells, cell_index: &CellIndex,
                     Some(n.as_uvec3())
                 })
             })
-            .filter(|&n| cell_index.find(&lifted.keys, n).is_none())
+            .filter(|&n| cell_index.find(&field.cells, n).is_none())
             .map(pack)
             .collect();
         candidates.sort_unstable();
@@ -282,7 +310,7 @@ fn close_cracks(field: &mut Field, lifted: &LiftedCells, cell_index: &CellIndex,
         missing.dedup();
         let extrapolated: Vec<(u64, Option<f32>)> = missing
             .par_iter()
-            .map(|&v| (v, ring_value(lifted, cell_index, grid, unpack(v), opts)))
+            .map(|&v| (v, new_value(unpack(v)).map(|x| snap_zero(x, grid.h() as f32))))
             .collect();
         let mut no_value: FxHashSet<u64> = FxHashSet::default();
         for (v, value) in extrapolated {
@@ -322,6 +350,7 @@ fn close_cracks(field: &mut Field, lifted: &LiftedCells, cell_index: &CellIndex,
     let mut cells = field.cells.clone();
     cells.extend(grown.iter().copied());
     cells.par_sort_unstable();
+    let covered = cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
     let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells);
     let values = vertices
         .par_iter()
@@ -330,7 +359,7 @@ fn close_cracks(field: &mut Field, lifted: &LiftedCells, cell_index: &CellIndex,
             None => new_values.get(&v).copied().unwrap_or(0.0),
         })
         .collect();
-    *field = Field { grid, cells, cell_vertices, vertices, values, stats: field.stats, vertex_index };
+    *field = Field { grid, cells, covered, cell_vertices, vertices, values, stats: field.stats, vertex_index };
 }
 
 /// The mean plane value at vertex `v` of the covered cells in the nearest non-empty ring

@@ -4,14 +4,18 @@
 //! It needs the mesh at decode time and stores 8 shared floats per cell where a token stores 4
 //! numbers, so it is a reference, not a tokenizer: the quality that pivot tokens should come
 //! close to, and the test oracle of the decoder. With exact values no crack can appear (a sign
-//! change across a face means the surface crosses that face, so the cell behind it is active).
+//! change across a face means the surface crosses that face, so the cell behind it is active)
+//! except through rounding where the surface passes within `f32` precision of a grid vertex;
+//! the same crack closing as the token decoder mends those, with exact values for new vertices.
 //!
 //! Cost: one closest-point query per grid vertex, `O(V log T)`, parallel.
 
 use crate::active::ActiveVoxels;
 use crate::closest::MeshBvh;
-use crate::field::Field;
-use crate::mc::sparse_mc;
+use glam::UVec3;
+
+use crate::field::{Field, FieldOptions, close_cracks};
+use crate::mc::{drop_unsupported, sparse_mc};
 use crate::mesh::TriMesh;
 use crate::sign::Pseudonormals;
 
@@ -21,16 +25,18 @@ pub fn grid_sdf_field(active: &ActiveVoxels, bvh: &MeshBvh, normals: &Pseudonorm
     let grid = active.grid;
     // A corner of an active voxel is within one voxel diagonal of the surface.
     let reach = (3.0 * grid.h() * grid.h() * 1.01) as f32;
-    Field::from_fn(grid, active.keys.clone(), |v| {
+    let sdf = |v: UVec3| {
         let x = grid.vertex_pos(v).as_vec3();
-        match bvh.closest(x, reach).or_else(|| bvh.closest(x, f32::INFINITY)) {
-            Some(hit) => normals.sign(x, &hit) * hit.dist_sq.sqrt(),
-            None => f32::INFINITY,
-        }
-    })
+        let hit = bvh.closest(x, reach).or_else(|| bvh.closest(x, f32::INFINITY))?;
+        Some(normals.sign(x, &hit) * hit.dist_sq.sqrt())
+    };
+    let mut field = Field::from_fn(grid, active.keys.clone(), |v| sdf(v).unwrap_or(f32::INFINITY));
+    close_cracks(&mut field, &FieldOptions::default(), sdf);
+    field
 }
 
 /// Decodes with exact signed distances: the baseline mesh, normalized frame.
 pub fn grid_sdf_mesh(active: &ActiveVoxels, bvh: &MeshBvh, normals: &Pseudonormals) -> TriMesh {
-    sparse_mc(&grid_sdf_field(active, bvh, normals))
+    let field = grid_sdf_field(active, bvh, normals);
+    drop_unsupported(&sparse_mc(&field), &field).0
 }

@@ -8,8 +8,9 @@
 //! decoded at their own level). A plane is stored by its value at the cell centre and its
 //! normal, so corner values are sums of small numbers and stay accurate in `f32`.
 //!
-//! Also recognized here: pivots the encoder's feasibility step moved (a coordinate on the wall
-//! of the voxel shrunk by `wall_eps · h`, see [`crate::pivot`]); the field step trusts them less.
+//! Also recognized here: pivots the encoder's feasibility step moved — a coordinate on the wall
+//! of the voxel shrunk by `wall_eps · h`, or a distance of `center_eps · h` from the centre (see
+//! [`crate::pivot`]); the field step trusts them less.
 //!
 //! Cost `O(N m³)` for `N` tokens, plus a sort of the cells.
 
@@ -98,7 +99,10 @@ pub fn lift(tokens: &TokenSet, grid: Grid) -> Result<LiftedCells> {
                 (x - (l + wall_eps * level.h())).abs() <= tol
                     || (x - (l + (1.0 - wall_eps) * level.h())).abs() <= tol
             };
-            let moved = (0..3).any(on_wall);
+            // Pushed off the centre by exactly `center_eps · h` (within f32 rounding).
+            let off_center = (dist - tokens.meta.pivot.center_eps * level.h()).abs()
+                <= 0.05 * tokens.meta.pivot.center_eps * level.h();
+            let moved = (0..3).any(on_wall) || off_center;
             Some((idx, grid.res() / r, n.as_vec3(), (s * dist) as f32, moved))
         })
         .collect();

@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! encode: normalize → pseudonormals → active voxels → pivots → tokens
-//! decode: lift → field (+ crack closing) → marching cubes → input frame
+//! decode: lift → field (+ crack closing) → marching cubes → prune → input frame
 //! ```
 
 use std::str::FromStr;
@@ -16,7 +16,7 @@ use crate::error::{Error, Result};
 use crate::field::{FieldOptions, FieldStats, vertex_field};
 use crate::grid::{Grid, MAX_RESOLUTION};
 use crate::lift::lift;
-use crate::mc::sparse_mc;
+use crate::mc::{drop_unsupported, sparse_mc};
 use crate::mesh::TriMesh;
 use crate::normalize::{DEFAULT_MARGIN, Normalization};
 use crate::pivot::{PivotOptions, PivotStats, compute_pivots};
@@ -217,6 +217,8 @@ pub struct Decoded {
     pub res: u32,
     /// Field and crack-closing statistics.
     pub field: FieldStats,
+    /// Surface pieces dropped for lying wholly in cells added by crack closing.
+    pub dropped_components: usize,
     /// Tokens dropped for having no normal (pivot on its voxel centre).
     pub degenerate_tokens: usize,
 }
@@ -231,7 +233,8 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
         return Err(Error::token("the token file has no usable tokens"));
     }
     let field = stages.run("field", || vertex_field(&lifted, grid, &opts.field));
-    let unit = stages.run("marching cubes", || sparse_mc(&field));
+    let mc = stages.run("marching cubes", || sparse_mc(&field));
+    let (unit, dropped_components) = stages.run("prune", || drop_unsupported(&mc, &field));
     if unit.triangles.is_empty() {
         return Err(Error::token("the tokens decode to an empty surface"));
     }
@@ -240,5 +243,5 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
     } else {
         stages.run("input frame", || tokens.meta.normalization.unapply(&unit))
     };
-    Ok(Decoded { mesh, res, field: field.stats, degenerate_tokens: lifted.degenerate_tokens })
+    Ok(Decoded { mesh, res, field: field.stats, dropped_components, degenerate_tokens: lifted.degenerate_tokens })
 }

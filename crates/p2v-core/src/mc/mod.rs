@@ -29,8 +29,17 @@ pub fn cell_case(values: [f32; 8]) -> u8 {
     values.iter().enumerate().fold(0u8, |case, (c, &v)| case | (u8::from(v < 0.0) << c))
 }
 
+/// The output of [`sparse_mc`]: the mesh and, per triangle, the index of its cell in the field.
+#[derive(Debug, Clone, Default)]
+pub struct McMesh {
+    /// Welded triangles, normalized frame.
+    pub mesh: TriMesh,
+    /// `field.cells` index of each triangle's cell.
+    pub triangle_cells: Vec<u32>,
+}
+
 /// Marching cubes over every cell of `field`; positions in the normalized frame.
-pub fn sparse_mc(field: &Field) -> TriMesh {
+pub fn sparse_mc(field: &Field) -> McMesh {
     // Classify.
     let cases: Vec<u8> = field
         .cell_vertices
@@ -92,5 +101,60 @@ pub fn sparse_mc(field: &Field) -> TriMesh {
         })
         .collect();
     let triangles = edge_tris.par_iter().map(|t| t.map(|e| vertex_of_edge[e as usize])).collect();
-    TriMesh { positions, triangles }
+    let triangle_cells = (0..cases.len())
+        .flat_map(|c| std::iter::repeat_n(c as u32, offsets[c + 1] - offsets[c]))
+        .collect();
+    McMesh { mesh: TriMesh { positions, triangles }, triangle_cells }
+}
+
+/// Drops the connected components of `mc` that have no triangle in a covered cell of `field`:
+/// crack closing extrapolates planes into cells without data, and a surface piece that lies
+/// wholly in such cells (a speck beside a sharp edge) has nothing in the tokens behind it.
+/// Dropping whole closed components keeps the mesh closed. Returns the mesh and the number of
+/// components dropped. Cost `O(T α(T))`.
+pub fn drop_unsupported(mc: &McMesh, field: &Field) -> (TriMesh, usize) {
+    let mesh = &mc.mesh;
+    let mut parent: Vec<u32> = (0..mesh.positions.len() as u32).collect();
+    fn root(parent: &mut [u32], mut x: u32) -> u32 {
+        while parent[x as usize] != x {
+            parent[x as usize] = parent[parent[x as usize] as usize];
+            x = parent[x as usize];
+        }
+        x
+    }
+    for t in &mesh.triangles {
+        let a = root(&mut parent, t[0]);
+        for &v in &t[1..] {
+            let b = root(&mut parent, v);
+            if a != b {
+                parent[b as usize] = a;
+            }
+        }
+    }
+    let mut supported = vec![false; mesh.positions.len()];
+    let mut roots = vec![false; mesh.positions.len()];
+    for (t, &c) in mesh.triangles.iter().zip(&mc.triangle_cells) {
+        let r = root(&mut parent, t[0]) as usize;
+        roots[r] = true;
+        supported[r] |= field.covered[c as usize];
+    }
+    let dropped = (0..roots.len()).filter(|&r| roots[r] && !supported[r]).count();
+    if dropped == 0 {
+        return (mesh.clone(), 0);
+    }
+    let keep: Vec<bool> =
+        mesh.triangles.iter().map(|t| supported[root(&mut parent, t[0]) as usize]).collect();
+    let mut new_index = vec![u32::MAX; mesh.positions.len()];
+    let mut positions = Vec::new();
+    let mut triangles = Vec::new();
+    for (t, _) in mesh.triangles.iter().zip(&keep).filter(|(_, k)| **k) {
+        triangles.push(t.map(|v| {
+            if new_index[v as usize] == u32::MAX {
+                new_index[v as usize] = positions.len() as u32;
+                positions.push(mesh.positions[v as usize]);
+            }
+            new_index[v as usize]
+        }));
+    }
+    (TriMesh { positions, triangles }, dropped)
 }
