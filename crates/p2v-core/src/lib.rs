@@ -15,6 +15,7 @@ pub mod error;
 pub mod grid;
 pub mod io;
 pub mod mesh;
+pub mod metrics;
 pub mod normalize;
 
 pub use error::{Error, ErrorKind, Result};
