@@ -41,6 +41,7 @@ pub mod io;
 pub mod lift;
 pub mod mc;
 pub mod mesh;
+pub mod metrics;
 pub mod normalize;
 pub mod pipeline;
 pub mod pivot;
