@@ -129,7 +129,7 @@ impl Field {
     /// A field on `cells` (sorted, unique keys, all covered) with the value of each vertex from
     /// `value`, snapped by [`snap_zero`].
     pub fn from_fn(grid: Grid, cells: Vec<u64>, value: impl Fn(UVec3) -> f32 + Sync) -> Field {
-        let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells);
+        let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells, |_, _, _| {});
         let h = grid.h() as f32;
         let values = vertices.par_iter().map(|&v| snap_zero(value(unpack(v)), h)).collect();
         let covered = vec![true; cells.len()];
@@ -138,29 +138,42 @@ impl Field {
     }
 }
 
-/// The sorted unique corner vertices of `cells`, their index, and each cell's 8 corner indices.
-fn corner_table(grid: Grid, cells: &[u64]) -> (Vec<u64>, CellIndex, Vec<[u32; 8]>) {
-    let mut vertices: Vec<u64> = cells
-        .par_iter()
-        .flat_map_iter(|&c| {
-            let idx = unpack(c);
-            CORNER_OFFSETS.map(|o| pack(idx + UVec3::from(o.map(u32::from))))
-        })
-        .collect();
-    vertices.par_sort_unstable();
-    vertices.dedup();
+/// The sorted unique corner vertices of `cells` (sorted, unique), their index, and each cell's 8
+/// corner indices, by an 8-way merge: for each corner offset `δ` the keys `cell + pack(δ)` are
+/// sorted because `cells` is, so no sort is needed. `visit(vertex, cell, corner)` sees every
+/// cell corner once, in vertex order, and for one vertex in corner order (deterministic sums).
+fn corner_table(
+    grid: Grid,
+    cells: &[u64],
+    mut visit: impl FnMut(u32, usize, usize),
+) -> (Vec<u64>, CellIndex, Vec<[u32; 8]>) {
+    let offsets: [u64; 8] = CORNER_OFFSETS.map(|o| pack(UVec3::from(o.map(u32::from))));
+    let n = cells.len();
+    let mut heads = [0usize; 8];
+    let mut vertices = Vec::with_capacity(n + n / 2);
+    let mut cell_vertices = vec![[0u32; 8]; n];
+    loop {
+        let mut min = u64::MAX;
+        for d in 0..8 {
+            if heads[d] < n {
+                min = min.min(cells[heads[d]] + offsets[d]);
+            }
+        }
+        if min == u64::MAX {
+            break;
+        }
+        let vi = vertices.len() as u32;
+        vertices.push(min);
+        for d in 0..8 {
+            let h = heads[d];
+            if h < n && cells[h] + offsets[d] == min {
+                cell_vertices[h][d] = vi;
+                visit(vi, h, d);
+                heads[d] += 1;
+            }
+        }
+    }
     let vertex_index = CellIndex::new(grid.res() + 1, &vertices);
-    let cell_vertices = cells
-        .par_iter()
-        .map(|&c| {
-            let idx = unpack(c);
-            CORNER_OFFSETS.map(|o| {
-                let v = idx + UVec3::from(o.map(u32::from));
-                // Every corner was inserted above.
-                vertex_index.find(&vertices, v).map_or(u32::MAX, |i| i as u32)
-            })
-        })
-        .collect();
     (vertices, vertex_index, cell_vertices)
 }
 
@@ -206,24 +219,19 @@ const FACES: [([usize; 4], [i32; 3]); 6] = [
 pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
     let h = grid.h() as f32;
     let cell_index = CellIndex::new(grid.res(), &lifted.keys);
-    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &lifted.keys);
-    let values: Vec<f32> = vertices
-        .par_iter()
-        .map(|&vk| {
-            let v = unpack(vk);
-            let mut mean = Mean::default();
-            for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
-                let o = UVec3::from(o.map(u32::from));
-                if v.cmplt(o).any() {
-                    continue;
-                }
-                if let Some(c) = cell_index.find(&lifted.keys, v - o) {
-                    mean.add(corner_value(lifted, c, corner, h), lifted.moved[c]);
-                }
-            }
-            snap_zero(mean.get(opts.averaging).unwrap_or(0.0), h)
-        })
-        .collect();
+    let mut values: Vec<f32> = Vec::with_capacity(lifted.len() + lifted.len() / 2);
+    let mut mean = Mean::default();
+    let finish = |mean: &Mean| snap_zero(mean.get(opts.averaging).unwrap_or(0.0), h);
+    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &lifted.keys, |v, cell, corner| {
+        if v as usize > values.len() {
+            values.push(finish(&mean));
+            mean = Mean::default();
+        }
+        mean.add(corner_value(lifted, cell, corner, h), lifted.moved[cell]);
+    });
+    if !vertices.is_empty() {
+        values.push(finish(&mean));
+    }
     let mut field = Field {
         grid,
         cells: lifted.keys.clone(),
@@ -351,7 +359,7 @@ pub fn close_cracks(field: &mut Field, opts: &FieldOptions, new_value: impl Fn(U
     cells.extend(grown.iter().copied());
     cells.par_sort_unstable();
     let covered = cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
-    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells);
+    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells, |_, _, _| {});
     let values = vertices
         .par_iter()
         .map(|&v| match field.vertex(unpack(v)) {

@@ -14,7 +14,7 @@
 //!
 //! Cost `O(N m³)` for `N` tokens, plus a sort of the cells.
 
-use glam::{DVec3, UVec3, Vec3};
+use glam::{UVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -109,22 +109,27 @@ pub fn lift(tokens: &TokenSet, grid: Grid) -> Result<LiftedCells> {
 
     let degenerate_tokens = per_token.iter().filter(|t| t.is_none()).count();
     let fine_h = grid.h();
-    let mut cells: Vec<(u64, Vec3, f32, bool)> = per_token
-        .par_iter()
-        .flatten()
-        .flat_map_iter(|&(idx, m, n, d_center, moved)| {
-            let coarse_c = Grid::new(grid.res() / m).map(|g| g.cell_center(idx)).unwrap_or(DVec3::ZERO);
-            let base = idx * m;
-            (0..m * m * m).map(move |q| {
-                let sub = UVec3::new(q % m, (q / m) % m, q / (m * m));
-                let fine = base + sub;
-                let fine_c = (fine.as_dvec3() + 0.5) * fine_h - 0.5;
-                let value = ((fine_c - coarse_c).dot(n.as_dvec3()) + f64::from(d_center)) as f32;
-                (pack(fine), n, value, moved)
+    let mut cells: Vec<(u64, Vec3, f32, bool)> = if per_token.iter().flatten().all(|t| t.1 == 1) {
+        per_token.iter().flatten().map(|&(idx, _, n, d, moved)| (pack(idx), n, d, moved)).collect()
+    } else {
+        per_token
+            .par_iter()
+            .flatten()
+            .flat_map_iter(|&(idx, m, n, d_center, moved)| {
+                let coarse_c = (idx.as_dvec3() + 0.5) * (fine_h * f64::from(m)) - 0.5;
+                let base = idx * m;
+                (0..m * m * m).map(move |q| {
+                    let fine = base + UVec3::new(q % m, (q / m) % m, q / (m * m));
+                    let fine_c = (fine.as_dvec3() + 0.5) * fine_h - 0.5;
+                    let value = ((fine_c - coarse_c).dot(n.as_dvec3()) + f64::from(d_center)) as f32;
+                    (pack(fine), n, value, moved)
+                })
             })
-        })
-        .collect();
-    cells.par_sort_unstable_by_key(|c| c.0);
+            .collect()
+    };
+    if !cells.is_sorted_by_key(|c| c.0) {
+        cells.par_sort_unstable_by_key(|c| c.0);
+    }
     if let Some(w) = cells.windows(2).find(|w| w[0].0 == w[1].0) {
         return Err(Error::token(format!(
             "two tokens cover the same decode cell {}",

@@ -5,6 +5,7 @@
 //! [`crate::normalize`]). All functions here are `O(T log T)` in the triangle count `T`.
 
 use glam::{DVec3, Vec3};
+use rayon::slice::ParallelSliceMut;
 use rustc_hash::FxHashMap;
 
 use crate::error::{Error, Result};
@@ -210,7 +211,7 @@ impl TriMesh {
                 half.push(((u64::from(lo) << 32) | u64::from(hi), forward, ti as u32));
             }
         }
-        half.sort_unstable();
+        half.par_sort_unstable();
         let mut topo = Topology { triangles: self.triangles.len(), ..Topology::default() };
         let mut uf = UnionFind::new(self.triangles.len());
         for group in half.chunk_by(|x, y| x.0 == y.0) {
