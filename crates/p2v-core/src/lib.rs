@@ -11,6 +11,7 @@
 //! `metrics` compares meshes; `grid_sdf` is the exact-distance baseline decoder.
 #![deny(missing_docs)]
 
+pub mod closest;
 pub mod error;
 pub mod grid;
 pub mod io;
