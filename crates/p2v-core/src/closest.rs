@@ -3,7 +3,7 @@
 //! Input: a [`TriMesh`] in any frame (the normalized cube in the pipeline) and query points in
 //! the same frame. Output: the closest point, its squared distance (units of that frame
 //! squared), the triangle it lies on and the [`Feature`] of that triangle (face interior, edge,
-//! corner) — the feature is what the sign module needs to pick the right pseudonormal.
+//! corner) — the feature is what [`crate::sign`] needs to pick the right pseudonormal.
 //!
 //! - [`closest_on_triangle`] follows Ericson, *Real-Time Collision Detection* (2005), §5.1.5
 //!   "Closest point on triangle to point": the query is classified into one of the seven Voronoi

@@ -17,6 +17,7 @@ pub mod grid;
 pub mod io;
 pub mod mesh;
 pub mod normalize;
+pub mod sign;
 
 pub use error::{Error, ErrorKind, Result};
 pub use glam;
