@@ -4,6 +4,7 @@
 //! default is igea.ply, 268k triangles).
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use p2v_benches::mesh_name;
 use p2v_core::active::ActiveVoxels;
 use p2v_core::field::{FieldOptions, vertex_field};
 use p2v_core::grid::Grid;
@@ -13,7 +14,6 @@ use p2v_core::normalize::{DEFAULT_MARGIN, Normalization};
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
 use p2v_core::pivot::{PivotOptions, compute_pivots};
 use p2v_core::sign::Pseudonormals;
-use p2v_benches::mesh_name;
 use p2v_tests::load;
 
 fn stages(c: &mut Criterion) {
@@ -46,13 +46,17 @@ fn stages(c: &mut Criterion) {
         let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
         let tokens = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
         let grid = Grid::new(res).expect("grid");
-        g.bench_with_input(BenchmarkId::new("lift", res), &tokens, |b, t| b.iter(|| lift(t, grid).expect("lift")));
+        g.bench_with_input(BenchmarkId::new("lift", res), &tokens, |b, t| {
+            b.iter(|| lift(t, grid).expect("lift"))
+        });
         let lifted = lift(&tokens, grid).expect("lift");
         g.bench_with_input(BenchmarkId::new("field", res), &lifted, |b, l| {
             b.iter(|| vertex_field(l, grid, &FieldOptions::default()))
         });
         let field = vertex_field(&lifted, grid, &FieldOptions::default());
-        g.bench_with_input(BenchmarkId::new("marching_cubes", res), &field, |b, f| b.iter(|| sparse_mc(f)));
+        g.bench_with_input(BenchmarkId::new("marching_cubes", res), &field, |b, f| {
+            b.iter(|| sparse_mc(f))
+        });
         g.bench_with_input(BenchmarkId::new("total", res), &tokens, |b, t| {
             b.iter(|| decode(t, &DecodeOptions::default(), &mut Stages::default()).expect("decode"))
         });

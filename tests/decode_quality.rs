@@ -56,7 +56,9 @@ fn check_resolution(res: u32) {
             }
         })
         .collect();
-    println!("res {res}: mesh, tokens, grown cells, (boundary, non-manifold, components, euler) pivot | sdf, p2s mean pivot | sdf (x1e-3), ratio");
+    println!(
+        "res {res}: mesh, tokens, grown cells, (boundary, non-manifold, components, euler) pivot | sdf, p2s mean pivot | sdf (x1e-3), ratio"
+    );
     let mut failures = Vec::new();
     for r in &rows {
         let ratio = r.p2s_pivot / r.p2s_sdf;
@@ -71,10 +73,16 @@ fn check_resolution(res: u32) {
             r.p2s_sdf * 1e3
         );
         if r.pivot.0 != 0 || r.pivot.1 != 0 {
-            failures.push(format!("{}: {} boundary, {} non-manifold edges", r.name, r.pivot.0, r.pivot.1));
+            failures.push(format!(
+                "{}: {} boundary, {} non-manifold edges",
+                r.name, r.pivot.0, r.pivot.1
+            ));
         }
         if (r.pivot.2, r.pivot.3) != (r.sdf.2, r.sdf.3) {
-            failures.push(format!("{}: components/euler {:?} vs exact SDF {:?}", r.name, r.pivot, r.sdf));
+            failures.push(format!(
+                "{}: components/euler {:?} vs exact SDF {:?}",
+                r.name, r.pivot, r.sdf
+            ));
         }
         if ratio > P2S_FACTOR {
             failures.push(format!("{}: p2s {ratio:.3}x the exact-SDF decode", r.name));

@@ -18,7 +18,11 @@ pub struct Progress {
 impl Progress {
     /// A spinner for a command titled `title`.
     pub fn new(global: &Global, title: &str) -> Progress {
-        let bar = if global.quiet || global.json { ProgressBar::hidden() } else { ProgressBar::new_spinner() };
+        let bar = if global.quiet || global.json {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new_spinner()
+        };
         bar.set_style(
             ProgressStyle::with_template("{spinner} {prefix} {msg} [{elapsed}]")
                 .unwrap_or_else(|_| ProgressStyle::default_spinner()),
@@ -93,10 +97,16 @@ fn scalar(v: &Value, seconds: bool) -> String {
         Value::Number(n) if seconds => format!("{:.3} s", n.as_f64().unwrap_or(0.0)),
         Value::Number(n) if n.is_f64() => {
             let x = n.as_f64().unwrap_or(0.0);
-            if x != 0.0 && (x.abs() < 1e-3 || x.abs() >= 1e6) { format!("{x:.4e}") } else { format!("{x:.6}") }
+            if x != 0.0 && (x.abs() < 1e-3 || x.abs() >= 1e6) {
+                format!("{x:.4e}")
+            } else {
+                format!("{x:.6}")
+            }
         }
         Value::String(s) => s.clone(),
-        Value::Array(items) => items.iter().map(|i| scalar(i, false)).collect::<Vec<_>>().join(", "),
+        Value::Array(items) => {
+            items.iter().map(|i| scalar(i, false)).collect::<Vec<_>>().join(", ")
+        }
         other => other.to_string(),
     }
 }

@@ -35,11 +35,17 @@ fn assert_clean_failure(out: &Output, output_file: &Path, what: &str) {
 fn truncated_and_garbage_meshes_fail_cleanly() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("out.p2v");
-    let garbage: Vec<u8> = (0..4000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
-    for name in ["spot.obj", "Duck.glb", "ADIS16480.STL", "igea.ply", "bunny.ply", "cycloidal.ply"] {
+    let garbage: Vec<u8> =
+        (0..4000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+    for name in ["spot.obj", "Duck.glb", "ADIS16480.STL", "igea.ply", "bunny.ply", "cycloidal.ply"]
+    {
         let bytes = std::fs::read(meshes().join(name)).expect("read mesh");
         let ext = Path::new(name).extension().and_then(|e| e.to_str()).expect("extension");
-        for (kind, data) in [("truncated", &bytes[..bytes.len() / 3]), ("garbage", &garbage[..]), ("empty", &[][..])] {
+        for (kind, data) in [
+            ("truncated", &bytes[..bytes.len() / 3]),
+            ("garbage", &garbage[..]),
+            ("empty", &[][..]),
+        ] {
             let input = dir.path().join(format!("{kind}.{ext}"));
             std::fs::write(&input, data).expect("write input");
             let res = p2v(&["encode", s(&input), "-o", s(&out), "--res", "32", "--quiet"]);
@@ -60,7 +66,11 @@ fn bad_token_files_and_options_fail_cleanly() {
     let mesh_out = dir.path().join("out.obj");
     let truncated = dir.path().join("truncated.p2v");
     std::fs::write(&truncated, &bytes[..bytes.len() - 10]).expect("write");
-    assert_clean_failure(&p2v(&["decode", s(&truncated), "-o", s(&mesh_out)]), &mesh_out, "truncated p2v");
+    assert_clean_failure(
+        &p2v(&["decode", s(&truncated), "-o", s(&mesh_out)]),
+        &mesh_out,
+        "truncated p2v",
+    );
 
     let text = String::from_utf8_lossy(&bytes).into_owned();
     let v2 = text.replacen(r#"\"version\":1"#, r#"\"version\":2"#, 1);
@@ -90,7 +100,17 @@ fn encoding_is_byte_identical_across_runs_and_thread_counts() {
     let mut files = Vec::new();
     for threads in ["1", "2", "2"] {
         let out = dir.path().join(format!("t{threads}-{}.p2v", files.len()));
-        let res = p2v(&["encode", s(&input), "-o", s(&out), "--res", "128", "--threads", threads, "--quiet"]);
+        let res = p2v(&[
+            "encode",
+            s(&input),
+            "-o",
+            s(&out),
+            "--res",
+            "128",
+            "--threads",
+            threads,
+            "--quiet",
+        ]);
         assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
         files.push(std::fs::read(&out).expect("read tokens"));
     }
@@ -111,7 +131,9 @@ fn bundled_roundtrip_and_info_work() {
 
     let tokens = dir.path().join("spot.p2v");
     let spot = meshes().join("spot.obj");
-    assert!(p2v(&["encode", s(&spot), "-o", s(&tokens), "--res", "64", "--quiet"]).status.success());
+    assert!(
+        p2v(&["encode", s(&spot), "-o", s(&tokens), "--res", "64", "--quiet"]).status.success()
+    );
     let info: serde_json::Value =
         serde_json::from_slice(&p2v(&["info", s(&tokens), "--json"]).stdout).expect("token info");
     assert_eq!(info["metadata"]["preset"], "pivot-64");

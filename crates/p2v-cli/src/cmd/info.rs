@@ -29,7 +29,8 @@ fn mesh_info(path: &Path) -> anyhow::Result<Report> {
     let mut report = Report::default();
     report.set("file", path.display().to_string());
     report_mesh(&mut report, "as_loaded", &raw);
-    let (clean, clean_report) = raw.clean().with_context(|| format!("cannot use {}", path.display()))?;
+    let (clean, clean_report) =
+        raw.clean().with_context(|| format!("cannot use {}", path.display()))?;
     report.set("clean", clean_report);
     report_mesh(&mut report, "cleaned", &clean);
     Ok(report)

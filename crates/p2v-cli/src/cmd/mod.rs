@@ -71,7 +71,11 @@ impl DecodeArgs {
             res: self.decode_res,
             normalized: self.normalized,
             field: FieldOptions {
-                averaging: if self.plain_average { Averaging::Plain } else { Averaging::PreferUnmoved },
+                averaging: if self.plain_average {
+                    Averaging::Plain
+                } else {
+                    Averaging::PreferUnmoved
+                },
                 close_cracks: !self.no_crack_closing,
                 ..FieldOptions::default()
             },
@@ -81,8 +85,12 @@ impl DecodeArgs {
 
 /// Reads and cleans the mesh at `path`.
 pub fn load_mesh(path: &Path, stages: &mut Stages<'_>) -> anyhow::Result<(TriMesh, CleanReport)> {
-    let raw = stages.run("read", || io::read_mesh(path)).with_context(|| format!("cannot read {}", path.display()))?;
-    let cleaned = stages.run("clean", || raw.clean()).with_context(|| format!("cannot use {}", path.display()))?;
+    let raw = stages
+        .run("read", || io::read_mesh(path))
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let cleaned = stages
+        .run("clean", || raw.clean())
+        .with_context(|| format!("cannot use {}", path.display()))?;
     Ok(cleaned)
 }
 
@@ -91,7 +99,10 @@ pub fn check_mesh_output(path: &Path) -> anyhow::Result<()> {
     let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     match ext.as_deref() {
         Some("obj" | "ply" | "glb") => Ok(()),
-        _ => anyhow::bail!("cannot write {}: the output extension must be .obj, .ply or .glb", path.display()),
+        _ => anyhow::bail!(
+            "cannot write {}: the output extension must be .obj, .ply or .glb",
+            path.display()
+        ),
     }
 }
 

@@ -17,7 +17,9 @@ const BUNDLED_NAME: &str = "spot.obj (bundled)";
 
 /// Encode a mesh and decode it again in memory; report tokens, topology and timings.
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Examples:\n  p2v roundtrip\n  p2v roundtrip fandisk.obj -o fandisk.decoded.glb --preset pivot-256")]
+#[command(
+    after_help = "Examples:\n  p2v roundtrip\n  p2v roundtrip fandisk.obj -o fandisk.decoded.glb --preset pivot-256"
+)]
 pub struct Args {
     /// Input mesh (default: a mesh bundled in the binary).
     input: Option<PathBuf>,
@@ -50,9 +52,11 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         }
     };
     let name = source.name.clone();
-    let encoded = encode(&mesh, &opts, Some(source), &mut stages).with_context(|| format!("cannot encode {name}"))?;
+    let encoded = encode(&mesh, &opts, Some(source), &mut stages)
+        .with_context(|| format!("cannot encode {name}"))?;
     let encode_times = std::mem::take(&mut stages.times);
-    let decoded = decode(&encoded.tokens, &dopts, &mut stages).context("cannot decode the tokens")?;
+    let decoded =
+        decode(&encoded.tokens, &dopts, &mut stages).context("cannot decode the tokens")?;
     if let Some(out) = &args.output {
         stages
             .run("write", || io::write_mesh(&decoded.mesh, out))
