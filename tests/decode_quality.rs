@@ -7,7 +7,7 @@ use p2v_core::grid::Grid;
 use p2v_core::grid_sdf::grid_sdf_mesh;
 use p2v_core::normalize::Normalization;
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
-use p2v_core::sign::Pseudonormals;
+use p2v_core::winding::WindingTree;
 use p2v_tests::{WATERTIGHT, load, p2s};
 use rayon::prelude::*;
 
@@ -21,6 +21,7 @@ struct Row {
     name: &'static str,
     tokens: usize,
     grown: usize,
+    input: (usize, usize, usize, i64),
     pivot: (usize, usize, usize, i64),
     sdf: (usize, usize, usize, i64),
     p2s_pivot: f64,
@@ -40,19 +41,20 @@ fn check_resolution(res: u32) {
             let unit = Normalization::fit(&mesh, opts.margin).expect("fit").apply(&mesh);
             let active = ActiveVoxels::find(&unit, Grid::new(res).expect("grid"));
             let bvh = MeshBvh::build(&unit);
-            let sdf = grid_sdf_mesh(&active, &bvh, &Pseudonormals::new(&unit));
+            let sdf = grid_sdf_mesh(&active, &bvh, &WindingTree::build(&unit));
             let t = |m: &p2v_core::TriMesh| {
                 let t = m.topology();
                 (t.boundary_edges, t.non_manifold_edges, t.components, t.euler)
             };
             Row {
                 name,
+                input: t(&mesh),
                 tokens: encoded.tokens.len(),
                 grown: decoded.field.grown_cells,
                 pivot: t(&decoded.mesh),
                 sdf: t(&sdf),
-                p2s_pivot: p2s(&unit, &decoded.mesh, P2S_SAMPLES).mean,
-                p2s_sdf: p2s(&unit, &sdf, P2S_SAMPLES).mean,
+                p2s_pivot: p2s(&unit, &decoded.mesh, P2S_SAMPLES),
+                p2s_sdf: p2s(&unit, &sdf, P2S_SAMPLES),
             }
         })
         .collect();
@@ -63,10 +65,11 @@ fn check_resolution(res: u32) {
     for r in &rows {
         let ratio = r.p2s_pivot / r.p2s_sdf;
         println!(
-            "  {:<15} {:>8} {:>6} {:?} | {:?}  {:.4} | {:.4}  {ratio:.3}",
+            "  {:<15} {:>8} {:>6} {:?} | {:?} | {:?}  {:.4} | {:.4}  {ratio:.3}",
             r.name,
             r.tokens,
             r.grown,
+            r.input,
             r.pivot,
             r.sdf,
             r.p2s_pivot * 1e3,

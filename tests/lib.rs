@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use p2v_core::closest::MeshBvh;
-use p2v_core::metrics::sample_surface;
+use p2v_core::metrics::{p2s_to_mesh, sample_surface};
 use p2v_core::{TriMesh, io};
 
 /// The watertight meshes of `shared/meshes` (its MANIFEST).
@@ -30,28 +30,12 @@ pub fn load(name: &str) -> TriMesh {
     raw.clean().unwrap_or_else(|e| panic!("{name}: {e}")).0
 }
 
-/// Exact point-to-surface distances between two meshes (same frame), both directions.
-#[derive(Debug, Clone, Copy)]
-pub struct P2s {
-    /// Mean distance of samples of `a` to the surface of `b`, and of `b` to `a`, averaged.
-    pub mean: f64,
-    /// Largest distance in either direction.
-    pub max: f64,
-}
-
-/// [`P2s`] with `n` samples per side and a fixed seed.
-pub fn p2s(a: &TriMesh, b: &TriMesh, n: usize) -> P2s {
+/// Mean exact point-to-surface distance between two meshes (same frame), the average of both
+/// directions, with `n` samples per side and a fixed seed.
+pub fn p2s(a: &TriMesh, b: &TriMesh, n: usize) -> f64 {
     let one_way = |from: &TriMesh, to: &TriMesh| {
-        let bvh = MeshBvh::build(to);
         let samples = sample_surface(from, n, 7).expect("samples");
-        let d: Vec<f64> = bvh
-            .closest_many(&samples, f32::INFINITY)
-            .iter()
-            .map(|h| h.map_or(f64::INFINITY, |h| f64::from(h.dist_sq).sqrt()))
-            .collect();
-        (d.iter().sum::<f64>() / d.len() as f64, d.iter().copied().fold(0.0, f64::max))
+        p2s_to_mesh(&samples, &MeshBvh::build(to)).expect("p2s").mean
     };
-    let (m1, x1) = one_way(a, b);
-    let (m2, x2) = one_way(b, a);
-    P2s { mean: 0.5 * (m1 + m2), max: x1.max(x2) }
+    0.5 * (one_way(a, b) + one_way(b, a))
 }

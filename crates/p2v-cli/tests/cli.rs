@@ -72,11 +72,15 @@ fn bad_token_files_and_options_fail_cleanly() {
         "truncated p2v",
     );
 
-    let text = String::from_utf8_lossy(&bytes).into_owned();
-    let v2 = text.replacen(r#"\"version\":1"#, r#"\"version\":2"#, 1);
-    assert_ne!(v2, text, "the header holds the version");
+    let needle = br#"\"version\":1"#;
+    let at = bytes
+        .windows(needle.len())
+        .position(|w| w == needle)
+        .expect("the header holds the version");
+    let mut v2 = bytes.clone();
+    v2[at + needle.len() - 1] = b'2';
     let other = dir.path().join("v2.p2v");
-    std::fs::write(&other, v2.as_bytes()).expect("write");
+    std::fs::write(&other, &v2).expect("write");
     let res = p2v(&["decode", s(&other), "-o", s(&mesh_out)]);
     assert_clean_failure(&res, &mesh_out, "version 2");
     assert!(String::from_utf8_lossy(&res.stderr).contains("version 2"));

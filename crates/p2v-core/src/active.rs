@@ -100,7 +100,8 @@ impl ActiveVoxels {
         let idx = unpack(self.keys[v]);
         let h = self.grid.h();
         let c = self.grid.cell_center(idx).as_vec3();
-        let mut best = Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
+        let mut best =
+            Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
         let consider = |tris: &[u32], best: &mut Hit| {
             for &t in tris {
                 let (p, feature) = closest_on_triangle(c, mesh.corners(t as usize));
@@ -294,7 +295,7 @@ mod tests {
             .iter()
             .map(|&[i, j, k]| pack(UVec3::new(i, j, k)))
             .collect();
-        let index = CellIndex::new(4, &keys);
+        let index = CellIndex::new(6, &keys);
         for (n, &k) in keys.iter().enumerate() {
             assert_eq!(index.find(&keys, unpack(k)), Some(n));
         }

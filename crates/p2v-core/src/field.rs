@@ -198,7 +198,9 @@ impl Mean {
 
     fn get(&self, averaging: Averaging) -> Option<f32> {
         match averaging {
-            Averaging::PreferUnmoved if self.unmoved_n > 0 => Some((self.unmoved / f64::from(self.unmoved_n)) as f32),
+            Averaging::PreferUnmoved if self.unmoved_n > 0 => {
+                Some((self.unmoved / f64::from(self.unmoved_n)) as f32)
+            }
             _ if self.all_n > 0 => Some((self.all / f64::from(self.all_n)) as f32),
             _ => None,
         }
@@ -222,13 +224,14 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
     let mut values: Vec<f32> = Vec::with_capacity(lifted.len() + lifted.len() / 2);
     let mut mean = Mean::default();
     let finish = |mean: &Mean| snap_zero(mean.get(opts.averaging).unwrap_or(0.0), h);
-    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &lifted.keys, |v, cell, corner| {
-        if v as usize > values.len() {
-            values.push(finish(&mean));
-            mean = Mean::default();
-        }
-        mean.add(corner_value(lifted, cell, corner, h), lifted.moved[cell]);
-    });
+    let (vertices, vertex_index, cell_vertices) =
+        corner_table(grid, &lifted.keys, |v, cell, corner| {
+            if v as usize > values.len() {
+                values.push(finish(&mean));
+                mean = Mean::default();
+            }
+            mean.add(corner_value(lifted, cell, corner, h), lifted.moved[cell]);
+        });
     if !vertices.is_empty() {
         values.push(finish(&mean));
     }
@@ -259,7 +262,11 @@ fn corner_value(lifted: &LiftedCells, cell: usize, corner: usize, h: f32) -> f32
 ///
 /// `new_value` gives the value of a grid vertex that no meshed cell touches yet (`None`: no
 /// value can be had there, and the cell that needs it is not added).
-pub fn close_cracks(field: &mut Field, opts: &FieldOptions, new_value: impl Fn(UVec3) -> Option<f32> + Sync) {
+pub fn close_cracks(
+    field: &mut Field,
+    opts: &FieldOptions,
+    new_value: impl Fn(UVec3) -> Option<f32> + Sync,
+) {
     let grid = field.grid;
     let res = grid.res() as i32;
     let covered_count = field.cells.len();
@@ -358,7 +365,8 @@ pub fn close_cracks(field: &mut Field, opts: &FieldOptions, new_value: impl Fn(U
     let mut cells = field.cells.clone();
     cells.extend(grown.iter().copied());
     cells.par_sort_unstable();
-    let covered = cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
+    let covered =
+        cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
     let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells, |_, _, _| {});
     let values = vertices
         .par_iter()
@@ -367,7 +375,16 @@ pub fn close_cracks(field: &mut Field, opts: &FieldOptions, new_value: impl Fn(U
             None => new_values.get(&v).copied().unwrap_or(0.0),
         })
         .collect();
-    *field = Field { grid, cells, covered, cell_vertices, vertices, values, stats: field.stats, vertex_index };
+    *field = Field {
+        grid,
+        cells,
+        covered,
+        cell_vertices,
+        vertices,
+        values,
+        stats: field.stats,
+        vertex_index,
+    };
 }
 
 /// The mean plane value at vertex `v` of the covered cells in the nearest non-empty ring

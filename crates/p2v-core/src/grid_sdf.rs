@@ -8,7 +8,7 @@
 //! except through rounding where the surface passes within `f32` precision of a grid vertex;
 //! the same crack closing as the token decoder mends those, with exact values for new vertices.
 //!
-//! Cost: one closest-point query per grid vertex, `O(V log T)`, parallel.
+//! Cost: one closest-point and one winding-number query per grid vertex, `O(V log T)`, parallel.
 
 use crate::active::ActiveVoxels;
 use crate::closest::MeshBvh;
@@ -17,18 +17,21 @@ use glam::UVec3;
 use crate::field::{Field, FieldOptions, close_cracks};
 use crate::mc::{drop_unsupported, sparse_mc};
 use crate::mesh::TriMesh;
-use crate::sign::Pseudonormals;
+use crate::winding::WindingTree;
 
 /// The exact signed-distance field (normalized units, negative inside) of the mesh behind `bvh`
-/// and `normals` (normalized frame) on the corners of the active voxels `active`.
-pub fn grid_sdf_field(active: &ActiveVoxels, bvh: &MeshBvh, normals: &Pseudonormals) -> Field {
+/// and `winding` (normalized frame) on the corners of the active voxels `active`. The sign is
+/// the winding number's (inside where `w ≥ 1/2`), right even where a mesh folds or
+/// self-intersects and the pseudonormal is not.
+pub fn grid_sdf_field(active: &ActiveVoxels, bvh: &MeshBvh, winding: &WindingTree) -> Field {
     let grid = active.grid;
     // A corner of an active voxel is within one voxel diagonal of the surface.
     let reach = (3.0 * grid.h() * grid.h() * 1.01) as f32;
     let sdf = |v: UVec3| {
         let x = grid.vertex_pos(v).as_vec3();
         let hit = bvh.closest(x, reach).or_else(|| bvh.closest(x, f32::INFINITY))?;
-        Some(normals.sign(x, &hit) * hit.dist_sq.sqrt())
+        let sign = if winding.is_inside(x) { -1.0 } else { 1.0 };
+        Some(sign * hit.dist_sq.sqrt())
     };
     let mut field = Field::from_fn(grid, active.keys.clone(), |v| sdf(v).unwrap_or(f32::INFINITY));
     close_cracks(&mut field, &FieldOptions::default(), sdf);
@@ -36,7 +39,7 @@ pub fn grid_sdf_field(active: &ActiveVoxels, bvh: &MeshBvh, normals: &Pseudonorm
 }
 
 /// Decodes with exact signed distances: the baseline mesh, normalized frame.
-pub fn grid_sdf_mesh(active: &ActiveVoxels, bvh: &MeshBvh, normals: &Pseudonormals) -> TriMesh {
-    let field = grid_sdf_field(active, bvh, normals);
+pub fn grid_sdf_mesh(active: &ActiveVoxels, bvh: &MeshBvh, winding: &WindingTree) -> TriMesh {
+    let field = grid_sdf_field(active, bvh, winding);
     drop_unsupported(&sparse_mc(&field), &field).0
 }

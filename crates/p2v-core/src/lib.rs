@@ -47,6 +47,7 @@ pub mod pipeline;
 pub mod pivot;
 pub mod sign;
 pub mod token;
+pub mod winding;
 
 pub use error::{Error, ErrorKind, Result};
 pub use glam;

@@ -53,7 +53,9 @@ impl LiftedCells {
     #[inline]
     pub fn corner_values(&self, i: usize, h: f32) -> [f32; 8] {
         let (n, d) = (self.normals[i], self.center_values[i]);
-        CORNER_OFFSETS.map(|o| d + h * (Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5).dot(n))
+        CORNER_OFFSETS.map(|o| {
+            d + h * (Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5).dot(n)
+        })
     }
 
     /// The plane value of cell `i` at grid vertex `v`, anywhere in space (used to extrapolate
@@ -121,7 +123,8 @@ pub fn lift(tokens: &TokenSet, grid: Grid) -> Result<LiftedCells> {
                 (0..m * m * m).map(move |q| {
                     let fine = base + UVec3::new(q % m, (q / m) % m, q / (m * m));
                     let fine_c = (fine.as_dvec3() + 0.5) * fine_h - 0.5;
-                    let value = ((fine_c - coarse_c).dot(n.as_dvec3()) + f64::from(d_center)) as f32;
+                    let value =
+                        ((fine_c - coarse_c).dot(n.as_dvec3()) + f64::from(d_center)) as f32;
                     (pack(fine), n, value, moved)
                 })
             })

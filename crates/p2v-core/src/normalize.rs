@@ -36,7 +36,10 @@ impl Normalization {
         if !(extent > 0.0 && extent.is_finite()) {
             return Err(Error::mesh("the mesh's bounding box has zero size"));
         }
-        Ok(Normalization { center: (0.5 * (lo + hi)).to_array(), scale: (1.0 - 2.0 * margin) / extent })
+        Ok(Normalization {
+            center: (0.5 * (lo + hi)).to_array(),
+            scale: (1.0 - 2.0 * margin) / extent,
+        })
     }
 
     /// The identity map (for meshes already in the normalized frame).

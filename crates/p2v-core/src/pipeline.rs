@@ -92,7 +92,11 @@ pub struct EncodeOptions {
 
 impl Default for EncodeOptions {
     fn default() -> Self {
-        EncodeOptions { preset: Preset::default(), margin: DEFAULT_MARGIN, pivot: PivotOptions::default() }
+        EncodeOptions {
+            preset: Preset::default(),
+            margin: DEFAULT_MARGIN,
+            pivot: PivotOptions::default(),
+        }
     }
 }
 
@@ -169,9 +173,8 @@ pub fn encode(
     mesh.validate()?;
     opts.preset.validate()?;
     opts.pivot.validate()?;
-    let (normalization, unit) = stages.run("normalize", || {
-        Normalization::fit(mesh, opts.margin).map(|n| (n, n.apply(mesh)))
-    })?;
+    let (normalization, unit) = stages
+        .run("normalize", || Normalization::fit(mesh, opts.margin).map(|n| (n, n.apply(mesh))))?;
     let normals = stages.run("pseudonormals", || Pseudonormals::new(&unit));
     let levels = opts.preset.levels();
     let mut pivots = Vec::new();
@@ -184,6 +187,8 @@ pub fn encode(
         active_voxels.push(active.len());
         pivot_stats.moved_outside += p.stats.moved_outside;
         pivot_stats.moved_off_center += p.stats.moved_off_center;
+        pivot_stats.signs_checked += p.stats.signs_checked;
+        pivot_stats.signs_flipped += p.stats.signs_flipped;
         pivots.push(p);
     }
     let tokens = stages.run("tokens", || TokenSet {
@@ -202,7 +207,11 @@ pub fn encode(
         },
         pivots: pivots.iter().flat_map(|p| p.points.iter().copied()).collect(),
         signs: pivots.iter().flat_map(|p| p.signs.iter().copied()).collect(),
-        levels: pivots.iter().enumerate().flat_map(|(l, p)| std::iter::repeat_n(l as u8, p.points.len())).collect(),
+        levels: pivots
+            .iter()
+            .enumerate()
+            .flat_map(|(l, p)| std::iter::repeat_n(l as u8, p.points.len()))
+            .collect(),
     });
     tokens.validate()?;
     Ok(Encoded { tokens, active_voxels, pivot_stats })
@@ -243,5 +252,11 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
     } else {
         stages.run("input frame", || tokens.meta.normalization.unapply(&unit))
     };
-    Ok(Decoded { mesh, res, field: field.stats, dropped_components, degenerate_tokens: lifted.degenerate_tokens })
+    Ok(Decoded {
+        mesh,
+        res,
+        field: field.stats,
+        dropped_components,
+        degenerate_tokens: lifted.degenerate_tokens,
+    })
 }

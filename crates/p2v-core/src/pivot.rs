@@ -27,6 +27,7 @@ use crate::error::{Error, Result};
 use crate::grid::{Grid, unpack};
 use crate::mesh::TriMesh;
 use crate::sign::Pseudonormals;
+use crate::winding::WindingTree;
 
 /// How pivots are made feasible. Stored in token files so that decoders know.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -70,6 +71,10 @@ pub struct PivotStats {
     pub moved_outside: usize,
     /// Pivots that were too close to the voxel centre and were pushed along the normal.
     pub moved_off_center: usize,
+    /// Voxel signs checked against the winding number because neighbouring planes disagreed.
+    pub signs_checked: usize,
+    /// Of those, signs the winding number flipped (the pseudonormal was wrong).
+    pub signs_flipped: usize,
 }
 
 /// The pivot tokens of one grid, in voxel-key order.
@@ -87,7 +92,8 @@ pub struct Pivots {
     pub stats: PivotStats,
 }
 
-/// The pivots of every active voxel of `mesh` (normalized frame).
+/// The pivots of every active voxel of `mesh` (normalized frame), with signs repaired where
+/// the pseudonormal sign contradicts the neighbouring planes ([`repair_signs`]).
 pub fn compute_pivots(
     mesh: &TriMesh,
     active: &ActiveVoxels,
@@ -99,33 +105,136 @@ pub fn compute_pivots(
         .into_par_iter()
         .map(|v| {
             let hit = active.closest_hit(mesh, v);
-            let idx = unpack(active.keys[v]);
-            let c = grid.cell_center(idx);
-            let s = normals.sign(c.as_vec3(), &hit);
-            let lo = grid.vertex_pos(idx);
-            let (p, moved) = feasible_pivot(
-                c,
-                hit.point.as_dvec3(),
-                s,
-                normals.normal(&hit).as_dvec3(),
-                lo,
-                grid.h(),
-                opts,
-            );
-            (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, moved)
+            let s = normals.sign(grid.cell_center(unpack(active.keys[v])).as_vec3(), &hit);
+            pivot_of(active, normals, &hit, v, s, opts)
         })
         .collect();
-    let mut stats = PivotStats::default();
-    for r in &results {
-        stats.moved_outside += usize::from(r.2 & MOVED_OUTSIDE != 0);
-        stats.moved_off_center += usize::from(r.2 & MOVED_OFF_CENTER != 0);
-    }
-    Pivots {
+    let mut pivots = Pivots {
         grid,
         keys: active.keys.clone(),
         points: results.iter().map(|r| r.0).collect(),
         signs: results.iter().map(|r| r.1).collect(),
-        stats,
+        stats: PivotStats::default(),
+    };
+    let mut moved: Vec<u8> = results.iter().map(|r| r.2).collect();
+    repair_signs(mesh, active, normals, opts, &mut pivots, &mut moved);
+    for &m in &moved {
+        pivots.stats.moved_outside += usize::from(m & MOVED_OUTSIDE != 0);
+        pivots.stats.moved_off_center += usize::from(m & MOVED_OFF_CENTER != 0);
+    }
+    pivots
+}
+
+/// The token of active voxel `v` from its closest-point `hit` and sign `s`.
+fn pivot_of(
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    hit: &crate::closest::Hit,
+    v: usize,
+    s: f32,
+    opts: &PivotOptions,
+) -> (Vec3, i8, u8) {
+    let grid = active.grid;
+    let idx = unpack(active.keys[v]);
+    let c = grid.cell_center(idx);
+    let n_out = normals.normal(hit).as_dvec3();
+    let (p, moved) =
+        feasible_pivot(c, hit.point.as_dvec3(), s, n_out, grid.vertex_pos(idx), grid.h(), opts);
+    (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, moved)
+}
+
+/// A neighbour's plane must predict a voxel centre's sign wrongly by more than this (fraction
+/// of `h`) for the pair to be checked against the winding number. Sharp edges and thin parts
+/// trip it too; that only costs winding-number queries, which then agree.
+const SIGN_DISAGREEMENT: f64 = 0.5;
+
+/// Repairs signs that the pseudonormal got wrong (SPEC §2): where a mesh self-intersects or
+/// folds, the pseudonormal of the nearest feature can face the wrong way, and one wrong sign
+/// breaks the decoded surface around it. Face-neighbouring voxels whose planes contradict
+/// each other's signs are checked against the generalized winding number ([`WindingTree`]);
+/// every voxel whose sign flips has its 26 neighbours checked too, until nothing flips. The
+/// tree is only built when some pair disagrees. Counts go to [`PivotStats`].
+fn repair_signs(
+    mesh: &TriMesh,
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    opts: &PivotOptions,
+    pivots: &mut Pivots,
+    moved: &mut [u8],
+) {
+    let grid = active.grid;
+    let h = grid.h();
+    let res = grid.res() as i32;
+    let plane = |pivots: &Pivots, v: usize| {
+        let c = grid.cell_center(unpack(pivots.keys[v]));
+        let p = pivots.points[v].as_dvec3();
+        (p, f64::from(pivots.signs[v]) * (c - p).normalize_or_zero())
+    };
+    let mut suspects: Vec<u32> = (0..active.len())
+        .into_par_iter()
+        .flat_map_iter(|v| {
+            let idx = unpack(active.keys[v]).as_ivec3();
+            let (p, n) = plane(pivots, v);
+            let pivots = &*pivots;
+            glam::IVec3::AXES.into_iter().flat_map(|a| [a, -a]).filter_map(move |off| {
+                let m = idx + off;
+                if m.min_element() < 0 || m.max_element() >= res {
+                    return None;
+                }
+                let w = active.find_cell(m.as_uvec3())?;
+                let predicted = (grid.cell_center(m.as_uvec3()) - p).dot(n);
+                let contradicts = predicted * f64::from(pivots.signs[w]) < 0.0
+                    && predicted.abs() > SIGN_DISAGREEMENT * h;
+                contradicts.then_some([v as u32, w as u32])
+            })
+        })
+        .flatten()
+        .collect();
+    if suspects.is_empty() {
+        return;
+    }
+    let tree = WindingTree::build(mesh);
+    let mut checked = vec![false; active.len()];
+    while !suspects.is_empty() {
+        suspects.sort_unstable();
+        suspects.dedup();
+        suspects.retain(|&v| !std::mem::replace(&mut checked[v as usize], true));
+        pivots.stats.signs_checked += suspects.len();
+        let flips: Vec<(u32, (Vec3, i8, u8))> = suspects
+            .par_iter()
+            .filter_map(|&v| {
+                let v = v as usize;
+                let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
+                let s: f32 = if tree.is_inside(c) { -1.0 } else { 1.0 };
+                if s as i8 == pivots.signs[v] {
+                    return None;
+                }
+                let hit = active.closest_hit(mesh, v);
+                Some((v as u32, pivot_of(active, normals, &hit, v, s, opts)))
+            })
+            .collect();
+        pivots.stats.signs_flipped += flips.len();
+        let mut next = Vec::new();
+        for &(v, (p, s, m)) in &flips {
+            let v = v as usize;
+            pivots.points[v] = p;
+            pivots.signs[v] = s;
+            moved[v] = m;
+            let idx = unpack(active.keys[v]).as_ivec3();
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let m = idx + glam::IVec3::new(dx, dy, dz);
+                        if m.min_element() >= 0 && m.max_element() < res {
+                            if let Some(w) = active.find_cell(m.as_uvec3()) {
+                                next.push(w as u32);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        suspects = next;
     }
 }
 

@@ -156,14 +156,23 @@ impl TokenSet {
                 self.levels.len()
             )));
         }
-        if let Some(i) = self.pivots.iter().position(|p| !(p.is_finite() && p.abs().max_element() < 0.5)) {
-            return Err(Error::token(format!("pivot {i} ({}) is outside the unit cube", self.pivots[i])));
+        if let Some(i) =
+            self.pivots.iter().position(|p| !(p.is_finite() && p.abs().max_element() < 0.5))
+        {
+            return Err(Error::token(format!(
+                "pivot {i} ({}) is outside the unit cube",
+                self.pivots[i]
+            )));
         }
         if let Some(i) = self.signs.iter().position(|&s| s != 1 && s != -1) {
             return Err(Error::token(format!("sign {i} is {}, not ±1", self.signs[i])));
         }
         if let Some(i) = self.levels.iter().position(|&l| usize::from(l) >= m.levels.len()) {
-            return Err(Error::token(format!("token {i} has level index {} of {}", self.levels[i], m.levels.len())));
+            return Err(Error::token(format!(
+                "token {i} has level index {} of {}",
+                self.levels[i],
+                m.levels.len()
+            )));
         }
         Ok(())
     }
@@ -171,7 +180,8 @@ impl TokenSet {
     /// The file's bytes.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         self.validate()?;
-        let pivots: Vec<u8> = self.pivots.iter().flat_map(|p| p.to_array()).flat_map(f32::to_le_bytes).collect();
+        let pivots: Vec<u8> =
+            self.pivots.iter().flat_map(|p| p.to_array()).flat_map(f32::to_le_bytes).collect();
         let signs: Vec<u8> = self.signs.iter().map(|&s| s as u8).collect();
         let n = self.len();
         let view = |dtype, shape, data| {
@@ -194,15 +204,18 @@ impl TokenSet {
     pub fn from_bytes(bytes: &[u8]) -> Result<TokenSet> {
         let bad = |what: &str| Error::token(what.to_string());
         let st = SafeTensors::deserialize(bytes).map_err(|e| {
-            Error::with_source(ErrorKind::TokenFormat, format!("not a readable safetensors file: {e}"), e)
+            Error::with_source(
+                ErrorKind::TokenFormat,
+                format!("not a readable safetensors file: {e}"),
+                e,
+            )
         })?;
         let (_, header) = SafeTensors::read_metadata(bytes)
             .map_err(|e| Error::with_source(ErrorKind::TokenFormat, "unreadable header", e))?;
-        let meta_json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(META_KEY))
-            .ok_or_else(|| bad("the safetensors header has no p2v metadata: not a p2v token file"))?;
+        let meta_json =
+            header.metadata().as_ref().and_then(|m| m.get(META_KEY)).ok_or_else(|| {
+                bad("the safetensors header has no p2v metadata: not a p2v token file")
+            })?;
         let version: Option<u32> = serde_json::from_str::<serde_json::Value>(meta_json)
             .ok()
             .and_then(|v| v.get("version")?.as_u64())
@@ -253,7 +266,8 @@ impl TokenSet {
     /// Reads and validates the file at `path`.
     pub fn read(path: &Path) -> Result<TokenSet> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        TokenSet::from_bytes(&bytes).map_err(|e| Error::new(e.kind(), format!("{}: {e}", path.display())))
+        TokenSet::from_bytes(&bytes)
+            .map_err(|e| Error::new(e.kind(), format!("{}: {e}", path.display())))
     }
 }
 
@@ -303,8 +317,11 @@ mod tests {
         }
         let mut v2 = t.clone();
         v2.meta.version = 2;
-        let text = String::from_utf8_lossy(&bytes).replace(r#"\"version\":1"#, r#"\"version\":2"#);
-        let err = TokenSet::from_bytes(text.as_bytes()).expect_err("version 2");
+        let needle = br#"\"version\":1"#;
+        let at = bytes.windows(needle.len()).position(|w| w == needle).expect("version in header");
+        let mut other = bytes.clone();
+        other[at + needle.len() - 1] = b'2';
+        let err = TokenSet::from_bytes(&other).expect_err("version 2");
         assert!(err.to_string().contains("version 2"), "{err}");
         assert!(v2.to_bytes().is_err());
         let mut bad_sign = t.clone();

@@ -27,6 +27,7 @@ pub use sample::{SurfaceSamples, sample_surface, sample_surface_with_triangles};
 use glam::Vec3;
 use serde::Serialize;
 
+use crate::closest::MeshBvh;
 use crate::error::{Error, Result};
 use crate::mesh::{Topology, TriMesh};
 
@@ -178,8 +179,8 @@ pub fn compare_point_sets(
 /// computes [`compare_point_sets`], with the candidate's topology.
 ///
 /// Both meshes must already be in the normalized frame. Cost: the sampling plus
-/// [`compare_point_sets`] plus [`TriMesh::topology`]. The p2s fields stay `None` here: they
-/// need a closest-point query against each mesh.
+/// [`compare_point_sets`] plus a BVH and exact point-to-surface query per side
+/// ([`p2s_to_mesh`]) plus [`TriMesh::topology`].
 pub fn compare_meshes(
     reference: &TriMesh,
     candidate: &TriMesh,
@@ -190,9 +191,27 @@ pub fn compare_meshes(
         || sample_surface(reference, opts.samples, opts.seed),
         || sample_surface(candidate, opts.samples, opts.seed ^ CANDIDATE_STREAM),
     );
-    let mut comparison = compare_point_sets(&r?, &c?, opts)?;
+    let (r, c) = (r?, c?);
+    let mut comparison = compare_point_sets(&r, &c, opts)?;
+    let (to_cand, to_ref) = rayon::join(
+        || p2s_to_mesh(&r, &MeshBvh::build(candidate)),
+        || p2s_to_mesh(&c, &MeshBvh::build(reference)),
+    );
+    comparison.p2s_ref_to_cand = Some(to_cand?);
+    comparison.p2s_cand_to_ref = Some(to_ref?);
     comparison.topology = Some(candidate.topology());
     Ok(comparison)
+}
+
+/// Exact distances from `samples` to the nearest point of the triangles behind `bvh`
+/// (normalized units). Cost `O(n log T)`, parallel.
+pub fn p2s_to_mesh(samples: &[Vec3], bvh: &MeshBvh) -> Result<P2s> {
+    let d: Vec<f32> = bvh
+        .closest_many(samples, f32::INFINITY)
+        .iter()
+        .map(|h| h.as_ref().map_or(f32::INFINITY, |h| h.dist_sq.sqrt()))
+        .collect();
+    P2s::from_distances(&d)
 }
 
 /// The metrics of `mesh` against an independent resample of itself: the floor below which no
@@ -269,7 +288,7 @@ mod tests {
         assert_eq!((c.reference_samples, c.emd_points, c.topology), (5_000, 128, None));
         assert_eq!(c.fscores.iter().map(|f| f.tau).collect::<Vec<_>>(), opts.taus);
         let json = serde_json::to_string(&c).expect("serializable");
-        assert!(json.contains("\"fscores\"") && json.contains("\"p2s_ref_to_cand\":null"));
+        assert!(json.contains("\"fscores\"") && json.contains("\"p2s_ref_to_cand\""));
     }
 
     /// Prints the cost of the metrics at SPEC §6 sizes; no assertion, since timings depend on
