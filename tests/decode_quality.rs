@@ -5,6 +5,7 @@ use p2v_core::active::ActiveVoxels;
 use p2v_core::closest::MeshBvh;
 use p2v_core::grid::Grid;
 use p2v_core::grid_sdf::grid_sdf_mesh;
+use p2v_core::metrics::{p2s_to_mesh, sample_surface};
 use p2v_core::normalize::Normalization;
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
 use p2v_core::winding::WindingTree;
@@ -14,8 +15,12 @@ use rayon::prelude::*;
 /// Samples per side for p2s: enough for a mean stable to a few percent.
 const P2S_SAMPLES: usize = 20_000;
 /// Pivot tokens may be this much worse than exact signed distances on the same cells (mean
-/// p2s): feasibility moves some pivots off their tangent plane.
-const P2S_FACTOR: f64 = 1.5;
+/// p2s): feasibility moves some pivots off their tangent plane. Measured: 0.79–1.12.
+const P2S_FACTOR: f64 = 1.25;
+/// The resolution resolves a mesh's features when the exact-SDF decode keeps every input sample
+/// within this many voxels; otherwise (thin walls below a voxel) decoders lose different parts
+/// of them and their topologies need not agree.
+const RESOLVED_VOXELS: f64 = 1.0;
 
 struct Row {
     name: &'static str,
@@ -26,6 +31,13 @@ struct Row {
     sdf: (usize, usize, usize, i64),
     p2s_pivot: f64,
     p2s_sdf: f64,
+    sdf_worst_voxels: f64,
+}
+
+/// The largest distance from samples of `input` to `decoded`, normalized units.
+fn worst_miss(input: &p2v_core::TriMesh, decoded: &p2v_core::TriMesh) -> f64 {
+    let samples = sample_surface(input, P2S_SAMPLES, 11).expect("samples");
+    p2s_to_mesh(&samples, &MeshBvh::build(decoded)).expect("p2s").max
 }
 
 fn check_resolution(res: u32) {
@@ -55,6 +67,7 @@ fn check_resolution(res: u32) {
                 sdf: t(&sdf),
                 p2s_pivot: p2s(&unit, &decoded.mesh, P2S_SAMPLES),
                 p2s_sdf: p2s(&unit, &sdf, P2S_SAMPLES),
+                sdf_worst_voxels: worst_miss(&unit, &sdf) * f64::from(res),
             }
         })
         .collect();
@@ -81,7 +94,12 @@ fn check_resolution(res: u32) {
                 r.name, r.pivot.0, r.pivot.1
             ));
         }
-        if (r.pivot.2, r.pivot.3) != (r.sdf.2, r.sdf.3) {
+        if r.sdf_worst_voxels > RESOLVED_VOXELS {
+            println!(
+                "  {:<15} unresolved at {res}: the exact-SDF decode misses the input by {:.2} voxels",
+                r.name, r.sdf_worst_voxels
+            );
+        } else if (r.pivot.2, r.pivot.3) != (r.sdf.2, r.sdf.3) {
             failures.push(format!(
                 "{}: components/euler {:?} vs exact SDF {:?}",
                 r.name, r.pivot, r.sdf

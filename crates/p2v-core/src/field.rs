@@ -16,7 +16,7 @@
 //! value there. When a round adds nothing, no sign change faces an unmeshed cell and the marching
 //! cubes surface is closed. Growth is bounded (rounds and added cells): planes extrapolated past
 //! a sharp edge or a sign-inconsistent region can otherwise grow sheets without end; hitting a
-//! bound is reported in [`FieldStats::growth_capped`].
+//! bound is reported in [`FieldStats::cracks_left`].
 //!
 //! Cost: `O(C log C)` for `C` cells (one sort of the corner keys), lookups through
 //! [`CellIndex`] rows; parallel and deterministic.
@@ -56,13 +56,27 @@ pub enum Averaging {
     PreferUnmoved,
 }
 
+/// How the decoder closes cracks at the border of the covered cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum CrackRule {
+    /// Leave them: the paper's literal decoder.
+    Off,
+    /// Grow the meshed cells across sign-changing faces, extrapolating planes ([`close_cracks`]).
+    Grow,
+    /// Make the border vertices agree with the side of the uncovered cells they touch
+    /// ([`fix_crack_signs`]), so the surface stays in the covered cells; where that cannot be
+    /// made consistent, grow ([`close_cracks`]) for what is left.
+    #[default]
+    FixSigns,
+}
+
 /// Options of the field and crack-closing step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FieldOptions {
     /// Averaging rule.
     pub averaging: Averaging,
-    /// Close cracks at all (the paper's literal decoder does not).
-    pub close_cracks: bool,
+    /// How cracks are closed (the paper's literal decoder does not close them).
+    pub cracks: CrackRule,
     /// Most growth rounds.
     pub max_rounds: u32,
     /// Most added cells, as a fraction of the covered cells.
@@ -75,7 +89,7 @@ impl Default for FieldOptions {
     fn default() -> Self {
         FieldOptions {
             averaging: Averaging::PreferUnmoved,
-            close_cracks: true,
+            cracks: CrackRule::default(),
             max_rounds: 16,
             max_grown_fraction: 0.25,
             max_ring: 4,
@@ -92,8 +106,10 @@ pub struct FieldStats {
     pub grown_cells: usize,
     /// Growth rounds that added cells.
     pub rounds: u32,
-    /// Whether growth stopped at a bound with cracks left open. Best: false.
-    pub growth_capped: bool,
+    /// Whether crack closing stopped at a bound with cracks left open. Best: false.
+    pub cracks_left: bool,
+    /// Border vertices whose sign [`fix_crack_signs`] set.
+    pub fixed_vertices: usize,
     /// Cells that crack closing wanted but could not value (no plane within `max_ring`).
     pub unvalued_cells: usize,
 }
@@ -245,8 +261,15 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
         stats: FieldStats { covered_cells: lifted.len(), ..FieldStats::default() },
         vertex_index,
     };
-    if opts.close_cracks {
-        close_cracks(&mut field, opts, |v| ring_value(lifted, &cell_index, grid, v, opts));
+    match opts.cracks {
+        CrackRule::Off => {}
+        CrackRule::Grow => {
+            close_cracks(&mut field, opts, |v| ring_value(lifted, &cell_index, grid, v, opts))
+        }
+        CrackRule::FixSigns => {
+            fix_crack_signs(&mut field);
+            close_cracks(&mut field, opts, |v| ring_value(lifted, &cell_index, grid, v, opts));
+        }
     }
     field
 }
@@ -256,6 +279,94 @@ fn corner_value(lifted: &LiftedCells, cell: usize, corner: usize, h: f32) -> f32
     let o = CORNER_OFFSETS[corner];
     let off = glam::Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5;
     lifted.center_values[cell] + h * off.dot(lifted.normals[cell])
+}
+
+/// Magnitude given to a border vertex whose sign [`fix_crack_signs`] sets, as a fraction of `h`:
+/// the vertex's planes disagreed with the side it must be on, so the surface is pulled onto it
+/// (within the [`ZERO_SNAP`] noise level) rather than guessed farther away.
+const FIXED_MAGNITUDE: f32 = ZERO_SNAP;
+
+/// Closes most cracks without leaving the covered cells. The surface lies inside the active
+/// voxels, so an uncovered cell is wholly inside or wholly outside, and so is every grid vertex
+/// it touches. A crack is a face between a covered cell and an uncovered cell `U` whose corners
+/// disagree in sign; such cells `U` are grouped when they share a valued corner (they then lie
+/// on the same side), each group takes the sign its valued corners vote for (weighted by value,
+/// clamped to `±h`), and every valued corner of the group that disagrees gets that sign with
+/// magnitude [`FIXED_MAGNITUDE`]` · h`. One pass, from the averaged values only: repeating it
+/// would let one wrong vote cascade along a thin part (measured on ADIS16480 at 256), so what
+/// the pass creates or leaves is closed by [`close_cracks`].
+pub fn fix_crack_signs(field: &mut Field) {
+    let grid = field.grid;
+    let res = grid.res() as i32;
+    let h = grid.h() as f32;
+    let cell_index = CellIndex::new(grid.res(), &field.cells);
+    let mut cracked: Vec<u64> = (0..field.cells.len())
+        .into_par_iter()
+        .flat_map_iter(|c| {
+            let vals = field.cell_vertices[c].map(|v| field.values[v as usize]);
+            let idx = unpack(field.cells[c]).as_ivec3();
+            FACES.iter().filter_map(move |(corners, off)| {
+                let neg = corners.iter().filter(|&&k| vals[k] < 0.0).count();
+                let n = idx + IVec3::from(*off);
+                ((neg != 0 && neg != 4) && n.min_element() >= 0 && n.max_element() < res)
+                    .then_some(n)
+            })
+        })
+        .filter(|&n| cell_index.find(&field.cells, n.as_uvec3()).is_none())
+        .map(|n| pack(n.as_uvec3()))
+        .collect();
+    cracked.sort_unstable();
+    cracked.dedup();
+    if cracked.is_empty() {
+        return;
+    }
+    // Valued corners of each cracked cell, and groups of cells sharing one.
+    let corners: Vec<Vec<u32>> = cracked
+        .iter()
+        .map(|&k| {
+            let idx = unpack(k);
+            CORNER_OFFSETS
+                .iter()
+                .filter_map(|o| field.vertex(idx + UVec3::from(o.map(u32::from))).map(|v| v as u32))
+                .collect()
+        })
+        .collect();
+    let mut group: Vec<usize> = (0..cracked.len()).collect();
+    fn root(g: &mut [usize], mut x: usize) -> usize {
+        while g[x] != x {
+            g[x] = g[g[x]];
+            x = g[x];
+        }
+        x
+    }
+    let mut owner: FxHashMap<u32, usize> = FxHashMap::default();
+    for (c, vs) in corners.iter().enumerate() {
+        for &v in vs {
+            let first = *owner.entry(v).or_insert(c);
+            let (a, b) = (root(&mut group, first), root(&mut group, c));
+            if a != b {
+                group[a.max(b)] = a.min(b);
+            }
+        }
+    }
+    let mut votes = vec![0.0f64; cracked.len()];
+    for (c, vs) in corners.iter().enumerate() {
+        let g = root(&mut group, c);
+        votes[g] +=
+            vs.iter().map(|&v| f64::from(field.values[v as usize].clamp(-h, h))).sum::<f64>();
+    }
+    let mut fixed = vec![false; field.vertices.len()];
+    for (c, vs) in corners.iter().enumerate() {
+        let inside = votes[root(&mut group, c)] < 0.0;
+        for &v in vs {
+            let v = v as usize;
+            if !fixed[v] && (field.values[v] < 0.0) != inside {
+                field.values[v] = if inside { -FIXED_MAGNITUDE * h } else { FIXED_MAGNITUDE * h };
+                fixed[v] = true;
+                field.stats.fixed_vertices += 1;
+            }
+        }
+    }
 }
 
 /// Grows `field` across every sign-changing face that looks at an unmeshed cell (module docs).
@@ -309,7 +420,7 @@ pub fn close_cracks(
             break;
         }
         if field.stats.rounds >= opts.max_rounds || grown.len() + candidates.len() > cap {
-            field.stats.growth_capped = true;
+            field.stats.cracks_left = true;
             break;
         }
         // Values of the new corners first (in parallel), then the cells that can be valued.

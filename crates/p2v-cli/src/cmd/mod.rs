@@ -8,7 +8,7 @@ pub mod roundtrip;
 use std::path::Path;
 
 use anyhow::Context;
-use p2v_core::field::{Averaging, FieldOptions};
+use p2v_core::field::{Averaging, CrackRule, FieldOptions};
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages};
 use p2v_core::{CleanReport, TriMesh, io};
 
@@ -47,6 +47,14 @@ impl EncodeArgs {
     }
 }
 
+/// Crack-closing rules, as named on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Cracks {
+    FixSigns,
+    Grow,
+    Off,
+}
+
 /// How to decode.
 #[derive(Debug, clap::Args)]
 pub struct DecodeArgs {
@@ -59,9 +67,11 @@ pub struct DecodeArgs {
     /// Average every plane at a vertex, as the paper does (default: prefer unmoved pivots).
     #[arg(long)]
     plain_average: bool,
-    /// Skip crack closing: the paper's literal decoder, which leaves holes.
-    #[arg(long)]
-    no_crack_closing: bool,
+    /// How to close cracks: fix-signs (surface stays in the token cells), grow (extend planes
+    /// into neighbouring cells, the SPEC prototype's rule), off (the paper's literal decoder,
+    /// which leaves holes).
+    #[arg(long, value_enum, default_value_t = Cracks::FixSigns)]
+    cracks: Cracks,
 }
 
 impl DecodeArgs {
@@ -76,7 +86,11 @@ impl DecodeArgs {
                 } else {
                     Averaging::PreferUnmoved
                 },
-                close_cracks: !self.no_crack_closing,
+                cracks: match self.cracks {
+                    Cracks::FixSigns => CrackRule::FixSigns,
+                    Cracks::Grow => CrackRule::Grow,
+                    Cracks::Off => CrackRule::Off,
+                },
                 ..FieldOptions::default()
             },
         }
