@@ -14,7 +14,7 @@
 use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
 
-use crate::closest::{Feature, Hit, closest_on_triangle};
+use crate::closest::{Feature, Hit, PreparedTriangles};
 use crate::grid::{Grid, pack, unpack};
 use crate::mesh::TriMesh;
 
@@ -87,7 +87,7 @@ impl ActiveVoxels {
         self.index.find(&self.keys, idx)
     }
 
-    /// The exact closest point of the mesh to the centre of active voxel `v`.
+    /// The exact closest point of the mesh (its triangles `tris`) to the centre of active voxel `v`.
     ///
     /// Exact without a global search: voxel `v` is intersected by one of its own triangles, so
     /// the closest distance `d` is at most the half diagonal `h√3/2`, and every triangle closer
@@ -96,15 +96,15 @@ impl ActiveVoxels {
     /// and lists it. Neighbours farther than the best distance so far are skipped, so a voxel
     /// whose surface passes within `h/2` of its centre reads only its own list. Ties go to the
     /// smallest triangle index, like [`crate::closest::MeshBvh::closest`].
-    pub fn closest_hit(&self, mesh: &TriMesh, v: usize) -> Hit {
+    pub fn closest_hit(&self, tris: &PreparedTriangles, v: usize) -> Hit {
         let idx = unpack(self.keys[v]);
         let h = self.grid.h();
         let c = self.grid.cell_center(idx).as_vec3();
         let mut best =
             Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
-        let consider = |tris: &[u32], best: &mut Hit| {
-            for &t in tris {
-                let (p, feature) = closest_on_triangle(c, mesh.corners(t as usize));
+        let consider = |list: &[u32], best: &mut Hit| {
+            for &t in list {
+                let (p, feature) = tris.closest(t, c);
                 let d = (p - c).length_squared();
                 if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
                     *best = Hit { point: p, triangle: t, feature, dist_sq: d };
@@ -169,11 +169,9 @@ pub fn overlapping_voxels(tri: [DVec3; 3], res: u32, mut emit: impl FnMut(UVec3)
 /// size 1/2; the box-face and triangle-plane axes are tested by the caller. Closed: a
 /// separating axis must separate strictly.
 fn triangle_box_overlap(v: [DVec3; 3], edges: [DVec3; 3]) -> bool {
-    for a in 0..3 {
-        let (mn, mx) = (v[0][a].min(v[1][a]).min(v[2][a]), v[0][a].max(v[1][a]).max(v[2][a]));
-        if mn > 0.5 || mx < -0.5 {
-            return false;
-        }
+    let (mn, mx) = (v[0].min(v[1]).min(v[2]), v[0].max(v[1]).max(v[2]));
+    if mn.cmpgt(DVec3::splat(0.5)).any() || mx.cmplt(DVec3::splat(-0.5)).any() {
+        return false;
     }
     for e in edges {
         for axis in [DVec3::X, DVec3::Y, DVec3::Z] {

@@ -85,6 +85,30 @@ pub fn closest_on_triangle(q: Vec3, tri: [Vec3; 3]) -> (Vec3, Feature) {
     PreparedTriangle::new(tri).closest(q)
 }
 
+/// Every triangle of a mesh prepared once (normals in `f64`, rounded once) for many
+/// [`closest_on_triangle`] queries per triangle, with identical results. `28` floats per
+/// triangle; built in parallel.
+pub struct PreparedTriangles {
+    tris: Vec<PreparedTriangle>,
+}
+
+impl PreparedTriangles {
+    /// Prepares the triangles of `mesh`, in mesh order.
+    pub fn new(mesh: &TriMesh) -> PreparedTriangles {
+        let tris = (0..mesh.triangles.len())
+            .into_par_iter()
+            .map(|t| PreparedTriangle::new(mesh.corners(t)))
+            .collect();
+        PreparedTriangles { tris }
+    }
+
+    /// [`closest_on_triangle`] of `q` on triangle `t`.
+    #[inline]
+    pub fn closest(&self, t: u32, q: Vec3) -> (Vec3, Feature) {
+        self.tris[t as usize].closest(q)
+    }
+}
+
 /// A triangle with the f64-derived unit normals that make its closest-point test robust.
 #[derive(Debug, Clone, Copy)]
 struct PreparedTriangle {

@@ -23,9 +23,9 @@ pub struct Grid {
 }
 
 impl Grid {
-    /// A grid of resolution `res`, `1 <= res <= MAX_RESOLUTION`.
+    /// A grid of resolution `res`, `2 <= res <= MAX_RESOLUTION`.
     pub fn new(res: u32) -> Result<Self> {
-        if res < 2 || res > MAX_RESOLUTION {
+        if !(2..=MAX_RESOLUTION).contains(&res) {
             return Err(Error::options(format!(
                 "resolution {res} is out of range: use 2..={MAX_RESOLUTION}"
             )));

@@ -72,14 +72,16 @@ impl LiftedCells {
 /// multiple of every token level. Fails when two tokens cover the same cell.
 pub fn lift(tokens: &TokenSet, grid: Grid) -> Result<LiftedCells> {
     let levels = &tokens.meta.levels;
-    if let Some(&r) = levels.iter().find(|&&r| grid.res() % r != 0) {
+    if let Some(&r) = levels.iter().find(|&&r| !grid.res().is_multiple_of(r)) {
         return Err(Error::options(format!(
             "decode resolution {} is not a multiple of token level {r}",
             grid.res()
         )));
     }
     let wall_eps = tokens.meta.pivot.wall_eps;
-    let per_token: Vec<Option<(UVec3, u32, Vec3, f32, bool)>> = (0..tokens.len())
+    // Per token: voxel, subdivision factor, normal, value at the voxel centre, moved.
+    type Plane = (UVec3, u32, Vec3, f32, bool);
+    let per_token: Vec<Option<Plane>> = (0..tokens.len())
         .into_par_iter()
         .map(|t| {
             let r = levels[usize::from(tokens.levels[t])];

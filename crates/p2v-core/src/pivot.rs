@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::active::ActiveVoxels;
+use crate::closest::PreparedTriangles;
 use crate::error::{Error, Result};
 use crate::grid::{Grid, unpack};
 use crate::mesh::TriMesh;
@@ -101,10 +102,11 @@ pub fn compute_pivots(
     opts: &PivotOptions,
 ) -> Pivots {
     let grid = active.grid;
+    let tris = PreparedTriangles::new(mesh);
     let results: Vec<(Vec3, i8, u8)> = (0..active.len())
         .into_par_iter()
         .map(|v| {
-            let hit = active.closest_hit(mesh, v);
+            let hit = active.closest_hit(&tris, v);
             let s = normals.sign(grid.cell_center(unpack(active.keys[v])).as_vec3(), &hit);
             pivot_of(active, normals, &hit, v, s, opts)
         })
@@ -117,7 +119,7 @@ pub fn compute_pivots(
         stats: PivotStats::default(),
     };
     let mut moved: Vec<u8> = results.iter().map(|r| r.2).collect();
-    repair_signs(mesh, active, normals, opts, &mut pivots, &mut moved);
+    repair_signs(mesh, &tris, active, normals, opts, &mut pivots, &mut moved);
     for &m in &moved {
         pivots.stats.moved_outside += usize::from(m & MOVED_OUTSIDE != 0);
         pivots.stats.moved_off_center += usize::from(m & MOVED_OFF_CENTER != 0);
@@ -156,6 +158,7 @@ const SIGN_DISAGREEMENT: f64 = 0.5;
 /// tree is only built when some pair disagrees. Counts go to [`PivotStats`].
 fn repair_signs(
     mesh: &TriMesh,
+    tris: &PreparedTriangles,
     active: &ActiveVoxels,
     normals: &Pseudonormals,
     opts: &PivotOptions,
@@ -209,7 +212,7 @@ fn repair_signs(
                 if s as i8 == pivots.signs[v] {
                     return None;
                 }
-                let hit = active.closest_hit(mesh, v);
+                let hit = active.closest_hit(tris, v);
                 Some((v as u32, pivot_of(active, normals, &hit, v, s, opts)))
             })
             .collect();
@@ -225,10 +228,11 @@ fn repair_signs(
                 for dy in -1..=1 {
                     for dx in -1..=1 {
                         let m = idx + glam::IVec3::new(dx, dy, dz);
-                        if m.min_element() >= 0 && m.max_element() < res {
-                            if let Some(w) = active.find_cell(m.as_uvec3()) {
-                                next.push(w as u32);
-                            }
+                        if m.min_element() >= 0
+                            && m.max_element() < res
+                            && let Some(w) = active.find_cell(m.as_uvec3())
+                        {
+                            next.push(w as u32);
                         }
                     }
                 }

@@ -131,7 +131,9 @@ impl TokenSet {
         let levels_ok = !m.levels.is_empty()
             && m.levels.len() <= 8
             && m.levels.windows(2).all(|w| w[0] < w[1])
-            && m.levels.iter().all(|&r| (2..=MAX_RESOLUTION).contains(&r) && m.r_max % r == 0)
+            && m.levels
+                .iter()
+                .all(|&r| (2..=MAX_RESOLUTION).contains(&r) && m.r_max.is_multiple_of(r))
             && m.levels.last() == Some(&m.r_max);
         if !levels_ok {
             return Err(Error::token(format!(

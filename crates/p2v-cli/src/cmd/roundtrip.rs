@@ -3,9 +3,12 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use p2v_core::closest::MeshBvh;
 use p2v_core::io::{self, MeshFormat};
+use p2v_core::metrics::{P2s, p2s_to_mesh, sample_surface};
 use p2v_core::pipeline::{decode, encode};
 use p2v_core::token::SourceInfo;
+use p2v_core::{TokenSet, TriMesh};
 
 use super::{DecodeArgs, EncodeArgs, check_mesh_output, load_mesh, report_mesh};
 use crate::Global;
@@ -62,6 +65,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
             .run("write", || io::write_mesh(&decoded.mesh, out))
             .with_context(|| format!("cannot write {}", out.display()))?;
     }
+    let mut checks = progress.stages();
+    let quality = checks
+        .run("p2s", || point_to_surface(&mesh, &decoded.mesh, &encoded.tokens, dopts.normalized))?;
     progress.finish();
 
     let mut report = Report::default();
@@ -74,11 +80,38 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("pivots_moved", encoded.pivot_stats);
     report.set("field", decoded.field);
     report_mesh(&mut report, "decoded_mesh", &decoded.mesh);
+    report.set("p2s_x1e3", quality);
     if let Some(out) = &args.output {
         report.set("output", out.display().to_string());
     }
     report.timings("encode_timings", &encode_times);
     report.timings("decode_timings", &stages.times);
+    report.timings("check_timings", &checks.times);
     report.print(global);
     Ok(())
+}
+
+/// Exact point-to-surface distances between the input and the decoded mesh in the normalized
+/// frame, ×10³ (SPEC §6), both directions, 20k samples per side.
+fn point_to_surface(
+    input: &TriMesh,
+    decoded: &TriMesh,
+    tokens: &TokenSet,
+    decoded_is_normalized: bool,
+) -> anyhow::Result<serde_json::Value> {
+    const SAMPLES: usize = 20_000;
+    let norm = tokens.meta.normalization;
+    let unit_in = norm.apply(input);
+    let unit_out = if decoded_is_normalized { decoded.clone() } else { norm.apply(decoded) };
+    let one_way = |from: &TriMesh, to: &TriMesh| -> anyhow::Result<P2s> {
+        let samples = sample_surface(from, SAMPLES, 1)?;
+        Ok(p2s_to_mesh(&samples, &MeshBvh::build(to))?)
+    };
+    let (a, b) = (one_way(&unit_in, &unit_out)?, one_way(&unit_out, &unit_in)?);
+    Ok(serde_json::json!({
+        "input_to_decoded_mean": a.mean * 1e3,
+        "input_to_decoded_max": a.max * 1e3,
+        "decoded_to_input_mean": b.mean * 1e3,
+        "decoded_to_input_max": b.max * 1e3,
+    }))
 }
