@@ -264,11 +264,13 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
     match opts.cracks {
         CrackRule::Off => {}
         CrackRule::Grow => {
-            close_cracks(&mut field, opts, |v| ring_value(lifted, &cell_index, grid, v, opts))
+            close_cracks(&mut field, opts, None, |v| ring_value(lifted, &cell_index, grid, v, opts))
         }
         CrackRule::FixSigns => {
-            fix_crack_signs(&mut field);
-            close_cracks(&mut field, opts, |v| ring_value(lifted, &cell_index, grid, v, opts));
+            let touched = fix_crack_signs(&mut field);
+            close_cracks(&mut field, opts, Some(&touched), |v| {
+                ring_value(lifted, &cell_index, grid, v, opts)
+            });
         }
     }
     field
@@ -295,30 +297,43 @@ const FIXED_MAGNITUDE: f32 = ZERO_SNAP;
 /// magnitude [`FIXED_MAGNITUDE`]` · h`. One pass, from the averaged values only: repeating it
 /// would let one wrong vote cascade along a thin part (measured on ADIS16480 at 256), so what
 /// the pass creates or leaves is closed by [`close_cracks`].
-pub fn fix_crack_signs(field: &mut Field) {
+///
+/// Returns the covered cells that touch a changed vertex: the only places a crack can be left.
+pub fn fix_crack_signs(field: &mut Field) -> Vec<usize> {
     let grid = field.grid;
     let res = grid.res() as i32;
     let h = grid.h() as f32;
     let cell_index = CellIndex::new(grid.res(), &field.cells);
-    let mut cracked: Vec<u64> = (0..field.cells.len())
+    let cells = &field.cells;
+    let mut cracked: Vec<u64> = (0..cells.len())
         .into_par_iter()
         .flat_map_iter(|c| {
             let vals = field.cell_vertices[c].map(|v| field.values[v as usize]);
-            let idx = unpack(field.cells[c]).as_ivec3();
+            let idx = unpack(cells[c]).as_ivec3();
+            let cell_index = &cell_index;
             FACES.iter().filter_map(move |(corners, off)| {
                 let neg = corners.iter().filter(|&&k| vals[k] < 0.0).count();
+                if neg == 0 || neg == 4 {
+                    return None;
+                }
                 let n = idx + IVec3::from(*off);
-                ((neg != 0 && neg != 4) && n.min_element() >= 0 && n.max_element() < res)
-                    .then_some(n)
+                if n.min_element() < 0 || n.max_element() >= res {
+                    return None;
+                }
+                // ±z neighbours sit next to the cell in key order: no lookup needed.
+                let covered = match off[2] {
+                    1 => cells.get(c + 1) == Some(&(cells[c] + 1)),
+                    -1 => c > 0 && cells[c - 1] + 1 == cells[c],
+                    _ => cell_index.find(cells, n.as_uvec3()).is_some(),
+                };
+                (!covered).then(|| pack(n.as_uvec3()))
             })
         })
-        .filter(|&n| cell_index.find(&field.cells, n.as_uvec3()).is_none())
-        .map(|n| pack(n.as_uvec3()))
         .collect();
     cracked.sort_unstable();
     cracked.dedup();
     if cracked.is_empty() {
-        return;
+        return Vec::new();
     }
     // Valued corners of each cracked cell, and groups of cells sharing one.
     let corners: Vec<Vec<u32>> = cracked
@@ -367,15 +382,36 @@ pub fn fix_crack_signs(field: &mut Field) {
             }
         }
     }
+    let mut touched: Vec<usize> = (0..field.vertices.len())
+        .filter(|&v| fixed[v])
+        .flat_map(|v| {
+            let idx = unpack(field.vertices[v]);
+            CORNER_OFFSETS
+                .iter()
+                .filter_map(move |o| {
+                    let o = UVec3::from(o.map(u32::from));
+                    if idx.cmplt(o).any() { None } else { Some(idx - o) }
+                })
+                .filter_map(|c| cell_index.find(&field.cells, c))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    touched.sort_unstable();
+    touched.dedup();
+    touched
 }
 
 /// Grows `field` across every sign-changing face that looks at an unmeshed cell (module docs).
 ///
 /// `new_value` gives the value of a grid vertex that no meshed cell touches yet (`None`: no
 /// value can be had there, and the cell that needs it is not added).
+///
+/// Only faces of the cells in `from` (indices into `field.cells`; `None`: all) are checked in
+/// the first round.
 pub fn close_cracks(
     field: &mut Field,
     opts: &FieldOptions,
+    from: Option<&[usize]>,
     new_value: impl Fn(UVec3) -> Option<f32> + Sync,
 ) {
     let grid = field.grid;
@@ -385,12 +421,12 @@ pub fn close_cracks(
     let cell_index = CellIndex::new(grid.res(), &field.cells);
     let mut grown: FxHashSet<u64> = FxHashSet::default();
     let mut new_values: FxHashMap<u64, f32> = FxHashMap::default();
-    let mut frontier: Vec<(u64, [f32; 8])> = field
-        .cells
-        .par_iter()
-        .zip(&field.cell_vertices)
-        .map(|(&c, cv)| (c, cv.map(|v| field.values[v as usize])))
-        .collect();
+    let corners_of =
+        |c: usize| (field.cells[c], field.cell_vertices[c].map(|v| field.values[v as usize]));
+    let mut frontier: Vec<(u64, [f32; 8])> = match from {
+        Some(cells) => cells.iter().map(|&c| corners_of(c)).collect(),
+        None => (0..field.cells.len()).into_par_iter().map(corners_of).collect(),
+    };
     let mut unvalued: FxHashSet<u64> = FxHashSet::default();
 
     loop {

@@ -34,7 +34,7 @@ pub fn grid_sdf_field(active: &ActiveVoxels, bvh: &MeshBvh, winding: &WindingTre
         Some(sign * hit.dist_sq.sqrt())
     };
     let mut field = Field::from_fn(grid, active.keys.clone(), |v| sdf(v).unwrap_or(f32::INFINITY));
-    close_cracks(&mut field, &FieldOptions::default(), sdf);
+    close_cracks(&mut field, &FieldOptions::default(), None, sdf);
     field
 }
 
