@@ -33,6 +33,7 @@
 
 pub mod active;
 pub mod closest;
+pub mod diagnostics;
 pub mod error;
 pub mod field;
 pub mod grid;
