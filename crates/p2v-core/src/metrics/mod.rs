@@ -31,9 +31,9 @@ use crate::closest::MeshBvh;
 use crate::error::{Error, Result};
 use crate::mesh::{Topology, TriMesh};
 
-/// Flipped into [`MetricOptions::seed`] for the candidate's samples, so that a mesh compared
-/// with itself is sampled independently twice (which is what [`sampling_floor`] measures).
-const CANDIDATE_STREAM: u64 = 0xCA1D_0000_0000_0001;
+/// Flipped into [`MetricOptions::seed`] for the second sample of [`sampling_floor`], so that
+/// the mesh is sampled independently twice.
+const FLOOR_STREAM: u64 = 0xCA1D_0000_0000_0001;
 
 /// Flipped into [`MetricOptions::seed`] to pick the EMD subsets, the same indices on both
 /// sides: identical sample sets then give identical subsets and an EMD of 0.
@@ -175,8 +175,14 @@ pub fn compare_point_sets(
     })
 }
 
-/// Samples `opts.samples` points on each mesh (independent streams of `opts.seed`) and
-/// computes [`compare_point_sets`], with the candidate's topology.
+/// Samples `opts.samples` points on each mesh and computes [`compare_point_sets`], the exact
+/// point-to-surface distances both ways and the candidate's topology.
+///
+/// Both meshes are sampled from the same seed (common random numbers), so a mesh compared with
+/// itself scores exactly 0 (CD, EMD) and 1 (F-scores): a metric of a mesh and itself must
+/// vanish. Two different triangulations (a decoded mesh and its input) pick different
+/// triangles from the same random numbers, so their samples are as independent as two seeds
+/// would make them and the point-sampled metrics carry the [`sampling_floor`].
 ///
 /// Both meshes must already be in the normalized frame. Cost: the sampling plus
 /// [`compare_point_sets`] plus a BVH and exact point-to-surface query per side
@@ -186,10 +192,20 @@ pub fn compare_meshes(
     candidate: &TriMesh,
     opts: &MetricOptions,
 ) -> Result<Comparison> {
+    compare_sampled(reference, candidate, opts, opts.seed)
+}
+
+/// [`compare_meshes`] with the candidate sampled from `candidate_seed`.
+fn compare_sampled(
+    reference: &TriMesh,
+    candidate: &TriMesh,
+    opts: &MetricOptions,
+    candidate_seed: u64,
+) -> Result<Comparison> {
     opts.validate()?;
     let (r, c) = rayon::join(
         || sample_surface(reference, opts.samples, opts.seed),
-        || sample_surface(candidate, opts.samples, opts.seed ^ CANDIDATE_STREAM),
+        || sample_surface(candidate, opts.samples, candidate_seed),
     );
     let (r, c) = (r?, c?);
     let mut comparison = compare_point_sets(&r, &c, opts)?;
@@ -218,9 +234,10 @@ pub fn p2s_to_mesh(samples: &[Vec3], bvh: &MeshBvh) -> Result<P2s> {
 /// candidate can score on the point-sampled metrics at `opts.samples` points (SPEC §6: at 100k
 /// points CD-L1 ≈ 2×10⁻³ and F@0.002 ≈ 0.5 on a normalized mesh, whatever the decoder).
 ///
-/// Equal to [`compare_meshes`]`(mesh, mesh, opts)`; same cost.
+/// [`compare_meshes`]`(mesh, mesh, opts)` with the second sample drawn from an independent
+/// stream of `opts.seed`; same cost.
 pub fn sampling_floor(mesh: &TriMesh, opts: &MetricOptions) -> Result<Comparison> {
-    compare_meshes(mesh, mesh, opts)
+    compare_sampled(mesh, mesh, opts, opts.seed ^ FLOOR_STREAM)
 }
 
 #[cfg(test)]
@@ -274,7 +291,9 @@ mod tests {
         }
         assert!(floor.emd > floor.chamfer.l1, "one-to-one matching cannot beat nearest neighbours");
         assert_eq!(floor.topology, Some(mesh.topology()));
-        assert_eq!(floor, compare_meshes(&mesh, &mesh, &opts).expect("compare"));
+        let same = compare_meshes(&mesh, &mesh, &opts).expect("compare");
+        assert_eq!((same.chamfer, same.emd), (Chamfer { l1: 0.0, l2: 0.0 }, 0.0));
+        assert!(same.fscores.iter().all(|f| f.f == 1.0), "{:?}", same.fscores);
     }
 
     #[test]
@@ -314,8 +333,7 @@ mod tests {
         let candidate = reference.map_positions(|p| p * 1.005);
         let t = Instant::now();
         let r = sample_surface(&reference, opts.samples, opts.seed).expect("samples");
-        let c = sample_surface(&candidate, opts.samples, opts.seed ^ CANDIDATE_STREAM)
-            .expect("samples");
+        let c = sample_surface(&candidate, opts.samples, opts.seed).expect("samples");
         let sampling = t.elapsed();
         let t = Instant::now();
         let nn = NnDistances::compute(&r, &c).expect("distances");
