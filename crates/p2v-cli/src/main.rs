@@ -24,7 +24,10 @@ Examples:
   p2v roundtrip                                 encode + decode the bundled mesh, print a report
   p2v encode bunny.obj -o bunny.p2v --preset pivot-256
   p2v decode bunny.p2v -o bunny.glb
-  p2v info bunny.p2v";
+  p2v info bunny.p2v
+  p2v eval bunny.obj bunny.glb                  metrics between two meshes (x10^3)
+  p2v analyze fandisk.obj --res 64,128,256      ambiguous voxels per resolution
+  p2v report meshes/ --presets pivot-128,pivot-256,grid-sdf-256 -o report/";
 
 /// Options every command takes.
 #[derive(Debug, clap::Args)]
@@ -46,6 +49,9 @@ enum Command {
     Decode(cmd::decode::Args),
     Roundtrip(cmd::roundtrip::Args),
     Info(cmd::info::Args),
+    Eval(cmd::eval::Args),
+    Analyze(cmd::analyze::Args),
+    Report(cmd::report::Args),
 }
 
 fn main() -> ExitCode {
@@ -69,5 +75,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Decode(a) => cmd::decode::run(a, &cli.global),
         Command::Roundtrip(a) => cmd::roundtrip::run(a, &cli.global),
         Command::Info(a) => cmd::info::run(a, &cli.global),
+        Command::Eval(a) => cmd::eval::run(a, &cli.global),
+        Command::Analyze(a) => cmd::analyze::run(a, &cli.global),
+        Command::Report(a) => cmd::report::run(a, &cli.global),
     }
 }

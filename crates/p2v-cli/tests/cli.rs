@@ -146,3 +146,130 @@ fn bundled_roundtrip_and_info_work() {
     assert_eq!(info["cleaned"]["triangles"], 5856);
     assert_eq!(info["cleaned"]["watertight"], true);
 }
+
+#[test]
+fn eval_of_a_mesh_against_itself_is_perfect_and_shows_the_floor() {
+    let spot = meshes().join("spot.obj");
+    let res =
+        p2v(&["eval", s(&spot), s(&spot), "--samples", "20000", "--emd-points", "512", "--json"]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
+    let m = &r["metrics"];
+    for key in ["cd_l1_e3", "cd_l2_e3", "emd_e3"] {
+        assert_eq!(m[key], 0.0, "{key}: {r}");
+    }
+    let fs = m["fscores"].as_array().expect("fscores");
+    assert_eq!(fs.len(), 3);
+    assert!(fs.iter().all(|f| f["f"] == 1.0), "{r}");
+    // Two independent samples of 20,000 points on Spot: CD-L1 of a few 10⁻³ (×10³: a few).
+    let floor = r["floor"]["cd_l1_e3"].as_f64().expect("floor");
+    assert!(floor > 1.0 && floor < 20.0, "{r}");
+
+    let bad = p2v(&["eval", s(&spot), s(&meshes().join("MANIFEST.md"))]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).starts_with("error: "));
+}
+
+#[test]
+fn analyze_gives_shares_per_resolution() {
+    let fandisk = meshes().join("fandisk.obj");
+    let res = p2v(&["analyze", s(&fandisk), "--res", "32,64", "--json"]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
+    let mut any = Vec::new();
+    for key in ["res_32", "res_64"] {
+        let e = &r[key];
+        assert!(e["active_voxels"].as_u64().is_some_and(|n| n > 0), "{r}");
+        for share in ["topo_c_pct", "high_curv_pct", "any_pct"] {
+            let v = e[share].as_f64().expect("share");
+            assert!((0.0..=100.0).contains(&v), "{key} {share}: {v}");
+        }
+        any.push(e["any_pct"].as_f64().expect("any"));
+    }
+    // Fandisk's sharp edges flag voxels at every resolution, fewer of them on a finer grid.
+    assert!(any[1] > 0.0 && any[1] < any[0], "{any:?}");
+}
+
+/// A report on a small folder: two watertight meshes, a garbage file, an open mesh and a file
+/// that is no mesh at all.
+#[test]
+fn report_runs_to_the_end_and_lists_what_it_skipped() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let input = dir.path().join("meshes");
+    std::fs::create_dir(&input).expect("mkdir");
+    for name in ["spot.obj", "Duck.glb", "suzanne.obj"] {
+        std::fs::copy(meshes().join(name), input.join(name)).expect("copy");
+    }
+    std::fs::write(input.join("garbage.stl"), b"solid x\nfacet normal oops\n").expect("write");
+    std::fs::write(input.join("notes.txt"), b"not a mesh").expect("write");
+    let out = dir.path().join("report");
+    let res = p2v(&[
+        "report",
+        s(&input),
+        "--presets",
+        "pivot-32,pivot-64,grid-sdf-64",
+        "--analyze-res",
+        "16,32",
+        "--samples",
+        "5000",
+        "--emd-points",
+        "256",
+        "-o",
+        s(&out),
+        "--json",
+    ]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let stdout: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json stdout");
+    assert_eq!(stdout["evaluated"], serde_json::json!(["Duck.glb", "spot.obj"]), "{stdout}");
+
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("results.json"))
+            .expect("parseable json");
+    let skipped: Vec<(String, String)> = json["skipped"]
+        .as_array()
+        .expect("skipped")
+        .iter()
+        .map(|s| {
+            (s["file"].as_str().unwrap_or("").into(), s["reason"].as_str().unwrap_or("").into())
+        })
+        .collect();
+    let reason =
+        |file: &str| skipped.iter().find(|s| s.0 == file).map(|s| s.1.clone()).unwrap_or_default();
+    assert_eq!(skipped.len(), 3, "{skipped:?}");
+    assert!(reason("garbage.stl").starts_with("cannot read"), "{skipped:?}");
+    assert!(reason("suzanne.obj").starts_with("not watertight"), "{skipped:?}");
+    assert!(reason("notes.txt").starts_with("not a mesh file"), "{skipped:?}");
+    assert_eq!(json["failures"], serde_json::json!([]));
+
+    let mut csv = csv::Reader::from_path(out.join("results.csv")).expect("results.csv");
+    let header = csv.headers().expect("header").clone();
+    let col = |name: &str| header.iter().position(|h| h == name).expect(name);
+    let rows: Vec<csv::StringRecord> = csv.records().map(|r| r.expect("row")).collect();
+    assert_eq!(rows.len(), 2 * 3, "two meshes, three presets");
+    for r in &rows {
+        assert_eq!(r[col("boundary_edges")].parse::<u64>().expect("int"), 0, "{r:?}");
+        let p2s: f64 = r[col("p2s_mean_e3")].parse().expect("float");
+        let floor: f64 = r[col("floor_cd_l1_e3")].parse().expect("float");
+        assert!(p2s > 0.0 && floor > 0.0, "{r:?}");
+        assert!(r[col("tokens")].parse::<u64>().expect("int") > 0);
+    }
+    let artifacts = csv::Reader::from_path(out.join("artifacts.csv"))
+        .expect("artifacts.csv")
+        .records()
+        .map(|r| r.expect("row"))
+        .count();
+    assert_eq!(artifacts, 2 * 2, "two meshes, two resolutions");
+    assert_eq!(json["p2s_ratios"].as_array().map(Vec::len), Some(2), "pivot-64 on two meshes");
+
+    for svg in ["tradeoff.svg", "artifacts.svg"] {
+        let text = std::fs::read_to_string(out.join(svg)).expect(svg);
+        let doc = roxmltree::Document::parse(&text).unwrap_or_else(|e| panic!("{svg}: {e}"));
+        assert_eq!(doc.root_element().tag_name().name(), "svg", "{svg}");
+        let marks = doc.descendants().filter(|n| n.has_tag_name("circle")).count();
+        assert!(marks >= 2, "{svg}: {marks} markers");
+    }
+    let md = std::fs::read_to_string(out.join("summary.md")).expect("summary.md");
+    for needle in ["`pivot-64`", "`grid-sdf-64`", "suzanne.obj: not watertight", "tradeoff.svg"] {
+        assert!(md.contains(needle), "summary.md lacks {needle:?}");
+    }
+}

@@ -1,14 +1,18 @@
 //! One module per subcommand, and the option groups and helpers they share.
 
+pub mod analyze;
 pub mod decode;
 pub mod encode;
+pub mod eval;
 pub mod info;
+pub mod report;
 pub mod roundtrip;
 
 use std::path::Path;
 
 use anyhow::Context;
 use p2v_core::field::{Averaging, FieldOptions};
+use p2v_core::metrics::MetricOptions;
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages};
 use p2v_core::{CleanReport, TriMesh, io};
 
@@ -80,6 +84,34 @@ impl DecodeArgs {
                 ..FieldOptions::default()
             },
         }
+    }
+}
+
+/// How to measure (SPEC §6 defaults).
+#[derive(Debug, clap::Args)]
+pub struct MetricArgs {
+    /// Surface samples per mesh.
+    #[arg(long, value_name = "N", default_value_t = MetricOptions::default().samples)]
+    samples: usize,
+    /// Points per side of the earth mover's distance.
+    #[arg(long, value_name = "N", default_value_t = MetricOptions::default().emd_points)]
+    emd_points: usize,
+    /// Seed of the sampling.
+    #[arg(long, default_value_t = MetricOptions::default().seed)]
+    seed: u64,
+}
+
+impl MetricArgs {
+    /// The library options these arguments describe.
+    pub fn options(&self) -> anyhow::Result<MetricOptions> {
+        let opts = MetricOptions {
+            samples: self.samples,
+            emd_points: self.emd_points,
+            seed: self.seed,
+            ..MetricOptions::default()
+        };
+        opts.validate()?;
+        Ok(opts)
     }
 }
 
