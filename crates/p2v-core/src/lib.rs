@@ -14,8 +14,9 @@
 //! ```
 //!
 //! [`pipeline`] runs the steps in order with timings; `closest` (BVH closest point) serves
-//! queries away from the voxels, [`grid_sdf`] is the exact-distance baseline decoder and
-//! `metrics` compares meshes.
+//! queries away from the voxels, [`grid_sdf`] is the exact-distance baseline decoder,
+//! `metrics` compares meshes and [`diagnostics`] flags the voxels where one plane is not enough
+//! (the paper's appendix A).
 //!
 //! ```no_run
 //! use p2v_core::{io, pipeline::{self, Stages}};
