@@ -162,15 +162,16 @@ pub fn write_mesh(mesh: &TriMesh, path: &Path) -> Result<()> {
 /// which replaces `path` only once `f` succeeded and the data is flushed and synced. On any
 /// failure the temporary file is removed and an existing file at `path` is left untouched.
 ///
+/// The temporary file is named `.{file name}.{6 random characters}.tmp`, so that one left by
+/// a killed process can be told apart and removed ([`remove_stale_temp_files`]).
+///
 /// On Unix the new file gets the usual permissions (`0o666` less the umask), not the private
 /// mode of temporary files.
 pub fn write_atomic(path: &Path, f: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
-    let dir = match path.parent() {
-        Some(dir) if !dir.as_os_str().is_empty() => dir,
-        _ => Path::new("."),
-    };
+    let dir = parent_dir(path);
     let mut builder = tempfile::Builder::new();
-    builder.prefix(".p2v-").suffix(".tmp");
+    let prefix = temp_prefix(path);
+    builder.prefix(&prefix).suffix(TEMP_SUFFIX).rand_bytes(TEMP_RANDOM_CHARS);
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
@@ -183,6 +184,55 @@ pub fn write_atomic(path: &Path, f: impl FnOnce(&mut dyn Write) -> Result<()>) -
     tmp.as_file().sync_all().map_err(|e| Error::io(path, e))?;
     tmp.persist(path).map_err(|e| Error::io(path, e.error))?;
     Ok(())
+}
+
+/// Random characters in the name of a temporary file of [`write_atomic`].
+const TEMP_RANDOM_CHARS: usize = 6;
+/// Extension of the temporary files of [`write_atomic`].
+const TEMP_SUFFIX: &str = ".tmp";
+
+/// The directory `path` is in (`.` for a bare file name).
+fn parent_dir(path: &Path) -> &Path {
+    match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir,
+        _ => Path::new("."),
+    }
+}
+
+/// `.{file name}.`: how the temporary files of [`write_atomic`] for `path` begin.
+fn temp_prefix(path: &Path) -> String {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    format!(".{name}.")
+}
+
+/// Removes the temporary files that [`write_atomic`] calls for `path` left behind when their
+/// process was killed before it could clean up (`kill -9`, power loss), and returns how many.
+///
+/// Only call it when no other process is writing `path` at the same time: a temporary file in
+/// use looks the same. A missing directory has nothing to remove.
+pub fn remove_stale_temp_files(path: &Path) -> Result<usize> {
+    let dir = parent_dir(path);
+    let prefix = temp_prefix(path);
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(Error::io(dir, e)),
+    };
+    let mut removed = 0;
+    for entry in entries {
+        let entry = entry.map_err(|e| Error::io(dir, e))?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let ours = name.strip_prefix(&prefix).and_then(|rest| rest.strip_suffix(TEMP_SUFFIX));
+        let is_temp = ours.is_some_and(|random| {
+            random.len() == TEMP_RANDOM_CHARS && random.bytes().all(|b| b.is_ascii_alphanumeric())
+        });
+        if is_temp && entry.file_type().is_ok_and(|t| t.is_file()) {
+            std::fs::remove_file(entry.path()).map_err(|e| Error::io(&entry.path(), e))?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
 }
 
 /// A [`ErrorKind::MeshFormat`] error: `label: what`.
@@ -454,6 +504,40 @@ pub(crate) mod tests {
             .expect("write new");
         assert_eq!(std::fs::read(&path).expect("read new"), b"new");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+    }
+
+    #[test]
+    fn stale_temp_files_of_one_output_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("a.p2v");
+        // The closure notes the temporary file's real name, then fails, so the writer removes
+        // it; planting it again below stands for what a process killed mid-write leaves.
+        let mut left = None;
+        let _ = write_atomic(&path, |w| {
+            w.flush().map_err(|e| Error::io(&path, e))?;
+            left = std::fs::read_dir(dir.path())
+                .expect("dir")
+                .filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .find(|n| n.starts_with(".a.p2v."));
+            Err(Error::token("stop before the rename"))
+        });
+        let left = left.expect("the temporary file exists while writing");
+        let others = [".b.p2v.abc123.tmp", ".a.p2v.toolong1.tmp", "a.p2v", ".a.p2v.abc123.txt"];
+        for name in [&left as &str, ".a.p2v.Zx9q0A.tmp"].iter().chain(&others) {
+            std::fs::write(dir.path().join(name), b"x").expect("plant");
+        }
+        assert_eq!(remove_stale_temp_files(&path).expect("clean"), 2);
+        let mut names: Vec<String> = std::fs::read_dir(dir.path())
+            .expect("dir")
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        let mut want: Vec<String> = others.iter().map(|s| s.to_string()).collect();
+        want.sort();
+        assert_eq!(names, want);
+        assert_eq!(remove_stale_temp_files(&dir.path().join("missing/x.p2v")).expect("none"), 0);
     }
 
     #[test]
