@@ -29,7 +29,22 @@ use crate::mesh::TriMesh;
 use crate::sign::Pseudonormals;
 use crate::winding::WindingTree;
 
-/// How pivots are made feasible. Stored in token files so that decoders know.
+/// How the inside/outside sign of a voxel centre is found (SPEC §2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SignMode {
+    /// The angle-weighted pseudonormal of the closest feature ([`Pseudonormals`]), exact and
+    /// cheap on closed, oriented, non-self-intersecting meshes, with the winding number where
+    /// neighbouring planes contradict it ([`repair_signs`]).
+    #[default]
+    Pseudonormal,
+    /// The generalized winding number of every voxel centre ([`WindingTree`], inside where
+    /// `w ≥ 1/2`): consistent on open, self-intersecting and badly oriented meshes; one
+    /// winding-number query per active voxel.
+    Winding,
+}
+
+/// How pivots are made feasible and signed. Stored in token files so that decoders know.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PivotOptions {
     /// Distance kept from the voxel walls, as a fraction of `h`.
@@ -40,11 +55,20 @@ pub struct PivotOptions {
     pub center_eps: f64,
     /// POCS iterations before the final clamp.
     pub pocs_iterations: u32,
+    /// How signs are found. Token files written before this field existed used
+    /// [`SignMode::Pseudonormal`], which is what a missing field reads as.
+    #[serde(default)]
+    pub sign: SignMode,
 }
 
 impl Default for PivotOptions {
     fn default() -> Self {
-        PivotOptions { wall_eps: 1e-3, center_eps: 1e-2, pocs_iterations: 8 }
+        PivotOptions {
+            wall_eps: 1e-3,
+            center_eps: 1e-2,
+            pocs_iterations: 8,
+            sign: SignMode::Pseudonormal,
+        }
     }
 }
 
@@ -92,8 +116,9 @@ pub struct Pivots {
     pub stats: PivotStats,
 }
 
-/// The pivots of every active voxel of `mesh` (normalized frame), with signs repaired where
-/// the pseudonormal sign contradicts the neighbouring planes ([`repair_signs`]).
+/// The pivots of every active voxel of `mesh` (normalized frame), signed as `opts.sign` says:
+/// by pseudonormals, repaired where they contradict the neighbouring planes
+/// ([`repair_signs`]), or by the winding number throughout.
 pub fn compute_pivots(
     mesh: &TriMesh,
     active: &ActiveVoxels,
@@ -101,11 +126,22 @@ pub fn compute_pivots(
     opts: &PivotOptions,
 ) -> Pivots {
     let grid = active.grid;
+    let winding = (opts.sign == SignMode::Winding).then(|| WindingTree::build(mesh));
     let results: Vec<(Vec3, i8, u8)> = (0..active.len())
         .into_par_iter()
         .map(|v| {
             let hit = active.closest_hit(mesh, v);
-            let s = normals.sign(grid.cell_center(unpack(active.keys[v])).as_vec3(), &hit);
+            let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
+            let s = match &winding {
+                Some(tree) => {
+                    if tree.is_inside(c) {
+                        -1.0
+                    } else {
+                        1.0
+                    }
+                }
+                None => normals.sign(c, &hit),
+            };
             pivot_of(active, normals, &hit, v, s, opts)
         })
         .collect();
@@ -117,7 +153,9 @@ pub fn compute_pivots(
         stats: PivotStats::default(),
     };
     let mut moved: Vec<u8> = results.iter().map(|r| r.2).collect();
-    repair_signs(mesh, active, normals, opts, &mut pivots, &mut moved);
+    if winding.is_none() {
+        repair_signs(mesh, active, normals, opts, &mut pivots, &mut moved);
+    }
     for &m in &moved {
         pivots.stats.moved_outside += usize::from(m & MOVED_OUTSIDE != 0);
         pivots.stats.moved_off_center += usize::from(m & MOVED_OFF_CENTER != 0);
