@@ -39,6 +39,7 @@ pub mod grid;
 pub mod grid_sdf;
 pub mod io;
 pub mod lift;
+pub mod limits;
 pub mod mc;
 pub mod mesh;
 pub mod metrics;
@@ -47,6 +48,7 @@ pub mod pipeline;
 pub mod pivot;
 pub mod sign;
 pub mod token;
+pub mod watertight;
 pub mod winding;
 
 pub use error::{Error, ErrorKind, Result};

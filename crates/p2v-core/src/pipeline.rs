@@ -2,7 +2,7 @@
 //! record.
 //!
 //! ```text
-//! encode: normalize → pseudonormals → active voxels → pivots → tokens
+//! encode: (watertight) → normalize → pseudonormals → active voxels → pivots → tokens
 //! decode: lift → field (+ crack closing) → marching cubes → prune → input frame
 //! ```
 
@@ -16,12 +16,14 @@ use crate::error::{Error, Result};
 use crate::field::{FieldOptions, FieldStats, vertex_field};
 use crate::grid::{Grid, MAX_RESOLUTION};
 use crate::lift::lift;
+use crate::limits::{MemoryLimit, decode_bytes, encode_bytes};
 use crate::mc::{drop_unsupported, sparse_mc};
 use crate::mesh::TriMesh;
 use crate::normalize::{DEFAULT_MARGIN, Normalization};
 use crate::pivot::{PivotOptions, PivotStats, compute_pivots};
 use crate::sign::Pseudonormals;
 use crate::token::{FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet};
+use crate::watertight::{WatertightOptions, make_watertight};
 
 /// A named token layout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -86,8 +88,13 @@ pub struct EncodeOptions {
     pub preset: Preset,
     /// Margin of the normalization, normalized units.
     pub margin: f64,
-    /// Feasibility rules of the pivots.
+    /// Feasibility rules and sign mode of the pivots.
     pub pivot: PivotOptions,
+    /// Convert the mesh into a watertight one first ([`make_watertight`]); recorded in the
+    /// token file's metadata.
+    pub watertight: Option<WatertightOptions>,
+    /// Refuse the work up front when its memory estimate is over this ([`crate::limits`]).
+    pub memory_limit: MemoryLimit,
 }
 
 impl Default for EncodeOptions {
@@ -96,6 +103,8 @@ impl Default for EncodeOptions {
             preset: Preset::default(),
             margin: DEFAULT_MARGIN,
             pivot: PivotOptions::default(),
+            watertight: None,
+            memory_limit: MemoryLimit::default(),
         }
     }
 }
@@ -109,6 +118,8 @@ pub struct DecodeOptions {
     pub normalized: bool,
     /// Field averaging and crack closing.
     pub field: FieldOptions,
+    /// Refuse the work up front when its memory estimate is over this ([`crate::limits`]).
+    pub memory_limit: MemoryLimit,
 }
 
 /// Wall-clock time of one stage.
@@ -163,7 +174,11 @@ pub struct Encoded {
     pub pivot_stats: PivotStats,
 }
 
-/// Encodes a clean mesh (input frame; see [`TriMesh::clean`]) into tokens.
+/// Encodes a clean mesh (input frame; see [`TriMesh::clean`]) into tokens, after converting
+/// it into a watertight one when [`EncodeOptions::watertight`] says so.
+///
+/// Fails with [`crate::ErrorKind::ResourceLimit`] before the work when its memory estimate
+/// ([`crate::limits`]) is over [`EncodeOptions::memory_limit`].
 pub fn encode(
     mesh: &TriMesh,
     opts: &EncodeOptions,
@@ -173,10 +188,27 @@ pub fn encode(
     mesh.validate()?;
     opts.preset.validate()?;
     opts.pivot.validate()?;
-    let (normalization, unit) = stages
-        .run("normalize", || Normalization::fit(mesh, opts.margin).map(|n| (n, n.apply(mesh))))?;
-    let normals = stages.run("pseudonormals", || Pseudonormals::new(&unit));
+    if let Some(w) = &opts.watertight {
+        w.validate()?;
+    }
+    let converted;
+    let mesh = match &opts.watertight {
+        Some(w) => {
+            converted =
+                stages.run("watertight", || make_watertight(mesh, w, opts.memory_limit))?.mesh;
+            &converted
+        }
+        None => mesh,
+    };
     let levels = opts.preset.levels();
+    let normalization = Normalization::fit(mesh, opts.margin)?;
+    let unit_area = mesh.area() * normalization.scale * normalization.scale;
+    opts.memory_limit.check(
+        encode_bytes(unit_area, mesh.triangles.len(), &levels),
+        &format!("encoding {} triangles at {}", mesh.triangles.len(), opts.preset.name()),
+    )?;
+    let unit = stages.run("normalize", || normalization.apply(mesh));
+    let normals = stages.run("pseudonormals", || Pseudonormals::new(&unit));
     let mut pivots = Vec::new();
     let mut active_voxels = Vec::new();
     let mut pivot_stats = PivotStats::default();
@@ -202,6 +234,7 @@ pub fn encode(
             margin: opts.margin,
             normalization,
             pivot: opts.pivot,
+            watertight: opts.watertight,
             source,
             tool_version: env!("CARGO_PKG_VERSION").into(),
         },
@@ -237,6 +270,10 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
     tokens.validate()?;
     let res = opts.res.unwrap_or(tokens.meta.r_max);
     let grid = Grid::new(res)?;
+    opts.memory_limit.check(
+        decode_bytes(&tokens.tokens_per_level(), &tokens.meta.levels, res),
+        &format!("decoding {} tokens at resolution {res}", tokens.len()),
+    )?;
     let lifted = stages.run("lift", || lift(tokens, grid))?;
     if lifted.is_empty() {
         return Err(Error::token("the token file has no usable tokens"));

@@ -23,6 +23,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::grid::MAX_RESOLUTION;
 use crate::normalize::Normalization;
 use crate::pivot::PivotOptions;
+use crate::watertight::WatertightOptions;
 
 /// The token format version this build writes and the only one it reads.
 pub const FORMAT_VERSION: u32 = 1;
@@ -73,8 +74,12 @@ pub struct TokenMeta {
     pub margin: f64,
     /// Input frame → normalized frame.
     pub normalization: Normalization,
-    /// The feasibility rules the pivots were made with.
+    /// The feasibility rules and sign mode the pivots were made with.
     pub pivot: PivotOptions,
+    /// The watertight conversion the mesh went through before encoding, if any (absent in
+    /// files of meshes encoded as they were).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub watertight: Option<WatertightOptions>,
     /// The input file, when known.
     pub source: Option<SourceInfo>,
     /// Version of the tool that wrote the file.
@@ -287,6 +292,7 @@ mod tests {
                 margin: 1.0 / 64.0,
                 normalization: Normalization::identity(),
                 pivot: PivotOptions::default(),
+                watertight: None,
                 source: Some(SourceInfo::of_bytes("x.obj", b"abc")),
                 tool_version: "test".into(),
             },
