@@ -8,6 +8,7 @@ mod report;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use p2v_core::limits::MemoryLimit;
 
 /// Pivot-voxel tokens: a triangle mesh in, compact tokens out, and a watertight mesh back.
 #[derive(Debug, Parser)]
@@ -24,6 +25,8 @@ Examples:
   p2v roundtrip                                 encode + decode the bundled mesh, print a report
   p2v encode bunny.obj -o bunny.p2v --preset pivot-256
   p2v decode bunny.p2v -o bunny.glb
+  p2v watertight teapot.obj -o teapot.closed.glb --res 512
+  p2v batch meshes/ -o tokens/ --preset pivot-256 --jobs 2
   p2v info bunny.p2v";
 
 /// Options every command takes.
@@ -38,6 +41,36 @@ pub struct Global {
     /// No progress display.
     #[arg(long, short, global = true)]
     quiet: bool,
+    /// Refuse work whose memory estimate is over SIZE (e.g. 8G, 512M; default: the memory
+    /// available when the work starts).
+    #[arg(long, global = true, value_name = "SIZE", value_parser = parse_size)]
+    max_memory: Option<u64>,
+}
+
+impl Global {
+    /// The memory limit of `--max-memory`.
+    pub fn memory_limit(&self) -> MemoryLimit {
+        self.max_memory.map_or(MemoryLimit::Available, MemoryLimit::Bytes)
+    }
+}
+
+/// `SIZE` as bytes: a number with an optional K, M, G or T suffix (powers of 1024; `B`, `iB`
+/// and lower case accepted).
+fn parse_size(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let digits = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let (number, unit) = t.split_at(digits);
+    let scale: u64 =
+        match unit.trim().to_ascii_lowercase().trim_end_matches('b').trim_end_matches('i') {
+            "" => 1,
+            "k" => 1 << 10,
+            "m" => 1 << 20,
+            "g" => 1 << 30,
+            "t" => 1 << 40,
+            _ => return Err(format!("{s:?} is not a size such as 512M or 8G")),
+        };
+    let x: f64 = number.parse().map_err(|_| format!("{s:?} is not a size such as 512M or 8G"))?;
+    Ok((x * scale as f64) as u64)
 }
 
 #[derive(Debug, Subcommand)]
@@ -45,6 +78,8 @@ enum Command {
     Encode(cmd::encode::Args),
     Decode(cmd::decode::Args),
     Roundtrip(cmd::roundtrip::Args),
+    Watertight(cmd::watertight::Args),
+    Batch(cmd::batch::Args),
     Info(cmd::info::Args),
 }
 
@@ -68,6 +103,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Encode(a) => cmd::encode::run(a, &cli.global),
         Command::Decode(a) => cmd::decode::run(a, &cli.global),
         Command::Roundtrip(a) => cmd::roundtrip::run(a, &cli.global),
+        Command::Watertight(a) => cmd::watertight::run(a, &cli.global),
+        Command::Batch(a) => cmd::batch::run(a, &cli.global),
         Command::Info(a) => cmd::info::run(a, &cli.global),
     }
 }

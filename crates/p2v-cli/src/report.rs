@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{ProgressBar, ProgressState, ProgressStyle};
 use p2v_core::pipeline::{StageTime, Stages};
 use serde_json::{Map, Value, json};
 
@@ -35,6 +35,44 @@ impl Progress {
     /// A stage runner that shows each stage's name as it starts.
     pub fn stages(&self) -> Stages<'_> {
         Stages::with_observer(move |stage| self.bar.set_message(stage))
+    }
+
+    /// A bar over `len` items on stderr with the rate and the time left, for a command titled
+    /// `title`; hidden as [`Progress::new`] is.
+    pub fn counter(global: &Global, title: &str, len: usize) -> Progress {
+        let bar = if global.quiet || global.json {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(len as u64)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} {per_minute} ETA {eta} {msg}",
+            )
+            .map(|s| {
+                s.with_key("per_minute", |state: &ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = write!(w, "{:.1} files/min", 60.0 * state.per_sec());
+                })
+                .progress_chars("=> ")
+            })
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.set_prefix(title.to_string());
+        bar.enable_steady_tick(Duration::from_millis(500));
+        Progress { bar }
+    }
+
+    /// Counts one item done, with `message` shown after the bar.
+    pub fn advance(&self, message: String) {
+        self.bar.inc(1);
+        self.bar.set_message(message);
+    }
+
+    /// Prints `note` as one line on stderr above the progress display (not with `--quiet`).
+    pub fn note(&self, global: &Global, note: &str) {
+        if !global.quiet {
+            self.bar.suspend(|| eprintln!("note: {note}"));
+        }
     }
 
     /// Removes the spinner.

@@ -3,7 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use p2v_core::{TokenSet, io, pipeline::decode};
+use p2v_core::pipeline::{DecodeOptions, decode};
+use p2v_core::{TokenSet, io};
 
 use super::{DecodeArgs, check_mesh_output, report_mesh};
 use crate::Global;
@@ -24,7 +25,7 @@ pub struct Args {
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     check_mesh_output(&args.output)?;
-    let opts = args.decode.options();
+    let opts = DecodeOptions { memory_limit: global.memory_limit(), ..args.decode.options() };
     let progress = Progress::new(global, "decode");
     let mut stages = progress.stages();
     let tokens = stages.run("read", || TokenSet::read(&args.input))?;

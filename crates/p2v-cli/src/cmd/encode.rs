@@ -12,7 +12,9 @@ use crate::report::{Progress, Report};
 
 /// Encode a mesh (OBJ, glTF/GLB, STL, PLY) into pivot-voxel tokens.
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Example:\n  p2v encode bunny.obj -o bunny.p2v --preset pivot-256")]
+#[command(
+    after_help = "Examples:\n  p2v encode bunny.obj -o bunny.p2v --preset pivot-256\n  p2v encode scan.ply -o scan.p2v --watertight --watertight-res 512"
+)]
 pub struct Args {
     /// Input mesh.
     input: PathBuf,
@@ -24,10 +26,14 @@ pub struct Args {
 }
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
-    let opts = args.encode.options()?;
+    let mut opts = args.encode.options()?;
+    opts.memory_limit = global.memory_limit();
     let progress = Progress::new(global, "encode");
     let mut stages = progress.stages();
     let (mesh, clean) = load_mesh(&args.input, &mut stages)?;
+    if let Some(note) = args.encode.choose_sign(&mesh, &mut opts) {
+        progress.note(global, &format!("{}: {note}", args.input.display()));
+    }
     let source = SourceInfo::of_file(&args.input)?;
     let encoded = encode(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {}", args.input.display()))?;
@@ -42,6 +48,8 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("preset", &encoded.tokens.meta.preset);
     report.set("triangles", mesh.triangles.len());
     report.set("clean", clean);
+    report.set("sign", encoded.tokens.meta.pivot.sign);
+    report.set("watertight", encoded.tokens.meta.watertight);
     report.set("tokens", encoded.tokens.len());
     report.set("pivots_moved", encoded.pivot_stats);
     report.timings("timings", &stages.times);

@@ -1,15 +1,19 @@
 //! One module per subcommand, and the option groups and helpers they share.
 
+pub mod batch;
 pub mod decode;
 pub mod encode;
 pub mod info;
 pub mod roundtrip;
+pub mod watertight;
 
 use std::path::Path;
 
 use anyhow::Context;
 use p2v_core::field::{Averaging, FieldOptions};
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages};
+use p2v_core::pivot::SignMode;
+use p2v_core::watertight::{Components, WatertightOptions};
 use p2v_core::{CleanReport, TriMesh, io};
 
 use crate::report::Report;
@@ -26,10 +30,68 @@ pub struct EncodeArgs {
     /// Free space around the mesh in the unit cube, in normalized units (default 1/64).
     #[arg(long, value_name = "M")]
     margin: Option<f64>,
+    /// Inside/outside signs: pseudonormal (exact on watertight meshes) or winding (generalized
+    /// winding number, for open or self-intersecting meshes). Default: pseudonormal for
+    /// watertight meshes, winding for the others.
+    #[arg(long, value_enum, value_name = "MODE")]
+    sign: Option<SignArg>,
+    /// Convert the mesh into a watertight one first (as `p2v watertight` does).
+    #[arg(long)]
+    watertight: bool,
+    #[command(flatten)]
+    conversion: ConversionArgs,
+}
+
+/// The sign modes on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SignArg {
+    /// Angle-weighted pseudonormals, repaired by the winding number where neighbours disagree.
+    Pseudonormal,
+    /// The generalized winding number of every voxel centre.
+    Winding,
+}
+
+impl From<SignArg> for SignMode {
+    fn from(s: SignArg) -> SignMode {
+        match s {
+            SignArg::Pseudonormal => SignMode::Pseudonormal,
+            SignArg::Winding => SignMode::Winding,
+        }
+    }
+}
+
+/// How `--watertight` converts a mesh before encoding.
+#[derive(Debug, clap::Args)]
+pub struct ConversionArgs {
+    /// Grid resolution of the watertight conversion (default: the tokens' finest level).
+    #[arg(long, value_name = "R")]
+    watertight_res: Option<u32>,
+    /// Distance of the converted surface from the input, in voxels of the conversion grid
+    /// (default 1.5: thinner parts would not decode closed).
+    #[arg(long, value_name = "VOXELS")]
+    watertight_offset: Option<f64>,
+    /// Keep every component of the converted surface, not only the largest.
+    #[arg(long)]
+    all_components: bool,
+}
+
+impl ConversionArgs {
+    /// The library options these arguments describe, for tokens whose finest level is `r_max`.
+    pub fn options(&self, r_max: u32) -> anyhow::Result<WatertightOptions> {
+        let base = WatertightOptions::for_tokens(r_max);
+        let opts = WatertightOptions {
+            res: self.watertight_res.unwrap_or(base.res),
+            offset: self.watertight_offset.unwrap_or(base.offset),
+            components: if self.all_components { Components::All } else { Components::Largest },
+        };
+        opts.validate()?;
+        Ok(opts)
+    }
 }
 
 impl EncodeArgs {
-    /// The library options these arguments describe.
+    /// The library options these arguments describe; the sign mode is the library's default
+    /// until [`EncodeArgs::choose_sign`] has seen the mesh.
     pub fn options(&self) -> anyhow::Result<EncodeOptions> {
         let preset = match self.res {
             Some(res) => {
@@ -43,7 +105,45 @@ impl EncodeArgs {
         if let Some(m) = self.margin {
             opts.margin = m;
         }
+        if let Some(sign) = self.sign {
+            opts.pivot.sign = sign.into();
+        }
+        if self.watertight {
+            let r_max = preset.levels().last().copied().unwrap_or_default();
+            opts.watertight = Some(self.conversion.options(r_max)?);
+        }
         Ok(opts)
+    }
+
+    /// Whether `--sign` was given.
+    pub fn sign_given(&self) -> bool {
+        self.sign.is_some()
+    }
+
+    /// The safe sign mode for `mesh` when `--sign` was not given: a mesh that is not watertight
+    /// (and is not converted) gets winding-number signs, since the pseudonormal sign is only
+    /// exact on closed, oriented meshes. Returns the one-line note to tell the user, if any.
+    ///
+    /// Winding signs rather than a conversion: `--watertight` changes the geometry (offset,
+    /// filled cavities, dropped parts) and stays the user's choice. Measured at 256 on the
+    /// shared open meshes, winding signs left fewer boundary edges in the decode than
+    /// pseudonormals (woody 74 vs 1150, teapot 594 vs 1430, bunny 683 vs 955) or about as many,
+    /// for 2–4× the encode time; only a conversion makes such a decode closed.
+    pub fn choose_sign(&self, mesh: &TriMesh, opts: &mut EncodeOptions) -> Option<String> {
+        if self.sign.is_some() || opts.watertight.is_some() {
+            return None;
+        }
+        let topo = mesh.topology();
+        if topo.is_watertight() && topo.misoriented_edges == 0 {
+            return None;
+        }
+        opts.pivot.sign = SignMode::Winding;
+        Some(format!(
+            "not watertight ({} boundary, {} non-manifold, {} misoriented edges): using \
+             winding-number signs (--sign winding); the decode keeps the mesh's holes, \
+             --watertight closes it first",
+            topo.boundary_edges, topo.non_manifold_edges, topo.misoriented_edges
+        ))
     }
 }
 
@@ -79,6 +179,7 @@ impl DecodeArgs {
                 close_cracks: !self.no_crack_closing,
                 ..FieldOptions::default()
             },
+            ..DecodeOptions::default()
         }
     }
 }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use p2v_core::io::{self, MeshFormat};
-use p2v_core::pipeline::{decode, encode};
+use p2v_core::pipeline::{DecodeOptions, decode, encode};
 use p2v_core::token::SourceInfo;
 
 use super::{DecodeArgs, EncodeArgs, check_mesh_output, load_mesh, report_mesh};
@@ -36,8 +36,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     if let Some(out) = &args.output {
         check_mesh_output(out)?;
     }
-    let opts = args.encode.options()?;
-    let dopts = args.decode.options();
+    let mut opts = args.encode.options()?;
+    opts.memory_limit = global.memory_limit();
+    let dopts = DecodeOptions { memory_limit: global.memory_limit(), ..args.decode.options() };
     let progress = Progress::new(global, "roundtrip");
     let mut stages = progress.stages();
     let (mesh, clean, source) = match &args.input {
@@ -52,6 +53,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         }
     };
     let name = source.name.clone();
+    if let Some(note) = args.encode.choose_sign(&mesh, &mut opts) {
+        progress.note(global, &format!("{name}: {note}"));
+    }
     let encoded = encode(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {name}"))?;
     let encode_times = std::mem::take(&mut stages.times);
