@@ -3,3 +3,4 @@
 mod decode_quality;
 mod loading;
 mod planes;
+mod sign;

@@ -1,5 +1,8 @@
 //! The `p2v` binary end to end: bad input fails cleanly, output is deterministic, the bundled
-//! roundtrip works.
+//! roundtrip works; `batch`, `watertight` and the sign choice in [`batch`].
+
+#[path = "cli/batch.rs"]
+mod batch;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
