@@ -203,7 +203,10 @@ mod tests {
         // Two levels need more than the finer alone, less than twice.
         let two = encode_bytes(1.0, 1000, &[256, 512]);
         assert!(two > e(1.0, 512) && two < 2.0 * e(1.0, 512));
-        assert!(decode_bytes(&[1000], &[256], 512) > 7.9 * decode_bytes(&[1000], &[256], 256));
+        // Enough tokens that the cells, not the per-row tables, dominate.
+        assert!(
+            decode_bytes(&[1_000_000], &[256], 512) > 7.9 * decode_bytes(&[1_000_000], &[256], 256)
+        );
         assert!(available_memory().is_none_or(|b| b > 0));
         assert_eq!(human_bytes(512.0), "512 B");
         assert_eq!(human_bytes(1.5 * 1024.0 * 1024.0), "1.5 MiB");
