@@ -6,10 +6,13 @@
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use p2v_benches::mesh_name;
 use p2v_core::active::ActiveVoxels;
+use p2v_core::closest::MeshBvh;
+use p2v_core::diagnostics::{DiagnosticOptions, ambiguity};
 use p2v_core::field::{FieldOptions, vertex_field};
 use p2v_core::grid::Grid;
 use p2v_core::lift::lift;
 use p2v_core::mc::sparse_mc;
+use p2v_core::metrics::{MetricOptions, compare_meshes};
 use p2v_core::normalize::{DEFAULT_MARGIN, Normalization};
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
 use p2v_core::pivot::{PivotOptions, compute_pivots};
@@ -64,5 +67,32 @@ fn stages(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, stages);
+/// The evaluation at SPEC §6 sizes: metrics between the input and its pivot-256 decode (100k
+/// samples per side), and the ambiguity diagnostics at 256.
+fn evaluation(c: &mut Criterion) {
+    let name = mesh_name();
+    let mesh = load(&name);
+    let unit = Normalization::fit(&mesh, DEFAULT_MARGIN).expect("fit").apply(&mesh);
+    let opts = EncodeOptions { preset: Preset::Pivot { res: 256 }, ..EncodeOptions::default() };
+    let tokens = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
+    let dopts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
+    let decoded = decode(&tokens, &dopts, &mut Stages::default()).expect("decode").mesh;
+    let mut g = c.benchmark_group(format!("evaluate/{name}"));
+    g.sample_size(10);
+    let metrics = MetricOptions::default();
+    g.bench_with_input(BenchmarkId::new("compare_meshes", metrics.samples), &metrics, |b, m| {
+        b.iter(|| compare_meshes(&unit, &decoded, m).expect("metrics"))
+    });
+    let grid = Grid::new(256).expect("grid");
+    let active = ActiveVoxels::find(&unit, grid);
+    let (bvh, normals) = (MeshBvh::build(&unit), Pseudonormals::new(&unit));
+    g.bench_with_input(BenchmarkId::new("diagnostics", 256), &active, |b, active| {
+        b.iter(|| {
+            ambiguity(&unit, active, &bvh, &normals, &DiagnosticOptions::default()).expect("flags")
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, stages, evaluation);
 criterion_main!(benches);

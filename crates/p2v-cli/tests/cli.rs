@@ -256,8 +256,9 @@ fn report_runs_to_the_end_and_lists_what_it_skipped() {
     let artifacts = csv::Reader::from_path(out.join("artifacts.csv"))
         .expect("artifacts.csv")
         .records()
-        .map(|r| r.expect("row"))
-        .count();
+        .collect::<Result<Vec<_>, _>>()
+        .expect("parseable rows")
+        .len();
     assert_eq!(artifacts, 2 * 2, "two meshes, two resolutions");
     assert_eq!(json["p2s_ratios"].as_array().map(Vec::len), Some(2), "pivot-64 on two meshes");
 

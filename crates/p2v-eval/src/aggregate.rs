@@ -39,6 +39,8 @@ pub struct PresetSummary {
     pub floor_cd_l1_e3: f64,
     /// Mean floor F-score at the first threshold of the same meshes.
     pub floor_f: f64,
+    /// Mean floor EMD ×10³ of the same meshes.
+    pub floor_emd_e3: f64,
     /// Boundary edges, summed over the meshes. Best: 0.
     pub boundary_edges: usize,
     /// Non-manifold edges, summed over the meshes. Best: 0.
@@ -92,6 +94,7 @@ impl PresetSummary {
                     p2s_max_e3: m(|r| r.scores.p2s_max_e3),
                     floor_cd_l1_e3: mean(floors.iter().map(|f| f.floor.cd_l1_e3)),
                     floor_f: mean(floors.iter().map(|f| f.floor.f_first())),
+                    floor_emd_e3: mean(floors.iter().map(|f| f.floor.emd_e3)),
                     boundary_edges: rows.iter().map(|r| r.topology.boundary_edges).sum(),
                     non_manifold_edges: rows.iter().map(|r| r.topology.non_manifold_edges).sum(),
                     watertight: rows.iter().filter(|r| r.topology.is_watertight()).count(),

@@ -74,7 +74,7 @@ impl ReportOptions {
 /// What the progress observer hears.
 #[derive(Debug, Clone, Copy)]
 pub enum Event<'a> {
-    /// A step of a mesh finished (`step` is a preset name or `"floor"`).
+    /// A step of a mesh finished (`step` is a preset name or `"floor + diagnostics"`).
     Done {
         /// The mesh's file name.
         mesh: &'a str,
@@ -275,7 +275,7 @@ fn evaluate_file(
         (Ok(f), Ok(a)) => (f, a),
         (Err(e), _) | (_, Err(e)) => return skip(format!("cannot measure: {}", one_line(&e))),
     };
-    observer(Event::Done { mesh: &file, step: "floor" });
+    observer(Event::Done { mesh: &file, step: "floor + diagnostics" });
     let info = MeshInfo {
         file: file.clone(),
         triangles: mesh.triangles.len(),

@@ -53,7 +53,7 @@ pub fn summary(report: &DatasetReport) -> String {
         "All metrics in the input's normalized frame (longest side {:.4}): CD-L1, CD-L2, EMD and \
          p2s **×10³**; {} samples per mesh (seed {:#x}), EMD on {} points per side, F-score at \
          τ = {}. *Floor*: the input against an independent resample of itself, the best that \
-         CD and F can show at this sample count; compare decoders with **p2s** (exact \
+         CD, EMD and F can show at these sample counts; compare decoders with **p2s** (exact \
          point-to-surface distance, mean of both directions), which has no floor. *Num*: \
          primitives stored (pivot tokens of 4 numbers, or SDF values of 1 for `grid-sdf`). \
          Times are wall clock{}.\n",
@@ -83,6 +83,7 @@ pub fn summary(report: &DatasetReport) -> String {
         ("p2s max ↓".into(), |s| f4(s.p2s_max_e3)),
         ("floor CD-L1".into(), |s| f4(s.floor_cd_l1_e3)),
         (format!("floor F@{tau0}"), |s| f4(s.floor_f)),
+        ("floor EMD".into(), |s| f4(s.floor_emd_e3)),
         ("boundary edges ↓".into(), |s| s.boundary_edges.to_string()),
         ("non-manifold edges ↓".into(), |s| s.non_manifold_edges.to_string()),
         ("watertight".into(), |s| format!("{}/{}", s.watertight, s.meshes)),
