@@ -5,6 +5,9 @@
 //!   sampling floor as a grey line on the CD and F panels;
 //! - `artifacts.svg` (its figure 10): TopoC, HighCurv and either, in percent of the active
 //!   voxels pooled over the meshes, against the resolution (log).
+//!
+//! Log axes are drawn as linear axes over the logarithm with labels in the original units:
+//! plotters' own log axis labels every minor tick, which crowds them.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -40,17 +43,41 @@ fn color(kind: PresetKind) -> RGBColor {
     }
 }
 
-/// One panel of the trade-off figure.
+/// `x` with two significant digits and a k/M suffix: the labels of a log axis.
+fn count_label(x: f64) -> String {
+    let (v, suffix) = if x >= 1e6 {
+        (x / 1e6, "M")
+    } else if x >= 1e3 {
+        (x / 1e3, "k")
+    } else {
+        (x, "")
+    };
+    let digits = if v >= 10.0 { 0 } else { 1 };
+    format!("{v:.digits$}{suffix}")
+}
+
+/// The x coordinate of a preset: log10 of its primitives. The axis is drawn linear in this
+/// coordinate with labels in counts, which keeps the labels readable where plotters' log axis
+/// crowds them.
+fn log_tokens(s: &PresetSummary) -> f64 {
+    s.tokens.max(1.0).log10()
+}
+
+/// One panel of the trade-off figure; the legend goes where the better values are not.
 fn tradeoff_panel(
     area: &DrawingArea<SVGBackend<'_>, Shift>,
     summary: &[PresetSummary],
     title: &str,
     metric: fn(&PresetSummary) -> f64,
     floor: Option<f64>,
+    higher_is_better: bool,
 ) -> Result<()> {
     let err = |e| draw_error(title, e);
-    let xs = summary.iter().map(|s| s.tokens.max(1.0));
-    let (x_lo, x_hi) = xs.fold((f64::INFINITY, 0.0f64), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    let (x_lo, x_hi) = summary
+        .iter()
+        .map(log_tokens)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
+    let x_range = padded(x_lo, x_hi, 0.2);
     let ys: Vec<f64> = summary.iter().map(metric).chain(floor).collect();
     let (y_lo, y_hi) =
         ys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &y| (lo.min(y), hi.max(y)));
@@ -59,18 +86,24 @@ fn tradeoff_panel(
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(64)
-        .build_cartesian_2d((x_lo / 2.0..x_hi * 2.0).log_scale(), padded(y_lo, y_hi, 0.15))
+        .build_cartesian_2d(x_range.clone(), padded(y_lo, y_hi, 0.15))
         .map_err(err)?;
     chart
         .configure_mesh()
-        .x_desc("primitives per mesh (log)")
+        .x_desc("primitives per mesh (log scale)")
         .y_desc(title)
+        .x_labels(6)
+        .x_label_formatter(&|x| count_label(10f64.powf(*x)))
+        .max_light_lines(2)
         .label_style((FONT, 12))
         .draw()
         .map_err(err)?;
     if let Some(f) = floor {
         chart
-            .draw_series(LineSeries::new([(x_lo / 2.0, f), (x_hi * 2.0, f)], FLOOR.stroke_width(2)))
+            .draw_series(LineSeries::new(
+                [(x_range.start, f), (x_range.end, f)],
+                FLOOR.stroke_width(2),
+            ))
             .map_err(err)?
             .label("sampling floor")
             .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], FLOOR.stroke_width(2)));
@@ -79,13 +112,13 @@ fn tradeoff_panel(
         summary.iter().filter(|s| s.kind == PresetKind::Pivot).collect();
     pivots.sort_by_key(|s| s.res);
     chart
-        .draw_series(LineSeries::new(pivots.iter().map(|s| (s.tokens.max(1.0), metric(s))), PIVOT))
+        .draw_series(LineSeries::new(pivots.iter().map(|s| (log_tokens(s), metric(s))), PIVOT))
         .map_err(err)?;
     for kind in [PresetKind::Pivot, PresetKind::GridSdf, PresetKind::Pyramid] {
         let of_kind: Vec<((f64, f64), String)> = summary
             .iter()
             .filter(|s| s.kind == kind)
-            .map(|s| ((s.tokens.max(1.0), metric(s)), s.preset.clone()))
+            .map(|s| ((log_tokens(s), metric(s)), s.preset.clone()))
             .collect();
         if of_kind.is_empty() {
             continue;
@@ -121,7 +154,11 @@ fn tradeoff_panel(
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .label_font((FONT, 12))
-        .position(SeriesLabelPosition::UpperRight)
+        .position(if higher_is_better {
+            SeriesLabelPosition::LowerRight
+        } else {
+            SeriesLabelPosition::UpperRight
+        })
         .draw()
         .map_err(err)?;
     Ok(())
@@ -142,8 +179,8 @@ pub fn tradeoff(report: &DatasetReport) -> Result<String> {
             let floor_cd = s.iter().map(|p| p.floor_cd_l1_e3).sum::<f64>() / s.len() as f64;
             let floor_f = s.iter().map(|p| p.floor_f).sum::<f64>() / s.len() as f64;
             let tau = report.options.metrics.taus.first().copied().unwrap_or_default();
-            tradeoff_panel(&panels[0], s, "p2s mean ×10³ ↓", |p| p.p2s_mean_e3, None)?;
-            tradeoff_panel(&panels[1], s, "CD-L1 ×10³ ↓", |p| p.cd_l1_e3, Some(floor_cd))?;
+            tradeoff_panel(&panels[0], s, "p2s mean ×10³ ↓", |p| p.p2s_mean_e3, None, false)?;
+            tradeoff_panel(&panels[1], s, "CD-L1 ×10³ ↓", |p| p.cd_l1_e3, Some(floor_cd), false)?;
             let f_title = format!("F-score@{tau} ↑");
             tradeoff_panel(
                 &panels[2],
@@ -151,6 +188,7 @@ pub fn tradeoff(report: &DatasetReport) -> Result<String> {
                 &f_title,
                 |p| p.fscores.first().copied().unwrap_or_default(),
                 Some(floor_f),
+                true,
             )?;
         }
         root.present().map_err(|e| draw_error("tradeoff.svg", e))?;
@@ -169,20 +207,25 @@ pub fn artifacts(report: &DatasetReport) -> Result<String> {
         if a.is_empty() || a.iter().all(|s| s.meshes == 0) {
             root.draw(&Text::new("no diagnostics", (40, 40), (FONT, 18))).map_err(err)?;
         } else {
-            let r_lo = a.iter().map(|s| f64::from(s.res)).fold(f64::INFINITY, f64::min);
-            let r_hi = a.iter().map(|s| f64::from(s.res)).fold(0.0, f64::max);
+            // x = log2(resolution), drawn linear with the resolutions as labels.
+            let log_res = |s: &crate::aggregate::ArtifactSummary| f64::from(s.res).log2();
+            let r_lo = a.iter().map(log_res).fold(f64::INFINITY, f64::min);
+            let r_hi = a.iter().map(log_res).fold(f64::NEG_INFINITY, f64::max);
             let y_hi = a.iter().map(|s| 100.0 * s.pooled.any).fold(0.0, f64::max).max(1.0);
             let mut chart = ChartBuilder::on(&root)
                 .caption("Ambiguous voxels against resolution", (FONT, 18))
                 .margin(12)
                 .x_label_area_size(40)
                 .y_label_area_size(56)
-                .build_cartesian_2d((r_lo / 1.5..r_hi * 1.5).log_scale(), 0.0..y_hi * 1.1)
+                .build_cartesian_2d((r_lo - 0.4)..(r_hi + 0.4), 0.0..y_hi * 1.1)
                 .map_err(err)?;
             chart
                 .configure_mesh()
-                .x_desc("resolution (log)")
+                .x_desc("resolution (log scale)")
                 .y_desc("% of active voxels")
+                .x_labels(((r_hi - r_lo).round() as usize + 2).max(2))
+                .x_label_formatter(&|x| format!("{:.0}", 2f64.powf(*x)))
+                .max_light_lines(1)
                 .label_style((FONT, 12))
                 .draw()
                 .map_err(err)?;
@@ -194,7 +237,7 @@ pub fn artifacts(report: &DatasetReport) -> Result<String> {
             ];
             for (name, c, pick) in series {
                 let pts: Vec<(f64, f64)> =
-                    a.iter().map(|s| (f64::from(s.res), 100.0 * pick(s))).collect();
+                    a.iter().map(|s| (log_res(s), 100.0 * pick(s))).collect();
                 chart
                     .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
                     .map_err(err)?
