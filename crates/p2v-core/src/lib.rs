@@ -41,6 +41,7 @@ pub mod grid;
 pub mod grid_sdf;
 pub mod io;
 pub mod lift;
+pub mod limits;
 pub mod mc;
 pub mod mesh;
 pub mod metrics;
@@ -49,6 +50,7 @@ pub mod pipeline;
 pub mod pivot;
 pub mod sign;
 pub mod token;
+pub mod watertight;
 pub mod winding;
 
 pub use error::{Error, ErrorKind, Result};
