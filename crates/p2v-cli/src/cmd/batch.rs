@@ -11,6 +11,8 @@
 //!   (SHA-256) with the same options is kept and not redone. Every output is written to a
 //!   temporary file and renamed, and the temporary files a killed run left behind for this
 //!   shard's outputs are removed, so no partial file survives a `kill -9`.
+//! - **`--check`** decodes each new token file and fails the input when the decode is not
+//!   watertight, so that a dataset holds only tokens that decode closed.
 //! - **Failures** never stop the other files (a panic included); each is one JSON line of
 //!   `failures.jsonl` (`failures-K-of-N.jsonl` for a shard), rewritten at the end of every run,
 //!   and the exit code is non-zero when any file failed.
@@ -28,7 +30,7 @@ use std::time::Instant;
 use anyhow::Context;
 use p2v_core::io::{self, MeshFormat};
 use p2v_core::limits::MemoryLimit;
-use p2v_core::pipeline::{EncodeOptions, Stages, encode};
+use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Stages, decode, encode};
 use p2v_core::pivot::PivotOptions;
 use p2v_core::token::SourceInfo;
 use p2v_core::{Error, TokenSet};
@@ -61,7 +63,23 @@ pub struct Args {
     /// the sorted list.
     #[arg(long, value_name = "K/N")]
     shard: Option<Shard>,
+    /// Decode every new token file and fail the input (writing nothing) when the decode is not
+    /// watertight.
+    #[arg(long)]
+    check: bool,
 }
+
+/// Why `--check` failed a file.
+#[derive(Debug)]
+struct CheckFailed(String);
+
+impl std::fmt::Display for CheckFailed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for CheckFailed {}
 
 /// One of `count` deterministic parts of the input list.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -128,7 +146,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(item) = items.get(i) else { break };
-                    let outcome = process_guarded(item, &args.encode, &opts, &limit);
+                    let outcome = process_guarded(item, &args, &opts, &limit);
                     if matches!(outcome, Outcome::Failed { .. }) {
                         failed.fetch_add(1, Ordering::Relaxed);
                     }
@@ -210,19 +228,17 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
 }
 
 /// [`process`] with every error and panic turned into [`Outcome::Failed`].
-fn process_guarded(
-    item: &Item,
-    args: &EncodeArgs,
-    opts: &EncodeOptions,
-    limit: &MemoryLimit,
-) -> Outcome {
+fn process_guarded(item: &Item, args: &Args, opts: &EncodeOptions, limit: &MemoryLimit) -> Outcome {
     match catch_unwind(AssertUnwindSafe(|| process(item, args, opts, limit))) {
         Ok(Ok(outcome)) => outcome,
         Ok(Err(e)) => Outcome::Failed {
-            kind: e
-                .chain()
-                .find_map(|c| c.downcast_ref::<Error>())
-                .map_or_else(|| "other".to_string(), |e| e.kind().to_string()),
+            kind: if e.downcast_ref::<CheckFailed>().is_some() {
+                "decode not watertight".to_string()
+            } else {
+                e.chain()
+                    .find_map(|c| c.downcast_ref::<Error>())
+                    .map_or_else(|| "other".to_string(), |e| e.kind().to_string())
+            },
             error: format!("{e:#}"),
         },
         Err(payload) => Outcome::Failed {
@@ -242,21 +258,34 @@ fn process_guarded(
 /// Encodes one input unless its output is up to date.
 fn process(
     item: &Item,
-    args: &EncodeArgs,
+    args: &Args,
     opts: &EncodeOptions,
     limit: &MemoryLimit,
 ) -> anyhow::Result<Outcome> {
     io::remove_stale_temp_files(&item.output)?;
-    if up_to_date(item, opts, args.sign_given()) {
+    if up_to_date(item, opts, args.encode.sign_given()) {
         return Ok(Outcome::UpToDate);
     }
     let mut stages = Stages::default();
     let (mesh, _) = load_mesh(&item.input, &mut stages)?;
     let mut opts = EncodeOptions { memory_limit: *limit, ..*opts };
-    let winding_chosen = args.choose_sign(&mesh, &mut opts).is_some();
+    let winding_chosen = args.encode.choose_sign(&mesh, &mut opts).is_some();
     let source = SourceInfo::of_file(&item.input)?;
     let encoded = encode(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {}", item.input.display()))?;
+    if args.check {
+        let dopts = DecodeOptions { memory_limit: *limit, ..DecodeOptions::default() };
+        let decoded = decode(&encoded.tokens, &dopts, &mut stages)
+            .with_context(|| format!("cannot decode the tokens of {}", item.input.display()))?;
+        let topo = decoded.mesh.topology();
+        if !topo.is_watertight() {
+            return Err(CheckFailed(format!(
+                "the decode of the tokens has {} boundary and {} non-manifold edges",
+                topo.boundary_edges, topo.non_manifold_edges
+            ))
+            .into());
+        }
+    }
     if let Some(dir) = item.output.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }

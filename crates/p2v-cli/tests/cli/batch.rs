@@ -15,6 +15,11 @@ use super::{meshes, p2v, s};
 /// Presets every shared mesh must go through with `--watertight`; those this build does not
 /// know yet (`pyramid-512` arrives with the pyramid) are reported and left out.
 const WATERTIGHT_PRESETS: [&str; 2] = ["pivot-256", "pyramid-512"];
+/// The meshes whose converted surface keeps gaps narrower than a token voxel between parts
+/// (wheels in wheel arches, gear teeth): their decode at 256 still has boundary edges
+/// (CesiumMilkTruck.glb 138, cycloidal.ply 378), and `--check` fails them with that reason.
+/// Any other mesh failing is a regression.
+const KNOWN_HARD: [&str; 2] = ["CesiumMilkTruck.glb", "cycloidal.ply"];
 
 /// The shared mesh files, sorted.
 fn shared_meshes() -> Vec<String> {
@@ -92,6 +97,7 @@ fn every_shared_mesh_goes_through_batch_watertight_and_decodes_closed() {
             "--preset",
             preset,
             "--watertight",
+            "--check",
             "--json",
         ]);
         let summary = report(&res);
@@ -100,6 +106,8 @@ fn every_shared_mesh_goes_through_batch_watertight_and_decodes_closed() {
         for f in &failed {
             println!("{preset}: failed with a reason: {f}");
             assert!(f["error"].as_str().is_some_and(|e| !e.is_empty()), "no reason: {f}");
+            let input = f["input"].as_str().unwrap_or_default();
+            assert!(KNOWN_HARD.contains(&input), "{preset}: {input} failed: {f}");
         }
         assert_eq!(res.status.success(), failed.is_empty(), "{summary}");
         let tokens = outputs(&out);
