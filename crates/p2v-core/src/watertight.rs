@@ -300,12 +300,12 @@ fn cells_around(near: &[u64], res: u32) -> Vec<u64> {
     let mut cells = Vec::with_capacity(2 * near.len());
     loop {
         let mut min = u64::MAX;
-        for d in 0..8 {
+        for (d, head) in heads.iter_mut().enumerate() {
             // Skip the vertices whose cell across `δ` falls off the grid.
-            while heads[d] < near.len() && cell(d, near[heads[d]]).is_none() {
-                heads[d] += 1;
+            while *head < near.len() && cell(d, near[*head]).is_none() {
+                *head += 1;
             }
-            if let Some(c) = near.get(heads[d]).and_then(|&v| cell(d, v)) {
+            if let Some(c) = near.get(*head).and_then(|&v| cell(d, v)) {
                 min = min.min(c);
             }
         }
@@ -313,9 +313,9 @@ fn cells_around(near: &[u64], res: u32) -> Vec<u64> {
             return cells;
         }
         cells.push(min);
-        for d in 0..8 {
-            if near.get(heads[d]).and_then(|&v| cell(d, v)) == Some(min) {
-                heads[d] += 1;
+        for (d, head) in heads.iter_mut().enumerate() {
+            if near.get(*head).and_then(|&v| cell(d, v)) == Some(min) {
+                *head += 1;
             }
         }
     }
