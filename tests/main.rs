@@ -1,5 +1,6 @@
 //! Integration tests of the library on the real meshes of `shared/meshes` (one test binary).
 
+mod active_closest;
 mod decode_quality;
 mod loading;
 mod planes;
