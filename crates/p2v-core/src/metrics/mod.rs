@@ -219,14 +219,50 @@ fn compare_sampled(
     Ok(comparison)
 }
 
+/// Reach of the first pass of [`p2s_to_mesh`], normalized units: a quarter voxel at 256, farther
+/// than most samples of a decoded mesh lie from its input (mean p2s 2–12×10⁻⁵ at 128–256).
+const P2S_FIRST_REACH: f32 = 1.0 / 1024.0;
+
+/// Each further pass of [`p2s_to_mesh`] reaches this many times farther.
+const P2S_REACH_GROWTH: f32 = 4.0;
+
+/// Past this reach (normalized units: beyond the unit cube's diagonal) the last pass is
+/// unbounded.
+const P2S_LAST_REACH: f32 = 4.0;
+
 /// Exact distances from `samples` to the nearest point of the triangles behind `bvh`
 /// (normalized units). Cost `O(n log T)`, parallel.
+///
+/// The queries go in passes of growing reach ([`P2S_FIRST_REACH`], ×[`P2S_REACH_GROWTH`], …,
+/// then unbounded), each pass asking only the samples the previous one found nothing for. A
+/// capped query returns exactly what an unbounded one would whenever the nearest point lies
+/// within the cap, so the distances are the same; but where the query lies in the plane of
+/// many triangles (a CAD face on a grid plane, decoded by grid-SDF), an unbounded search meets
+/// many boxes at distance 0 and visits far leaves first. Measured on ADIS16480.STL against its
+/// grid-SDF decode at 256, 100,000 samples: 34.6 s unbounded, 0.59 s in passes.
 pub fn p2s_to_mesh(samples: &[Vec3], bvh: &MeshBvh) -> Result<P2s> {
-    let d: Vec<f32> = bvh
-        .closest_many(samples, f32::INFINITY)
-        .iter()
-        .map(|h| h.as_ref().map_or(f32::INFINITY, |h| h.dist_sq.sqrt()))
-        .collect();
+    let mut d = vec![f32::INFINITY; samples.len()];
+    let mut pending: Vec<usize> = (0..samples.len()).collect();
+    let mut reach = P2S_FIRST_REACH;
+    while !pending.is_empty() {
+        let cap = if reach > P2S_LAST_REACH { f32::INFINITY } else { reach * reach };
+        let queries: Vec<Vec3> = pending.iter().map(|&i| samples[i]).collect();
+        let hits = bvh.closest_many(&queries, cap);
+        let mut missed = Vec::new();
+        for (&i, hit) in pending.iter().zip(&hits) {
+            match hit {
+                Some(h) => d[i] = h.dist_sq.sqrt(),
+                None => missed.push(i),
+            }
+        }
+        if cap == f32::INFINITY {
+            // An unbounded query finds nothing only on an empty mesh: the infinite distances
+            // left make `from_distances` fail.
+            break;
+        }
+        pending = missed;
+        reach *= P2S_REACH_GROWTH;
+    }
     P2s::from_distances(&d)
 }
 
@@ -360,6 +396,33 @@ mod tests {
         );
         println!("CD-L1 {:.4e} CD-L2 {:.4e} EMD {e:.4e} {fs:?}", ch.l1, ch.l2);
         println!("{}", serde_json::to_string(&all).expect("json"));
+    }
+
+    #[test]
+    fn p2s_passes_equal_a_brute_force_scan_at_every_distance() {
+        // Samples from on the surface to far outside the cube, so that every pass of growing
+        // reach (and the unbounded last one) answers some of them.
+        let mesh = cube();
+        let on = sample_surface(&mesh, 200, 3).expect("samples");
+        let samples: Vec<Vec3> = on
+            .iter()
+            .enumerate()
+            .map(|(i, p)| *p * (1.0 + [0.0, 1e-4, 2e-3, 3e-2, 0.4, 5.0, 30.0][i % 7]))
+            .collect();
+        let brute: Vec<f32> = samples
+            .iter()
+            .map(|&q| {
+                (0..mesh.triangles.len())
+                    .map(|t| {
+                        let (p, _) = crate::closest::closest_on_triangle(q, mesh.corners(t));
+                        (q - p).length()
+                    })
+                    .fold(f32::INFINITY, f32::min)
+            })
+            .collect();
+        let got = p2s_to_mesh(&samples, &MeshBvh::build(&mesh)).expect("p2s");
+        assert_eq!(got, P2s::from_distances(&brute).expect("brute"));
+        assert!(got.max > 4.0, "far samples took part: {got:?}");
     }
 
     #[test]
