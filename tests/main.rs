@@ -4,4 +4,5 @@ mod active_closest;
 mod decode_quality;
 mod loading;
 mod planes;
+mod pyramid;
 mod sign;

@@ -38,6 +38,16 @@ pub struct ActiveVoxels {
 impl ActiveVoxels {
     /// Finds the active voxels of `mesh` (normalized frame) on `grid`.
     pub fn find(mesh: &TriMesh, grid: Grid) -> ActiveVoxels {
+        Self::find_where(mesh, grid, |_| true)
+    }
+
+    /// Finds the active voxels of `mesh` (normalized frame) on `grid` among the voxels that
+    /// `keep` accepts; the others are skipped before their overlap test.
+    pub fn find_where(
+        mesh: &TriMesh,
+        grid: Grid,
+        keep: impl Fn(UVec3) -> bool + Sync,
+    ) -> ActiveVoxels {
         let r = f64::from(grid.res());
         let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
         let mut pairs: Vec<(u64, u32)> = (0..mesh.triangles.len())
@@ -47,7 +57,9 @@ impl ActiveVoxels {
                 let mut out = Vec::with_capacity(chunk.len() * 4);
                 for t in chunk {
                     let tri = mesh.corners(t).map(to_grid);
-                    overlapping_voxels(tri, grid.res(), |idx| out.push((pack(idx), t as u32)));
+                    overlapping_voxels(tri, grid.res(), &keep, |idx| {
+                        out.push((pack(idx), t as u32));
+                    });
                 }
                 out
             })
@@ -139,9 +151,14 @@ impl ActiveVoxels {
     }
 }
 
-/// Calls `emit` for every voxel (grid of resolution `res`) whose closed cube intersects the
-/// triangle `tri`, given in grid units (voxel `i` spans `[i, i + 1]`).
-pub fn overlapping_voxels(tri: [DVec3; 3], res: u32, mut emit: impl FnMut(UVec3)) {
+/// Calls `emit` for every voxel (grid of resolution `res`) that `keep` accepts and whose closed
+/// cube intersects the triangle `tri`, given in grid units (voxel `i` spans `[i, i + 1]`).
+pub fn overlapping_voxels(
+    tri: [DVec3; 3],
+    res: u32,
+    keep: impl Fn(UVec3) -> bool,
+    mut emit: impl FnMut(UVec3),
+) {
     let lo = tri[0].min(tri[1]).min(tri[2]);
     let hi = tri[0].max(tri[1]).max(tri[2]);
     let top = f64::from(res - 1);
@@ -154,7 +171,8 @@ pub fn overlapping_voxels(tri: [DVec3; 3], res: u32, mut emit: impl FnMut(UVec3)
         for j in first.y..=last.y {
             for k in first.z..=last.z {
                 let center = DVec3::new(f64::from(i), f64::from(j), f64::from(k)) + 0.5;
-                if (normal.dot(center - tri[0])).abs() > plane_radius {
+                if !keep(UVec3::new(i, j, k)) || (normal.dot(center - tri[0])).abs() > plane_radius
+                {
                     continue;
                 }
                 if triangle_box_overlap(tri.map(|v| v - center), [e0, e1, e2]) {
@@ -272,18 +290,18 @@ mod tests {
         ];
         for tri in tris {
             let mut fast = Vec::new();
-            overlapping_voxels(tri, 8, |v| fast.push(v));
+            overlapping_voxels(tri, 8, |_| true, |v| fast.push(v));
             fast.sort_by_key(|v| pack(*v));
             let mut slow = brute(tri, 8);
             slow.sort_by_key(|v| pack(*v));
             assert_eq!(fast, slow);
         }
         let mut on_plane = Vec::new();
-        overlapping_voxels(tris[1], 8, |v| on_plane.push(v.z));
+        overlapping_voxels(tris[1], 8, |_| true, |v| on_plane.push(v.z));
         assert!(on_plane.contains(&2) && on_plane.contains(&3));
         // The corner voxel (1,1,1) touches the point (2,2,2) only at its corner, and counts.
         let mut at_corner = Vec::new();
-        overlapping_voxels(tris[2], 8, |v| at_corner.push(v));
+        overlapping_voxels(tris[2], 8, |_| true, |v| at_corner.push(v));
         assert!(at_corner.contains(&UVec3::new(1, 1, 1)));
     }
 

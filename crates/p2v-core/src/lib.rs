@@ -34,6 +34,7 @@
 
 pub mod active;
 pub mod closest;
+pub mod curvature;
 pub mod diagnostics;
 pub mod error;
 pub mod field;
@@ -48,6 +49,7 @@ pub mod metrics;
 pub mod normalize;
 pub mod pipeline;
 pub mod pivot;
+pub mod pyramid;
 pub mod sign;
 pub mod token;
 pub mod watertight;

@@ -3,6 +3,8 @@
 //!
 //! ```text
 //! encode: (watertight) → normalize → pseudonormals → active voxels → pivots → tokens
+//! pyramid: (watertight) → normalize → pseudonormals → coarse pivots → samples → block scores
+//!          → allocation map → pivots per level in its blocks → tokens
 //! decode: lift → field (+ crack closing) → marching cubes → prune → input frame
 //! ```
 
@@ -20,13 +22,17 @@ use crate::limits::{MemoryLimit, decode_bytes, encode_bytes};
 use crate::mc::{drop_unsupported, sparse_mc};
 use crate::mesh::TriMesh;
 use crate::normalize::{DEFAULT_MARGIN, Normalization};
-use crate::pivot::{PivotOptions, PivotStats, compute_pivots};
+use crate::pivot::{PivotOptions, PivotStats, Pivots, compute_pivots};
+use crate::pyramid::{
+    BLOCK_VOXELS, BlockMap, PyramidOptions, Score, active_blocks, allocate, error_scores,
+    paper_scores, pivots_in_blocks, score_samples,
+};
 use crate::sign::Pseudonormals;
 use crate::token::{FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet};
 use crate::watertight::{WatertightOptions, make_watertight};
 
 /// A named token layout.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 #[non_exhaustive]
 pub enum Preset {
     /// `pivot-R`: every active voxel of one grid of resolution `R`.
@@ -34,13 +40,32 @@ pub enum Preset {
         /// The grid resolution.
         res: u32,
     },
+    /// A pyramid (SPEC §4): macro-blocks of `R_max = 32` voxels at the finest level, each
+    /// given one of `levels` by its score, in the shares `ratios` (coarsest first).
+    Pyramid {
+        /// Token grid resolutions, ascending; each a multiple of `B = r_max / 32`.
+        levels: Vec<u32>,
+        /// Share of the active blocks per level, summing to 1.
+        ratios: Vec<f64>,
+    },
 }
 
+/// The named pyramid presets of SPEC §4: name, levels, ratios.
+pub const PYRAMID_PRESETS: [(&str, &[u32], &[f64]); 2] = [
+    ("pyramid-512", &[128, 256, 512], &[0.85, 0.10, 0.05]),
+    ("pyramid-1024", &[128, 256, 512, 1024], &[0.50, 0.35, 0.12, 0.03]),
+];
+
 impl Preset {
-    /// The preset's name, e.g. `pivot-512`.
+    /// The preset's name: `pivot-512`, `pyramid-512`, or `pyramid-custom` for levels and
+    /// ratios of the user's own.
     pub fn name(&self) -> String {
         match self {
             Preset::Pivot { res } => format!("pivot-{res}"),
+            Preset::Pyramid { levels, ratios } => PYRAMID_PRESETS
+                .iter()
+                .find(|(_, l, r)| l == levels && r == ratios)
+                .map_or_else(|| "pyramid-custom".to_string(), |(name, _, _)| name.to_string()),
         }
     }
 
@@ -48,13 +73,59 @@ impl Preset {
     pub fn levels(&self) -> Vec<u32> {
         match self {
             Preset::Pivot { res } => vec![*res],
+            Preset::Pyramid { levels, .. } => levels.clone(),
         }
     }
 
-    /// Rejects resolutions out of range.
+    /// The finest level.
+    pub fn r_max(&self) -> u32 {
+        self.levels().last().copied().unwrap_or_default()
+    }
+
+    /// Rejects resolutions out of range, and pyramids whose levels or ratios do not fit
+    /// (SPEC §4).
     pub fn validate(&self) -> Result<()> {
         match self {
             Preset::Pivot { res } => Grid::new(*res).map(|_| ()),
+            Preset::Pyramid { levels, ratios } => {
+                if levels.len() < 2 || levels.len() > 8 || !levels.windows(2).all(|w| w[0] < w[1]) {
+                    return Err(Error::options(format!(
+                        "pyramid levels {levels:?} must be 2 to 8 ascending resolutions"
+                    )));
+                }
+                for &r in levels {
+                    Grid::new(r)?;
+                }
+                let r_max = self.r_max();
+                if !r_max.is_multiple_of(BLOCK_VOXELS) {
+                    return Err(Error::options(format!(
+                        "the finest pyramid level {r_max} must be a multiple of the block size {BLOCK_VOXELS}"
+                    )));
+                }
+                let blocks = r_max / BLOCK_VOXELS;
+                if let Some(r) =
+                    levels.iter().find(|&&r| !r.is_multiple_of(blocks) || !r_max.is_multiple_of(r))
+                {
+                    return Err(Error::options(format!(
+                        "pyramid level {r} must divide {r_max} and be a multiple of the {blocks} blocks per axis"
+                    )));
+                }
+                if ratios.len() != levels.len() {
+                    return Err(Error::options(format!(
+                        "{} ratios for {} levels: give one ratio per level",
+                        ratios.len(),
+                        levels.len()
+                    )));
+                }
+                let sum: f64 = ratios.iter().sum();
+                if ratios.iter().any(|r| !(r.is_finite() && *r >= 0.0)) || (sum - 1.0).abs() > 1e-3
+                {
+                    return Err(Error::options(format!(
+                        "pyramid ratios {ratios:?} must be >= 0 and sum to 1 (they sum to {sum})"
+                    )));
+                }
+                Ok(())
+            }
         }
     }
 }
@@ -69,9 +140,12 @@ impl FromStr for Preset {
     type Err = Error;
 
     fn from_str(s: &str) -> Result<Preset> {
+        if let Some((_, levels, ratios)) = PYRAMID_PRESETS.iter().find(|(name, _, _)| *name == s) {
+            return Ok(Preset::Pyramid { levels: levels.to_vec(), ratios: ratios.to_vec() });
+        }
         let bad = || {
             Error::options(format!(
-                "unknown preset {s:?}: use pivot-R with R in 2..={MAX_RESOLUTION} (e.g. pivot-256, pivot-512)"
+                "unknown preset {s:?}: use pivot-R with R in 2..={MAX_RESOLUTION} (e.g. pivot-256, pivot-512), pyramid-512 or pyramid-1024"
             ))
         };
         let res = s.strip_prefix("pivot-").ok_or_else(bad)?.parse::<u32>().map_err(|_| bad())?;
@@ -82,10 +156,12 @@ impl FromStr for Preset {
 }
 
 /// Options of [`encode`].
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EncodeOptions {
     /// Token layout.
     pub preset: Preset,
+    /// How a pyramid's blocks are scored (unused by `pivot-R`).
+    pub pyramid: PyramidOptions,
     /// Margin of the normalization, normalized units.
     pub margin: f64,
     /// Feasibility rules and sign mode of the pivots.
@@ -101,6 +177,7 @@ impl Default for EncodeOptions {
     fn default() -> Self {
         EncodeOptions {
             preset: Preset::default(),
+            pyramid: PyramidOptions::default(),
             margin: DEFAULT_MARGIN,
             pivot: PivotOptions::default(),
             watertight: None,
@@ -168,7 +245,7 @@ impl<'a> Stages<'a> {
 pub struct Encoded {
     /// The tokens.
     pub tokens: TokenSet,
-    /// Active voxels per level.
+    /// Active voxels per level (pyramids: in the blocks of the level).
     pub active_voxels: Vec<usize>,
     /// What the feasibility rules did, summed over levels.
     pub pivot_stats: PivotStats,
@@ -187,6 +264,7 @@ pub fn encode(
 ) -> Result<Encoded> {
     mesh.validate()?;
     opts.preset.validate()?;
+    opts.pyramid.validate()?;
     opts.pivot.validate()?;
     if let Some(w) = &opts.watertight {
         w.validate()?;
@@ -209,32 +287,48 @@ pub fn encode(
     )?;
     let unit = stages.run("normalize", || normalization.apply(mesh));
     let normals = stages.run("pseudonormals", || Pseudonormals::new(&unit));
-    let mut pivots = Vec::new();
-    let mut active_voxels = Vec::new();
+    let (pivots, block_map) = match &opts.preset {
+        Preset::Pivot { res } => {
+            let grid = Grid::new(*res)?;
+            let active = stages.run("active voxels", || ActiveVoxels::find(&unit, grid));
+            (
+                vec![
+                    stages.run("pivots", || compute_pivots(&unit, &active, &normals, &opts.pivot)),
+                ],
+                None,
+            )
+        }
+        Preset::Pyramid { ratios, .. } => {
+            let (pivots, map) = encode_pyramid(&unit, &normals, &levels, ratios, opts, stages)?;
+            (pivots, Some(map))
+        }
+    };
     let mut pivot_stats = PivotStats::default();
-    for &r in &levels {
-        let grid = Grid::new(r)?;
-        let active = stages.run("active voxels", || ActiveVoxels::find(&unit, grid));
-        let p = stages.run("pivots", || compute_pivots(&unit, &active, &normals, &opts.pivot));
-        active_voxels.push(active.len());
+    for p in &pivots {
         pivot_stats.moved_outside += p.stats.moved_outside;
         pivot_stats.moved_off_center += p.stats.moved_off_center;
         pivot_stats.signs_checked += p.stats.signs_checked;
         pivot_stats.signs_flipped += p.stats.signs_flipped;
-        pivots.push(p);
     }
+    let active_voxels = pivots.iter().map(Pivots::len).collect();
+    let pyramid = block_map.is_some();
     let tokens = stages.run("tokens", || TokenSet {
         meta: TokenMeta {
             format: "p2v".into(),
             version: FORMAT_VERSION,
             preset: opts.preset.name(),
             levels: levels.clone(),
-            ratios: Vec::new(),
+            ratios: match &opts.preset {
+                Preset::Pyramid { ratios, .. } => ratios.clone(),
+                Preset::Pivot { .. } => Vec::new(),
+            },
             r_max: levels.last().copied().unwrap_or_default(),
             margin: opts.margin,
             normalization,
             pivot: opts.pivot,
             watertight: opts.watertight,
+            block_voxels: pyramid.then_some(BLOCK_VOXELS),
+            allocation: pyramid.then_some(opts.pyramid),
             source,
             tool_version: env!("CARGO_PKG_VERSION").into(),
         },
@@ -245,9 +339,57 @@ pub fn encode(
             .enumerate()
             .flat_map(|(l, p)| std::iter::repeat_n(l as u8, p.points.len()))
             .collect(),
+        block_map,
     });
     tokens.validate()?;
     Ok(Encoded { tokens, active_voxels, pivot_stats })
+}
+
+/// The pyramid stages of [`encode`]: pivots of the coarsest level everywhere (they score the
+/// blocks and are the tokens of the coarse blocks), block scores, the allocation map, then the
+/// pivots of each finer level in its own blocks only ([`pivots_in_blocks`]).
+fn encode_pyramid(
+    unit: &TriMesh,
+    normals: &Pseudonormals,
+    levels: &[u32],
+    ratios: &[f64],
+    opts: &EncodeOptions,
+    stages: &mut Stages<'_>,
+) -> Result<(Vec<Pivots>, BlockMap)> {
+    let r_max = levels.last().copied().unwrap_or_default();
+    let blocks = r_max / BLOCK_VOXELS;
+    let coarse_grid = Grid::new(levels[0])?;
+    let active = stages.run("active voxels", || ActiveVoxels::find(unit, coarse_grid));
+    let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
+    let mut coarse = stages.run("pivots", || compute_pivots(unit, &active, normals, &coarse_opts));
+    let active_blocks = active_blocks(&coarse.keys, coarse_grid.res(), blocks);
+    // One level with every block needs no ranking (and gives the pivot-r_max tokens).
+    let ranked = ratios.iter().filter(|&&r| r > 0.0).count() > 1;
+    let scores = if ranked {
+        let samples = stages.run("score samples", || score_samples(unit, &opts.pyramid))?;
+        stages.run("block scores", || match opts.pyramid.score {
+            Score::Paper => {
+                paper_scores(unit, &samples, coarse_grid, blocks, &active_blocks, &opts.pyramid)
+            }
+            Score::Error => error_scores(&samples, &coarse, blocks, &active_blocks),
+        })
+    } else {
+        vec![0.0; active_blocks.len()]
+    };
+    let mut map = stages.run("allocation", || allocate(blocks, &active_blocks, &scores, ratios))?;
+    coarse.retain(|v| map.level_of_voxel(v, coarse_grid.res()) == Some(0));
+    let mut pivots = vec![coarse];
+    for (l, &r) in levels.iter().enumerate().skip(1) {
+        let grid = Grid::new(r)?;
+        let level = l as u8;
+        let level_opts = if l + 1 < levels.len() { coarse_opts } else { opts.pivot };
+        pivots.push(
+            stages.run("pivots", || {
+                pivots_in_blocks(unit, normals, grid, &mut map, level, &level_opts)
+            }),
+        );
+    }
+    Ok((pivots, map))
 }
 
 /// A decoded mesh and what it took to make it.

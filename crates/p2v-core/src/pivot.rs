@@ -60,6 +60,27 @@ pub struct PivotOptions {
     /// [`SignMode::Pseudonormal`], which is what a missing field reads as.
     #[serde(default)]
     pub sign: SignMode,
+    /// Which plane a token stands for. Files written before this field existed used
+    /// [`PlaneRule::Closest`], which is what a missing field reads as.
+    #[serde(default)]
+    pub plane: PlaneRule,
+}
+
+/// Which plane of the surface a token is made to stand for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlaneRule {
+    /// The paper's: the tangent plane at the closest surface point of the voxel centre.
+    #[default]
+    Closest,
+    /// The plane that fits the surface patch inside the voxel ([`patch_plane`]): through the
+    /// patch's area centroid, normal to its area-weighted mean normal. The token is the foot of
+    /// the voxel centre on it. Where the patch is not nearly flat (normals spread more than
+    /// [`PATCH_COHERENCE`] allows), or the foot would not be a feasible pivot of the right
+    /// side, the token falls back to [`PlaneRule::Closest`]. Meant for tokens decoded on a
+    /// finer grid (the coarse levels of a pyramid), where one plane spans many decode cells and
+    /// a tangent plane drifts from a curved surface towards the voxel's sides.
+    PatchFit,
 }
 
 impl Default for PivotOptions {
@@ -69,6 +90,7 @@ impl Default for PivotOptions {
             center_eps: 1e-2,
             pocs_iterations: 8,
             sign: SignMode::Pseudonormal,
+            plane: PlaneRule::Closest,
         }
     }
 }
@@ -117,6 +139,34 @@ pub struct Pivots {
     pub stats: PivotStats,
 }
 
+impl Pivots {
+    /// Keeps the pivots whose voxel `keep` accepts, in order.
+    pub fn retain(&mut self, keep: impl Fn(glam::UVec3) -> bool) {
+        let mut k = 0;
+        for i in 0..self.keys.len() {
+            if keep(unpack(self.keys[i])) {
+                self.keys[k] = self.keys[i];
+                self.points[k] = self.points[i];
+                self.signs[k] = self.signs[i];
+                k += 1;
+            }
+        }
+        self.keys.truncate(k);
+        self.points.truncate(k);
+        self.signs.truncate(k);
+    }
+
+    /// Number of pivots.
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    /// Whether there are no pivots.
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+}
+
 /// The pivots of every active voxel of `mesh` (normalized frame), signed as `opts.sign` says:
 /// by pseudonormals, repaired where they contradict the neighbouring planes
 /// ([`repair_signs`]), or by the winding number throughout.
@@ -144,7 +194,11 @@ pub fn compute_pivots(
                 }
                 None => normals.sign(c, &hit),
             };
-            pivot_of(active, normals, &hit, v, s, opts)
+            let closest = pivot_of(active, normals, &hit, v, s, opts);
+            match opts.plane {
+                PlaneRule::Closest => closest,
+                PlaneRule::PatchFit => fitted_pivot(mesh, active, v, s, opts).unwrap_or(closest),
+            }
         })
         .collect();
     let mut pivots = Pivots {
@@ -181,6 +235,100 @@ fn pivot_of(
     let (p, moved) =
         feasible_pivot(c, hit.point.as_dvec3(), s, n_out, grid.vertex_pos(idx), grid.h(), opts);
     (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, moved)
+}
+
+/// [`PlaneRule::PatchFit`] fits a plane only where the patch's mean unit normal is at least this
+/// long (1 for a flat patch): across a sharp edge or a thin part one plane fits no side, and
+/// the closest point's plane is kept.
+pub const PATCH_COHERENCE: f64 = 0.5;
+
+/// The token of active voxel `v` (sign `s`) for the plane that fits its surface patch
+/// ([`PlaneRule::PatchFit`]), or `None` where the rule falls back to the closest point.
+fn fitted_pivot(
+    mesh: &TriMesh,
+    active: &ActiveVoxels,
+    v: usize,
+    s: f32,
+    opts: &PivotOptions,
+) -> Option<(Vec3, i8, u8)> {
+    let grid = active.grid;
+    let idx = unpack(active.keys[v]);
+    let (lo, h) = (grid.vertex_pos(idx), grid.h());
+    let (q, n) = patch_plane(mesh, active.triangles_of(v), lo, h)?;
+    let c = grid.cell_center(idx);
+    let side = (c - q).dot(n);
+    // The centre must lie clearly on the side its sign says, or the decoded normal flips.
+    if side * f64::from(s) < opts.center_eps * h {
+        return None;
+    }
+    let p = c - side * n;
+    let (box_lo, box_hi) = (lo + opts.wall_eps * h, lo + (1.0 - opts.wall_eps) * h);
+    let inside = p.cmpgt(box_lo).all() && p.cmplt(box_hi).all();
+    // The decoder tells moved pivots by a coordinate on the shrunk box's wall or a distance of
+    // exactly `center_eps · h`; a fitted pivot must not look moved.
+    let near_wall = |x: f64, l: f64, hgh: f64| {
+        (x - l).abs() < 0.5 * opts.wall_eps * h || (x - hgh).abs() < 0.5 * opts.wall_eps * h
+    };
+    let looks_moved = (0..3).any(|a| near_wall(p[a], box_lo[a], box_hi[a]))
+        || (side.abs() - opts.center_eps * h).abs() <= 0.1 * opts.center_eps * h;
+    (inside && !looks_moved).then(|| (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, 0))
+}
+
+/// The plane fitted to the part of the triangles `tris` of `mesh` inside the box
+/// `[lo, lo + h]³`: its area centroid and its area-weighted mean unit normal, normalized;
+/// `None` when the patch has no area or its normals spread (mean normal shorter than
+/// [`PATCH_COHERENCE`]). Each triangle is clipped to the box (Sutherland–Hodgman).
+pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(DVec3, DVec3)> {
+    let hi = lo + h;
+    let (mut area, mut centroid, mut normal) = (0.0f64, DVec3::ZERO, DVec3::ZERO);
+    for &t in tris {
+        let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
+        let n = (corners[1] - corners[0]).cross(corners[2] - corners[0]).normalize_or_zero();
+        if n == DVec3::ZERO {
+            continue;
+        }
+        let poly = clip_to_box(&corners, lo, hi);
+        for k in 1..poly.len().saturating_sub(1) {
+            let (a, b, c) = (poly[0], poly[k], poly[k + 1]);
+            let w = 0.5 * (b - a).cross(c - a).length();
+            area += w;
+            centroid += w * (a + b + c) / 3.0;
+            normal += w * n;
+        }
+    }
+    if !(area > 0.0) {
+        return None;
+    }
+    let mean = normal / area;
+    (mean.length() >= PATCH_COHERENCE).then(|| (centroid / area, mean.normalize()))
+}
+
+/// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
+/// half-space at a time).
+fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Vec<DVec3> {
+    let mut cur: Vec<DVec3> = poly.to_vec();
+    for axis in 0..3 {
+        for (bound, keep_below) in [(lo[axis], false), (hi[axis], true)] {
+            if cur.is_empty() {
+                return cur;
+            }
+            let inside = |p: DVec3| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
+            let mut next = Vec::with_capacity(cur.len() + 1);
+            for i in 0..cur.len() {
+                let (a, b) = (cur[i], cur[(i + 1) % cur.len()]);
+                let (ia, ib) = (inside(a), inside(b));
+                if ia {
+                    next.push(a);
+                }
+                if ia != ib {
+                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
+                    next.push(a + t * (b - a));
+                }
+            }
+            cur = next;
+        }
+    }
+    cur
 }
 
 /// A neighbour's plane must predict a voxel centre's sign wrongly by more than this (fraction

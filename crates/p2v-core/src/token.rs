@@ -6,7 +6,11 @@
 //! | `pivots` | F32   | `[N, 3]` | pivot points, normalized frame `[-0.5, 0.5]^3`                |
 //! | `signs`  | I8    | `[N]`    | sign of the voxel centre: +1 outside, -1 inside               |
 //! | `levels` | U8    | `[N]`    | index into `meta.levels`: the grid resolution of each token   |
+//! | `block_map` | U8 | `[B, B, B]` | pyramids only: level index of each macro-block, 255 = empty |
 //!
+//! Pyramid files carry the allocation map `M` ([`crate::pyramid::BlockMap`], `B = r_max /
+//! block_voxels`), and every token's level equals the level of the block its voxel lies in, so
+//! a reader knows every token's level from either tensor.
 //! A token's voxel is `floor((pivot + 0.5) * levels[level])`. The metadata is one JSON string
 //! under the key `p2v` of the safetensors header ([`TokenMeta`]); a single key keeps the header
 //! byte-identical between runs (safetensors writes its metadata map in hash order).
@@ -23,6 +27,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::grid::MAX_RESOLUTION;
 use crate::normalize::Normalization;
 use crate::pivot::PivotOptions;
+use crate::pyramid::{BlockMap, PyramidOptions};
 use crate::watertight::WatertightOptions;
 
 /// The token format version this build writes and the only one it reads.
@@ -80,6 +85,12 @@ pub struct TokenMeta {
     /// files of meshes encoded as they were).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub watertight: Option<WatertightOptions>,
+    /// Pyramids: voxels per macro-block edge at `r_max` (`R_max` of SPEC §4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub block_voxels: Option<u32>,
+    /// Pyramids: how the blocks were scored.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub allocation: Option<PyramidOptions>,
     /// The input file, when known.
     pub source: Option<SourceInfo>,
     /// Version of the tool that wrote the file.
@@ -97,6 +108,8 @@ pub struct TokenSet {
     pub signs: Vec<i8>,
     /// Per token, an index into `meta.levels`.
     pub levels: Vec<u8>,
+    /// Pyramids: the level of every macro-block.
+    pub block_map: Option<BlockMap>,
 }
 
 impl TokenSet {
@@ -181,6 +194,43 @@ impl TokenSet {
                 m.levels.len()
             )));
         }
+        self.validate_block_map()
+    }
+
+    /// Checks the block map against the levels and every token's level.
+    fn validate_block_map(&self) -> Result<()> {
+        let m = &self.meta;
+        let Some(map) = &self.block_map else {
+            return match m.block_voxels {
+                Some(_) => Err(Error::token("block_voxels is set but the block map is missing")),
+                None => Ok(()),
+            };
+        };
+        let b = map.blocks();
+        if m.block_voxels.is_none_or(|v| v == 0 || v * b != m.r_max)
+            || m.levels.iter().any(|&r| !r.is_multiple_of(b))
+        {
+            return Err(Error::token(format!(
+                "a block map of {b}³ blocks does not fit levels {:?} with r_max {} and block_voxels {:?}",
+                m.levels, m.r_max, m.block_voxels
+            )));
+        }
+        if let Some(i) = map
+            .as_slice()
+            .iter()
+            .position(|&l| l != BlockMap::INACTIVE && usize::from(l) >= m.levels.len())
+        {
+            return Err(Error::token(format!("block {i} has level index {}", map.as_slice()[i])));
+        }
+        for (t, (&p, &l)) in self.pivots.iter().zip(&self.levels).enumerate() {
+            let r = m.levels[usize::from(l)];
+            let voxel = crate::grid::Grid::new(r)?.cell_of(p);
+            if map.level_of_voxel(voxel, r) != Some(l) {
+                return Err(Error::token(format!(
+                    "token {t} (level {r}) lies in a block of another level"
+                )));
+            }
+        }
         Ok(())
     }
 
@@ -195,11 +245,15 @@ impl TokenSet {
             TensorView::new(dtype, shape, data)
                 .map_err(|e| Error::with_source(ErrorKind::TokenFormat, "cannot build tensor", e))
         };
-        let tensors = [
+        let mut tensors = vec![
             ("levels", view(Dtype::U8, vec![n], &self.levels[..])?),
             ("pivots", view(Dtype::F32, vec![n, 3], &pivots[..])?),
             ("signs", view(Dtype::I8, vec![n], &signs[..])?),
         ];
+        if let Some(map) = &self.block_map {
+            let b = map.blocks() as usize;
+            tensors.insert(0, ("block_map", view(Dtype::U8, vec![b, b, b], map.as_slice())?));
+        }
         let meta = serde_json::to_string(&self.meta)
             .map_err(|e| Error::with_source(ErrorKind::TokenFormat, "cannot encode metadata", e))?;
         let info = std::collections::HashMap::from([(META_KEY.to_string(), meta)]);
@@ -259,7 +313,25 @@ impl TokenSet {
             .collect();
         let signs = tensor("signs", Dtype::I8, 1)?.iter().map(|&b| b as i8).collect();
         let levels = tensor("levels", Dtype::U8, 1)?.to_vec();
-        let set = TokenSet { meta, pivots, signs, levels };
+        let block_map = match st.tensor("block_map") {
+            Err(_) => None,
+            Ok(t) => {
+                let shape = t.shape();
+                if t.dtype() != Dtype::U8
+                    || shape.len() != 3
+                    || shape.iter().any(|&d| d != shape[0])
+                {
+                    return Err(bad(&format!(
+                        "tensor \"block_map\" is {:?} {:?}, expected U8 [B, B, B]",
+                        t.dtype(),
+                        shape
+                    )));
+                }
+                let b = u32::try_from(shape[0]).map_err(|_| bad("block map too large"))?;
+                Some(BlockMap::new(b, t.data().to_vec())?)
+            }
+        };
+        let set = TokenSet { meta, pivots, signs, levels, block_map };
         set.validate()?;
         Ok(set)
     }
@@ -295,12 +367,15 @@ mod tests {
                 normalization: Normalization::identity(),
                 pivot: PivotOptions::default(),
                 watertight: None,
+                block_voxels: None,
+                allocation: None,
                 source: Some(SourceInfo::of_bytes("x.obj", b"abc")),
                 tool_version: "test".into(),
             },
             pivots: vec![Vec3::new(0.01, -0.2, 0.3), Vec3::new(0.1, 0.1, 0.1)],
             signs: vec![1, -1],
             levels: vec![0, 0],
+            block_map: None,
         }
     }
 

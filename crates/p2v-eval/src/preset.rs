@@ -12,7 +12,7 @@ use p2v_core::{Error, Result};
 const GRID_SDF_PREFIX: &str = "grid-sdf-";
 
 /// A way of turning a mesh into a decoded mesh, named like a preset.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum EvalPreset {
     /// Tokens of a `p2v-core` preset, encoded and decoded by the pipeline.
     Tokens(Preset),

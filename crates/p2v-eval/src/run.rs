@@ -65,7 +65,7 @@ pub fn run_preset(
 ) -> Result<PresetRun> {
     let decoded = match preset {
         EvalPreset::Tokens(p) => {
-            let opts = EncodeOptions { preset: *p, ..EncodeOptions::default() };
+            let opts = EncodeOptions { preset: p.clone(), ..EncodeOptions::default() };
             let t = Instant::now();
             let encoded = encode(mesh, &opts, None, &mut Stages::default())?;
             let encode_seconds = t.elapsed().as_secs_f64();

@@ -268,7 +268,7 @@ fn process(
     }
     let mut stages = Stages::default();
     let (mesh, _) = load_mesh(&item.input, &mut stages)?;
-    let mut opts = EncodeOptions { memory_limit: *limit, ..*opts };
+    let mut opts = EncodeOptions { memory_limit: *limit, ..opts.clone() };
     let winding_chosen = args.encode.choose_sign(&mesh, &mut opts).is_some();
     let source = SourceInfo::of_file(&item.input)?;
     let encoded = encode(&mesh, &opts, Some(source), &mut stages)

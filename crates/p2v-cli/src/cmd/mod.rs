@@ -17,6 +17,7 @@ use p2v_core::field::{Averaging, CrackRule, FieldOptions};
 use p2v_core::metrics::MetricOptions;
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages};
 use p2v_core::pivot::SignMode;
+use p2v_core::pyramid::Score;
 use p2v_core::watertight::{Components, WatertightOptions};
 use p2v_core::{CleanReport, TriMesh, io};
 
@@ -25,12 +26,34 @@ use crate::report::Report;
 /// How to tokenize.
 #[derive(Debug, clap::Args)]
 pub struct EncodeArgs {
-    /// Token layout: pivot-R (one grid of resolution R, e.g. pivot-256, pivot-512).
+    /// Token layout: pivot-R (one grid of resolution R, e.g. pivot-256, pivot-512), or a
+    /// pyramid of macro-blocks at several resolutions: pyramid-512 (levels 128,256,512, ratios
+    /// 0.85,0.10,0.05) or pyramid-1024 (128,256,512,1024; 0.50,0.35,0.12,0.03).
     #[arg(long, default_value = "pivot-512", value_name = "NAME")]
     preset: String,
     /// Shorthand for --preset pivot-R.
-    #[arg(long, value_name = "R", conflicts_with = "preset")]
+    #[arg(long, value_name = "R", conflicts_with_all = ["preset", "levels", "ratios"])]
     res: Option<u32>,
+    /// Pyramid levels, ascending resolutions, e.g. 128,256,512 (with --ratios, or the ratios of
+    /// a pyramid --preset with as many levels).
+    #[arg(long, value_name = "R,R,...", value_delimiter = ',')]
+    levels: Option<Vec<u32>>,
+    /// Pyramid ratios: share of the macro-blocks per level, coarsest first, summing to 1.
+    #[arg(long, value_name = "F,F,...", value_delimiter = ',')]
+    ratios: Option<Vec<f64>>,
+    /// How a pyramid ranks its blocks: error (how far the coarsest tokens' planes are from the
+    /// surface in each block) or paper (the paper's curvature and normal score).
+    #[arg(long, value_enum, default_value_t = ScoreArg::Error, value_name = "SCORE")]
+    score: ScoreArg,
+    /// Weight of the curvature's spread in the paper's score.
+    #[arg(long, value_name = "W", default_value_t = 0.5)]
+    lambda_var: f64,
+    /// Weight of the curvature gradient across blocks in the paper's score.
+    #[arg(long, value_name = "W", default_value_t = 0.3)]
+    lambda_grad: f64,
+    /// Weight of the normal deviation in the paper's score.
+    #[arg(long, value_name = "W", default_value_t = 3.0)]
+    lambda_n: f64,
     /// Free space around the mesh in the unit cube, in normalized units (default 1/64).
     #[arg(long, value_name = "M")]
     margin: Option<f64>,
@@ -53,6 +76,15 @@ pub enum SignArg {
     Pseudonormal,
     /// The generalized winding number of every voxel centre.
     Winding,
+}
+
+/// The pyramid scores on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScoreArg {
+    /// The coarsest tokens' plane-fit error against the surface, per block.
+    Error,
+    /// The paper's curvature and normal score.
+    Paper,
 }
 
 impl From<SignArg> for SignMode {
@@ -97,15 +129,16 @@ impl EncodeArgs {
     /// The library options these arguments describe; the sign mode is the library's default
     /// until [`EncodeArgs::choose_sign`] has seen the mesh.
     pub fn options(&self) -> anyhow::Result<EncodeOptions> {
-        let preset = match self.res {
-            Some(res) => {
-                let p = Preset::Pivot { res };
-                p.validate()?;
-                p
-            }
-            None => self.preset.parse::<Preset>()?,
+        let preset = self.preset()?;
+        let mut opts = EncodeOptions { preset: preset.clone(), ..EncodeOptions::default() };
+        opts.pyramid.score = match self.score {
+            ScoreArg::Error => Score::Error,
+            ScoreArg::Paper => Score::Paper,
         };
-        let mut opts = EncodeOptions { preset, ..EncodeOptions::default() };
+        opts.pyramid.lambda_var = self.lambda_var;
+        opts.pyramid.lambda_grad = self.lambda_grad;
+        opts.pyramid.lambda_n = self.lambda_n;
+        opts.pyramid.validate()?;
         if let Some(m) = self.margin {
             opts.margin = m;
         }
@@ -117,6 +150,36 @@ impl EncodeArgs {
             opts.watertight = Some(self.conversion.options(r_max)?);
         }
         Ok(opts)
+    }
+
+    /// The preset of `--preset`, `--res`, `--levels` and `--ratios`.
+    fn preset(&self) -> anyhow::Result<Preset> {
+        let preset = match self.res {
+            Some(res) => Preset::Pivot { res },
+            None => self.preset.parse::<Preset>()?,
+        };
+        let preset = match (&self.levels, &self.ratios, preset) {
+            (None, None, p) => p,
+            (Some(levels), Some(ratios), _) => {
+                Preset::Pyramid { levels: levels.clone(), ratios: ratios.clone() }
+            }
+            (Some(levels), None, Preset::Pyramid { ratios, .. })
+                if ratios.len() == levels.len() =>
+            {
+                Preset::Pyramid { levels: levels.clone(), ratios }
+            }
+            (None, Some(ratios), Preset::Pyramid { levels, .. }) => {
+                Preset::Pyramid { levels, ratios: ratios.clone() }
+            }
+            (Some(_), None, _) => {
+                anyhow::bail!("--levels needs --ratios (or a pyramid --preset with as many levels)")
+            }
+            (None, Some(_), _) => {
+                anyhow::bail!("--ratios needs --levels or a pyramid --preset (e.g. pyramid-512)")
+            }
+        };
+        preset.validate()?;
+        Ok(preset)
     }
 
     /// Whether `--sign` was given.
