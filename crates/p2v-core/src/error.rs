@@ -24,6 +24,8 @@ pub enum ErrorKind {
     TokenFormat,
     /// The work would need more memory than allowed.
     ResourceLimit,
+    /// No GPU adapter could be used, or the GPU failed.
+    Device,
 }
 
 impl fmt::Display for ErrorKind {
@@ -36,6 +38,7 @@ impl fmt::Display for ErrorKind {
             ErrorKind::InvalidOptions => "invalid options",
             ErrorKind::TokenFormat => "invalid token file",
             ErrorKind::ResourceLimit => "resource limit",
+            ErrorKind::Device => "GPU device error",
         })
     }
 }
@@ -86,6 +89,11 @@ impl Error {
     /// Shorthand for an [`ErrorKind::TokenFormat`] error.
     pub fn token(message: impl Into<String>) -> Self {
         Error::new(ErrorKind::TokenFormat, message)
+    }
+
+    /// Shorthand for an [`ErrorKind::Device`] error.
+    pub fn device(message: impl Into<String>) -> Self {
+        Error::new(ErrorKind::Device, message)
     }
 
     /// An [`ErrorKind::Io`] error about `path`.

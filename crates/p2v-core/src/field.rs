@@ -18,6 +18,13 @@
 //! a sharp edge or a sign-inconsistent region can otherwise grow sheets without end; hitting a
 //! bound is reported in [`FieldStats::growth_capped`].
 //!
+//! **Steps**, named for the GPU stages of `p2v-gpu` they are the CPU twins of:
+//! [`average_field`] (`shaders/average_field.wgsl`; one vertex: [`vertex_value`]), and crack
+//! closing as [`crack_candidates`] (`shaders/crack_candidates.wgsl`: the cells one round adds)
+//! and [`grow_cracks`] (the rounds, which the GPU decoder runs on the host too). The planes of
+//! covered cells are read through [`Planes`] and the grown field through [`CrackField`], so the
+//! GPU decoder can run the same code over cells it reads back from the device.
+//!
 //! Cost: `O(C log C)` for `C` cells (one sort of the corner keys), lookups through
 //! [`CellIndex`] rows; parallel and deterministic.
 
@@ -28,7 +35,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::active::CellIndex;
 use crate::grid::{Grid, pack, unpack};
-use crate::lift::LiftedCells;
+use crate::lift::{CellPlane, LiftedCells};
 use crate::mc::tables::CORNER_OFFSETS;
 
 /// Field values closer to zero than this fraction of `h` become exactly zero (outside).
@@ -217,10 +224,47 @@ const FACES: [([usize; 4], [i32; 3]); 6] = [
     ([4, 5, 6, 7], [0, 0, 1]),
 ];
 
+/// Where the field reads the planes of the covered cells.
+pub trait Planes: Sync {
+    /// The plane of decode cell `cell` if a token covers it.
+    fn plane(&self, cell: UVec3) -> Option<CellPlane>;
+}
+
+/// The planes of [`LiftedCells`], found through a [`CellIndex`].
+pub struct LiftedPlanes<'a> {
+    lifted: &'a LiftedCells,
+    index: CellIndex,
+}
+
+impl<'a> LiftedPlanes<'a> {
+    /// An index over the cells of `lifted` on `grid`.
+    pub fn new(lifted: &'a LiftedCells, grid: Grid) -> Self {
+        LiftedPlanes { lifted, index: CellIndex::new(grid.res(), &lifted.keys) }
+    }
+}
+
+impl Planes for LiftedPlanes<'_> {
+    #[inline]
+    fn plane(&self, cell: UVec3) -> Option<CellPlane> {
+        self.index.find(&self.lifted.keys, cell).map(|i| self.lifted.plane(i))
+    }
+}
+
 /// The vertex-consistent field of the lifted cells on `grid`, with cracks closed.
 pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
+    let mut field = average_field(lifted, grid, opts);
+    if opts.close_cracks {
+        let planes = LiftedPlanes::new(lifted, grid);
+        close_cracks(&mut field, opts, |v| ring_value(&planes, grid, v, opts));
+    }
+    field
+}
+
+/// The field of the lifted cells on `grid` before crack closing: per corner vertex, the mean
+/// of the incident cells' plane values by [`FieldOptions::averaging`], snapped by
+/// [`snap_zero`]. CPU twin of `shaders/average_field.wgsl`; one vertex is [`vertex_value`].
+pub fn average_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
     let h = grid.h() as f32;
-    let cell_index = CellIndex::new(grid.res(), &lifted.keys);
     let mut values: Vec<f32> = Vec::with_capacity(lifted.len() + lifted.len() / 2);
     let mut mean = Mean::default();
     let finish = |mean: &Mean| snap_zero(mean.get(opts.averaging).unwrap_or(0.0), h);
@@ -230,12 +274,12 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
                 values.push(finish(&mean));
                 mean = Mean::default();
             }
-            mean.add(corner_value(lifted, cell, corner, h), lifted.moved[cell]);
+            mean.add(lifted.plane(cell).corner_value(corner, h), lifted.moved[cell]);
         });
     if !vertices.is_empty() {
         values.push(finish(&mean));
     }
-    let mut field = Field {
+    Field {
         grid,
         cells: lifted.keys.clone(),
         covered: vec![true; lifted.len()],
@@ -244,18 +288,70 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
         values,
         stats: FieldStats { covered_cells: lifted.len(), ..FieldStats::default() },
         vertex_index,
-    };
-    if opts.close_cracks {
-        close_cracks(&mut field, opts, |v| ring_value(lifted, &cell_index, grid, v, opts));
     }
-    field
 }
 
-#[inline]
-fn corner_value(lifted: &LiftedCells, cell: usize, corner: usize, h: f32) -> f32 {
-    let o = CORNER_OFFSETS[corner];
-    let off = glam::Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5;
-    lifted.center_values[cell] + h * off.dot(lifted.normals[cell])
+/// The value [`average_field`] gives grid vertex `v`: the mean of the plane values of the
+/// covered cells that have `v` as a corner, in corner order, snapped; `None` when no covered
+/// cell touches `v`.
+pub fn vertex_value(
+    planes: &impl Planes,
+    grid: Grid,
+    v: UVec3,
+    averaging: Averaging,
+) -> Option<f32> {
+    let h = grid.h() as f32;
+    let mut mean = Mean::default();
+    for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
+        let o = UVec3::from(o.map(u32::from));
+        if v.cmplt(o).any() || (v - o).max_element() >= grid.res() {
+            continue;
+        }
+        if let Some(plane) = planes.plane(v - o) {
+            mean.add(plane.corner_value(corner, h), plane.moved);
+        }
+    }
+    mean.get(averaging).map(|x| snap_zero(x, h))
+}
+
+/// What crack closing reads of the field it grows.
+pub trait CrackField: Sync {
+    /// Whether `cell` is one of the field's cells before growth.
+    fn is_meshed(&self, cell: UVec3) -> bool;
+    /// The value of grid vertex `v` if it is a corner of one of the field's cells.
+    fn vertex_value(&self, v: UVec3) -> Option<f32>;
+}
+
+/// A [`Field`] with an index over its cells, as crack closing reads it.
+struct IndexedField<'a> {
+    field: &'a Field,
+    cell_index: CellIndex,
+}
+
+impl CrackField for IndexedField<'_> {
+    fn is_meshed(&self, cell: UVec3) -> bool {
+        self.cell_index.find(&self.field.cells, cell).is_some()
+    }
+
+    fn vertex_value(&self, v: UVec3) -> Option<f32> {
+        self.field.vertex(v).map(|i| self.field.values[i])
+    }
+}
+
+/// The cells that crack closing adds to a field, and the values of the vertices they bring.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Growth {
+    /// Packed keys of the added cells, ascending.
+    pub cells: Vec<u64>,
+    /// The value of every corner of an added cell that no cell of the field had, by packed
+    /// vertex key, ascending; snapped by [`snap_zero`].
+    pub new_values: Vec<(u64, f32)>,
+    /// Growth rounds that added cells.
+    pub rounds: u32,
+    /// Whether growth stopped at a bound with cracks left open.
+    pub capped: bool,
+    /// Cells that growth wanted but could not value.
+    pub unvalued: usize,
 }
 
 /// Grows `field` across every sign-changing face that looks at an unmeshed cell (module docs).
@@ -268,48 +364,114 @@ pub fn close_cracks(
     new_value: impl Fn(UVec3) -> Option<f32> + Sync,
 ) {
     let grid = field.grid;
-    let res = grid.res() as i32;
-    let covered_count = field.cells.len();
-    let cap = ((covered_count as f64 * opts.max_grown_fraction) as usize).max(1024);
-    let cell_index = CellIndex::new(grid.res(), &field.cells);
-    let mut grown: FxHashSet<u64> = FxHashSet::default();
-    let mut new_values: FxHashMap<u64, f32> = FxHashMap::default();
-    let mut frontier: Vec<(u64, [f32; 8])> = field
+    let indexed =
+        IndexedField { field: &*field, cell_index: CellIndex::new(grid.res(), &field.cells) };
+    let frontier: Vec<(u64, [f32; 8])> = field
         .cells
         .par_iter()
         .zip(&field.cell_vertices)
         .map(|(&c, cv)| (c, cv.map(|v| field.values[v as usize])))
         .collect();
-    let mut unvalued: FxHashSet<u64> = FxHashSet::default();
+    let first = crack_candidates(&frontier, grid, |n| indexed.is_meshed(n));
+    let growth = grow_cracks(&indexed, grid, field.cells.len(), first, opts, new_value);
+    let cell_index = indexed.cell_index;
+    field.stats.rounds = growth.rounds;
+    field.stats.growth_capped = growth.capped;
+    field.stats.grown_cells = growth.cells.len();
+    field.stats.unvalued_cells = growth.unvalued;
+    if growth.cells.is_empty() {
+        return;
+    }
 
-    loop {
-        let mut candidates: Vec<u64> = frontier
-            .par_iter()
-            .flat_map_iter(|(key, vals)| {
-                let idx = unpack(*key).as_ivec3();
-                FACES.iter().filter_map(move |(corners, off)| {
-                    let neg = corners.iter().filter(|&&c| vals[c] < 0.0).count();
-                    if neg == 0 || neg == 4 {
-                        return None;
-                    }
-                    let n = idx + IVec3::from(*off);
-                    if n.min_element() < 0 || n.max_element() >= res {
-                        return None;
-                    }
-                    Some(n.as_uvec3())
-                })
+    let mut cells = field.cells.clone();
+    cells.extend(growth.cells.iter().copied());
+    cells.par_sort_unstable();
+    let covered =
+        cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
+    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells, |_, _, _| {});
+    let values = vertices
+        .par_iter()
+        .map(|&v| match field.vertex(unpack(v)) {
+            Some(i) => field.values[i],
+            None => growth_value(&growth, v),
+        })
+        .collect();
+    *field = Field {
+        grid,
+        cells,
+        covered,
+        cell_vertices,
+        vertices,
+        values,
+        stats: field.stats,
+        vertex_index,
+    };
+}
+
+/// The value `growth` gives vertex key `v` (0 where it gives none: every corner of an added
+/// cell has one).
+#[inline]
+pub fn growth_value(growth: &Growth, v: u64) -> f32 {
+    growth.new_values.binary_search_by_key(&v, |e| e.0).map_or(0.0, |i| growth.new_values[i].1)
+}
+
+/// The unmeshed cells across the sign-changing faces of the `frontier` cells (key and the 8
+/// corner values): sorted, unique. A face changes sign when some but not all of its 4 corners
+/// are negative. CPU twin of `shaders/crack_candidates.wgsl`.
+pub fn crack_candidates(
+    frontier: &[(u64, [f32; 8])],
+    grid: Grid,
+    is_meshed: impl Fn(UVec3) -> bool + Sync,
+) -> Vec<u64> {
+    let res = grid.res() as i32;
+    let mut candidates: Vec<u64> = frontier
+        .par_iter()
+        .flat_map_iter(|(key, vals)| {
+            let idx = unpack(*key).as_ivec3();
+            FACES.iter().filter_map(move |(corners, off)| {
+                let neg = corners.iter().filter(|&&c| vals[c] < 0.0).count();
+                if neg == 0 || neg == 4 {
+                    return None;
+                }
+                let n = idx + IVec3::from(*off);
+                if n.min_element() < 0 || n.max_element() >= res {
+                    return None;
+                }
+                Some(n.as_uvec3())
             })
-            .filter(|&n| cell_index.find(&field.cells, n).is_none())
-            .map(pack)
-            .collect();
-        candidates.sort_unstable();
-        candidates.dedup();
+        })
+        .filter(|&n| !is_meshed(n))
+        .map(pack)
+        .collect();
+    candidates.par_sort_unstable();
+    candidates.dedup();
+    candidates
+}
+
+/// Crack closing's growth rounds (module docs) from the first round's candidates `first`
+/// ([`crack_candidates`] of every cell of `field`), for a field of `meshed_cells` cells.
+/// `new_value` values vertices that no meshed cell touches.
+pub fn grow_cracks(
+    field: &impl CrackField,
+    grid: Grid,
+    meshed_cells: usize,
+    first: Vec<u64>,
+    opts: &FieldOptions,
+    new_value: impl Fn(UVec3) -> Option<f32> + Sync,
+) -> Growth {
+    let cap = ((meshed_cells as f64 * opts.max_grown_fraction) as usize).max(1024);
+    let mut grown: FxHashSet<u64> = FxHashSet::default();
+    let mut new_values: FxHashMap<u64, f32> = FxHashMap::default();
+    let mut unvalued: FxHashSet<u64> = FxHashSet::default();
+    let mut growth = Growth::default();
+    let mut candidates = first;
+    loop {
         candidates.retain(|k| !grown.contains(k) && !unvalued.contains(k));
         if candidates.is_empty() {
             break;
         }
-        if field.stats.rounds >= opts.max_rounds || grown.len() + candidates.len() > cap {
-            field.stats.growth_capped = true;
+        if growth.rounds >= opts.max_rounds || grown.len() + candidates.len() > cap {
+            growth.capped = true;
             break;
         }
         // Values of the new corners first (in parallel), then the cells that can be valued.
@@ -319,7 +481,7 @@ pub fn close_cracks(
                 let idx = unpack(k);
                 CORNER_OFFSETS.map(|o| pack(idx + UVec3::from(o.map(u32::from))))
             })
-            .filter(|v| field.vertex(unpack(*v)).is_none() && !new_values.contains_key(v))
+            .filter(|v| field.vertex_value(unpack(*v)).is_none() && !new_values.contains_key(v))
             .collect();
         missing.sort_unstable();
         missing.dedup();
@@ -339,64 +501,35 @@ pub fn close_cracks(
             }
         }
         let mut next = Vec::with_capacity(candidates.len());
-        for k in candidates {
+        for &k in &candidates {
             let idx = unpack(k);
             let corners = CORNER_OFFSETS.map(|o| pack(idx + UVec3::from(o.map(u32::from))));
             if corners.iter().any(|v| no_value.contains(v)) {
                 unvalued.insert(k);
                 continue;
             }
-            let vals = corners.map(|v| match field.vertex(unpack(v)) {
-                Some(i) => field.values[i],
+            let vals = corners.map(|v| match field.vertex_value(unpack(v)) {
+                Some(x) => x,
                 None => new_values.get(&v).copied().unwrap_or(0.0),
             });
             grown.insert(k);
             next.push((k, vals));
         }
-        field.stats.rounds += 1;
-        frontier = next;
+        growth.rounds += 1;
+        candidates = crack_candidates(&next, grid, |n| field.is_meshed(n));
     }
-    field.stats.grown_cells = grown.len();
-    field.stats.unvalued_cells = unvalued.len();
-    if grown.is_empty() {
-        return;
-    }
-
-    let mut cells = field.cells.clone();
-    cells.extend(grown.iter().copied());
-    cells.par_sort_unstable();
-    let covered =
-        cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
-    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells, |_, _, _| {});
-    let values = vertices
-        .par_iter()
-        .map(|&v| match field.vertex(unpack(v)) {
-            Some(i) => field.values[i],
-            None => new_values.get(&v).copied().unwrap_or(0.0),
-        })
-        .collect();
-    *field = Field {
-        grid,
-        cells,
-        covered,
-        cell_vertices,
-        vertices,
-        values,
-        stats: field.stats,
-        vertex_index,
-    };
+    growth.cells = grown.into_iter().collect();
+    growth.cells.sort_unstable();
+    growth.new_values = new_values.into_iter().collect();
+    growth.new_values.sort_unstable_by_key(|e| e.0);
+    growth.unvalued = unvalued.len();
+    growth
 }
 
 /// The mean plane value at vertex `v` of the covered cells in the nearest non-empty ring
 /// around it; ring `k` is the shell of cells at Chebyshev distance `k` from the 8 cells that
 /// touch `v`.
-fn ring_value(
-    lifted: &LiftedCells,
-    cell_index: &CellIndex,
-    grid: Grid,
-    v: UVec3,
-    opts: &FieldOptions,
-) -> Option<f32> {
+pub fn ring_value(planes: &impl Planes, grid: Grid, v: UVec3, opts: &FieldOptions) -> Option<f32> {
     let v = v.as_ivec3();
     let res = grid.res() as i32;
     for k in 1..=opts.max_ring as i32 {
@@ -409,8 +542,8 @@ fn ring_value(
                     if ring != k || c.min_element() < 0 || c.max_element() >= res {
                         continue;
                     }
-                    if let Some(ci) = cell_index.find(&lifted.keys, c.as_uvec3()) {
-                        mean.add(lifted.value_at(ci, &grid, v.as_uvec3()), lifted.moved[ci]);
+                    if let Some(plane) = planes.plane(c.as_uvec3()) {
+                        mean.add(plane.value_at(&grid, c.as_uvec3(), v.as_uvec3()), plane.moved);
                     }
                 }
             }
@@ -420,4 +553,54 @@ fn ring_value(
         }
     }
     None
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::Vec3;
+
+    use super::*;
+
+    /// The cells of a 16-grid within a voxel of a sphere, with the sphere's tangent planes and
+    /// every third plane marked moved.
+    fn sphere_cells(grid: Grid) -> LiftedCells {
+        let (center, radius) = (Vec3::splat(0.03), 0.31);
+        let mut lifted = LiftedCells::default();
+        let r = grid.res();
+        for i in 0..r {
+            for j in 0..r {
+                for k in 0..r {
+                    let idx = UVec3::new(i, j, k);
+                    let c = grid.cell_center(idx).as_vec3();
+                    let d = (c - center).length() - radius;
+                    if d.abs() > grid.h() as f32 {
+                        continue;
+                    }
+                    lifted.keys.push(pack(idx));
+                    lifted.normals.push((c - center).normalize());
+                    lifted.center_values.push(d);
+                    lifted.moved.push(lifted.keys.len() % 3 == 0);
+                }
+            }
+        }
+        lifted
+    }
+
+    #[test]
+    fn vertex_value_is_the_value_average_field_gives() {
+        let grid = Grid::new(16).expect("grid");
+        let lifted = sphere_cells(grid);
+        let planes = LiftedPlanes::new(&lifted, grid);
+        for averaging in [Averaging::Plain, Averaging::PreferUnmoved] {
+            let opts = FieldOptions { averaging, ..FieldOptions::default() };
+            let field = average_field(&lifted, grid, &opts);
+            assert!(field.vertices.len() > 500);
+            for (&v, &value) in field.vertices.iter().zip(&field.values) {
+                assert_eq!(vertex_value(&planes, grid, unpack(v), averaging), Some(value));
+            }
+            let outside = UVec3::new(8, 8, 8);
+            assert!(field.vertex(outside).is_none());
+            assert_eq!(vertex_value(&planes, grid, outside, averaging), None);
+        }
+    }
 }

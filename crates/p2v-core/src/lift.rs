@@ -12,6 +12,10 @@
 //! of the voxel shrunk by `wall_eps · h`, or a distance of `center_eps · h` from the centre (see
 //! [`crate::pivot`]); the field step trusts them less.
 //!
+//! Two steps, each the CPU twin of a GPU stage of `p2v-gpu`: [`lift_tokens`] (per token: its
+//! voxel, plane and moved flag; `shaders/lift_tokens.wgsl`) and [`lift_cells`] (the decode
+//! cells of those planes, sorted; `shaders/lift_cells.wgsl`). [`lift`] runs both.
+//!
 //! Cost `O(N m³)` for `N` tokens, plus a sort of the cells.
 
 use glam::{UVec3, Vec3};
@@ -48,84 +52,165 @@ impl LiftedCells {
         self.keys.is_empty()
     }
 
+    /// The plane of cell `i`.
+    #[inline]
+    pub fn plane(&self, i: usize) -> CellPlane {
+        CellPlane {
+            normal: self.normals[i],
+            center_value: self.center_values[i],
+            moved: self.moved[i],
+        }
+    }
+
     /// The plane values at the 8 corners of cell `i` (corner order of [`CORNER_OFFSETS`]), on a
     /// grid of cell size `h`.
     #[inline]
     pub fn corner_values(&self, i: usize, h: f32) -> [f32; 8] {
-        let (n, d) = (self.normals[i], self.center_values[i]);
-        CORNER_OFFSETS.map(|o| {
-            d + h * (Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5).dot(n)
-        })
+        let plane = self.plane(i);
+        std::array::from_fn(|c| plane.corner_value(c, h))
     }
 
     /// The plane value of cell `i` at grid vertex `v`, anywhere in space (used to extrapolate
     /// planes to vertices that no covered cell touches).
     #[inline]
     pub fn value_at(&self, i: usize, grid: &Grid, v: UVec3) -> f32 {
-        let c = grid.cell_center(crate::grid::unpack(self.keys[i]));
-        let x = grid.vertex_pos(v);
-        ((x - c).dot(self.normals[i].as_dvec3()) + f64::from(self.center_values[i])) as f32
+        self.plane(i).value_at(grid, crate::grid::unpack(self.keys[i]), v)
     }
+}
+
+/// The plane one decode cell carries: its unit normal, its value at the cell centre and whether
+/// its token's pivot had been moved.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CellPlane {
+    /// Unit plane normal (outward: towards positive values).
+    pub normal: Vec3,
+    /// Signed plane distance at the cell centre, normalized units.
+    pub center_value: f32,
+    /// Whether the cell's token had been moved into its voxel by the encoder.
+    pub moved: bool,
+}
+
+impl CellPlane {
+    /// The plane value at corner `corner` ([`CORNER_OFFSETS`] order) of its cell, on a grid of
+    /// cell size `h`: a sum of small numbers, accurate in `f32`.
+    #[inline]
+    pub fn corner_value(&self, corner: usize, h: f32) -> f32 {
+        let o = CORNER_OFFSETS[corner];
+        let off = Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5;
+        self.center_value + h * off.dot(self.normal)
+    }
+
+    /// The plane value at grid vertex `v`, anywhere in space, for the plane of cell `cell`.
+    #[inline]
+    pub fn value_at(&self, grid: &Grid, cell: UVec3, v: UVec3) -> f32 {
+        let c = grid.cell_center(cell);
+        let x = grid.vertex_pos(v);
+        ((x - c).dot(self.normal.as_dvec3()) + f64::from(self.center_value)) as f32
+    }
+}
+
+/// The plane of one token, on its own level's grid: what [`lift_tokens`] computes per token.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TokenPlane {
+    /// The token's voxel on its own level's grid.
+    pub cell: UVec3,
+    /// Decode cells per voxel edge: the decode resolution over the token's level.
+    pub factor: u32,
+    /// Unit plane normal (outward: towards positive values).
+    pub normal: Vec3,
+    /// Signed plane distance at the voxel centre, normalized units.
+    pub center_value: f32,
+    /// Whether the encoder's feasibility step had moved the pivot (module docs).
+    pub moved: bool,
+}
+
+/// Fails unless the resolution of `grid` is a multiple of every token level of `tokens`.
+pub fn check_levels(tokens: &TokenSet, grid: Grid) -> Result<()> {
+    match tokens.meta.levels.iter().find(|&&r| !grid.res().is_multiple_of(r)) {
+        Some(&r) => Err(Error::options(format!(
+            "decode resolution {} is not a multiple of token level {r}",
+            grid.res()
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// The plane of token `t` of `tokens` for the decode grid `grid` (whose resolution
+/// [`check_levels`] accepted), or `None` when its pivot sits on its voxel centre (no normal).
+/// CPU twin of `shaders/lift_tokens.wgsl`.
+pub fn lift_token(tokens: &TokenSet, t: usize, grid: Grid) -> Option<TokenPlane> {
+    let wall_eps = tokens.meta.pivot.wall_eps;
+    let r = tokens.meta.levels[usize::from(tokens.levels[t])];
+    let level = Grid::new(r).ok()?;
+    let p = tokens.pivots[t];
+    let idx = level.cell_of(p);
+    let c = level.cell_center(idx);
+    let pd = p.as_dvec3();
+    let dist = (c - pd).length();
+    if dist < 1e-9 * level.h() {
+        return None;
+    }
+    let s = f64::from(tokens.signs[t]);
+    let n = s * (c - pd) / dist;
+    let lo = level.vertex_pos(idx);
+    let tol = 0.25 * wall_eps * level.h();
+    let on_wall = |a: usize| {
+        let (x, l) = (pd[a], lo[a]);
+        (x - (l + wall_eps * level.h())).abs() <= tol
+            || (x - (l + (1.0 - wall_eps) * level.h())).abs() <= tol
+    };
+    // Pushed off the centre by exactly `center_eps · h` (within f32 rounding).
+    let off_center = (dist - tokens.meta.pivot.center_eps * level.h()).abs()
+        <= 0.05 * tokens.meta.pivot.center_eps * level.h();
+    let moved = (0..3).any(on_wall) || off_center;
+    Some(TokenPlane {
+        cell: idx,
+        factor: grid.res() / r,
+        normal: n.as_vec3(),
+        center_value: (s * dist) as f32,
+        moved,
+    })
+}
+
+/// The plane of every token of `tokens` on the decode grid `grid` ([`lift_token`]), in token
+/// order. Fails unless the grid's resolution is a multiple of every token level.
+pub fn lift_tokens(tokens: &TokenSet, grid: Grid) -> Result<Vec<Option<TokenPlane>>> {
+    check_levels(tokens, grid)?;
+    Ok((0..tokens.len()).into_par_iter().map(|t| lift_token(tokens, t, grid)).collect())
+}
+
+/// The plane value at the centre of decode cell `fine` (grid `grid`) of the token plane
+/// `plane`: its own centre value when the token's voxel is one decode cell.
+#[inline]
+pub fn fine_cell_value(plane: &TokenPlane, fine: UVec3, grid: Grid) -> f32 {
+    let fine_h = grid.h();
+    let coarse_c = (plane.cell.as_dvec3() + 0.5) * (fine_h * f64::from(plane.factor)) - 0.5;
+    let fine_c = (fine.as_dvec3() + 0.5) * fine_h - 0.5;
+    ((fine_c - coarse_c).dot(plane.normal.as_dvec3()) + f64::from(plane.center_value)) as f32
 }
 
 /// Lifts every token of `tokens` onto the decode grid `grid`, whose resolution must be a
 /// multiple of every token level. Fails when two tokens cover the same cell.
 pub fn lift(tokens: &TokenSet, grid: Grid) -> Result<LiftedCells> {
-    let levels = &tokens.meta.levels;
-    if let Some(&r) = levels.iter().find(|&&r| grid.res() % r != 0) {
-        return Err(Error::options(format!(
-            "decode resolution {} is not a multiple of token level {r}",
-            grid.res()
-        )));
-    }
-    let wall_eps = tokens.meta.pivot.wall_eps;
-    let per_token: Vec<Option<(UVec3, u32, Vec3, f32, bool)>> = (0..tokens.len())
-        .into_par_iter()
-        .map(|t| {
-            let r = levels[usize::from(tokens.levels[t])];
-            let level = Grid::new(r).ok()?;
-            let p = tokens.pivots[t];
-            let idx = level.cell_of(p);
-            let c = level.cell_center(idx);
-            let pd = p.as_dvec3();
-            let dist = (c - pd).length();
-            if dist < 1e-9 * level.h() {
-                return None;
-            }
-            let s = f64::from(tokens.signs[t]);
-            let n = s * (c - pd) / dist;
-            let lo = level.vertex_pos(idx);
-            let tol = 0.25 * wall_eps * level.h();
-            let on_wall = |a: usize| {
-                let (x, l) = (pd[a], lo[a]);
-                (x - (l + wall_eps * level.h())).abs() <= tol
-                    || (x - (l + (1.0 - wall_eps) * level.h())).abs() <= tol
-            };
-            // Pushed off the centre by exactly `center_eps · h` (within f32 rounding).
-            let off_center = (dist - tokens.meta.pivot.center_eps * level.h()).abs()
-                <= 0.05 * tokens.meta.pivot.center_eps * level.h();
-            let moved = (0..3).any(on_wall) || off_center;
-            Some((idx, grid.res() / r, n.as_vec3(), (s * dist) as f32, moved))
-        })
-        .collect();
+    lift_cells(&lift_tokens(tokens, grid)?, grid)
+}
 
-    let degenerate_tokens = per_token.iter().filter(|t| t.is_none()).count();
-    let fine_h = grid.h();
-    let mut cells: Vec<(u64, Vec3, f32, bool)> = if per_token.iter().flatten().all(|t| t.1 == 1) {
-        per_token.iter().flatten().map(|&(idx, _, n, d, moved)| (pack(idx), n, d, moved)).collect()
+/// The decode cells that the token planes `planes` ([`lift_tokens`]) cover, sorted by key.
+/// Fails when two tokens cover the same cell. CPU twin of `shaders/lift_cells.wgsl`.
+pub fn lift_cells(planes: &[Option<TokenPlane>], grid: Grid) -> Result<LiftedCells> {
+    let degenerate_tokens = planes.iter().filter(|t| t.is_none()).count();
+    let mut cells: Vec<(u64, Vec3, f32, bool)> = if planes.iter().flatten().all(|t| t.factor == 1) {
+        planes.iter().flatten().map(|t| (pack(t.cell), t.normal, t.center_value, t.moved)).collect()
     } else {
-        per_token
+        planes
             .par_iter()
             .flatten()
-            .flat_map_iter(|&(idx, m, n, d_center, moved)| {
-                let coarse_c = (idx.as_dvec3() + 0.5) * (fine_h * f64::from(m)) - 0.5;
-                let base = idx * m;
+            .flat_map_iter(|t| {
+                let m = t.factor;
+                let base = t.cell * m;
                 (0..m * m * m).map(move |q| {
                     let fine = base + UVec3::new(q % m, (q / m) % m, q / (m * m));
-                    let fine_c = (fine.as_dvec3() + 0.5) * fine_h - 0.5;
-                    let value =
-                        ((fine_c - coarse_c).dot(n.as_dvec3()) + f64::from(d_center)) as f32;
-                    (pack(fine), n, value, moved)
+                    (pack(fine), t.normal, fine_cell_value(t, fine, grid), t.moved)
                 })
             })
             .collect()

@@ -1,9 +1,10 @@
 //! Sparse marching cubes: a [`Field`] on a sparse set of cells → an indexed, welded triangle
 //! mesh with outward triangles (normalized frame).
 //!
-//! Three passes, the same as the GPU twin: **classify** (case index per cell: bit `c` set when
-//! corner `c` is negative; zero counts as outside), **prefix sum** of the triangle counts, and
-//! **emit** (each triangle as three grid-edge ids). A grid edge's id is `3 · v + axis` for its
+//! Three passes, the same as the GPU twin: **classify** ([`mc_classify`]: case index per cell,
+//! bit `c` set when corner `c` is negative; zero counts as outside), **prefix sum** of the
+//! triangle counts ([`triangle_offsets`]), and **emit** ([`mc_emit`]: each triangle as three
+//! grid-edge ids), then [`mc_vertices`] welds; `p2v-gpu` runs them as `shaders/mc_*.wgsl`. A grid edge's id is `3 · v + axis` for its
 //! lower vertex `v` (index into `field.vertices`), so the cells sharing an edge share its vertex:
 //! the output is welded by construction, and with the face-consistent table of [`tables`] it is
 //! closed wherever no sign change faces an unmeshed cell. Vertices sit at the linear zero
@@ -40,22 +41,42 @@ pub struct McMesh {
 
 /// Marching cubes over every cell of `field`; positions in the normalized frame.
 pub fn sparse_mc(field: &Field) -> McMesh {
-    // Classify.
-    let cases: Vec<u8> = field
+    let cases = mc_classify(field);
+    let offsets = triangle_offsets(&cases);
+    let edge_tris = mc_emit(field, &cases, &offsets);
+    let mesh = mc_vertices(field, &edge_tris);
+    let triangle_cells = (0..cases.len())
+        .flat_map(|c| std::iter::repeat_n(c as u32, offsets[c + 1] - offsets[c]))
+        .collect();
+    McMesh { mesh, triangle_cells }
+}
+
+/// Classify: the case of every cell of `field` ([`cell_case`]). CPU twin of
+/// `shaders/mc_classify.wgsl`.
+pub fn mc_classify(field: &Field) -> Vec<u8> {
+    field
         .cell_vertices
         .par_iter()
         .map(|cv| cell_case(cv.map(|v| field.values[v as usize])))
-        .collect();
-    // Prefix sum of triangle counts.
+        .collect()
+}
+
+/// The exclusive prefix sum of the triangle counts of `cases`: cell `c` emits triangles
+/// `offsets[c]..offsets[c + 1]`; `offsets` has one entry more than `cases`.
+pub fn triangle_offsets(cases: &[u8]) -> Vec<usize> {
     let mut offsets = Vec::with_capacity(cases.len() + 1);
     offsets.push(0usize);
-    for &case in &cases {
+    for &case in cases {
         let last = offsets[offsets.len() - 1];
         offsets.push(last + case_triangles(case).len());
     }
-    let total = offsets[cases.len()];
-    // Emit triangles as grid-edge ids.
-    let mut edge_tris = vec![[0u32; 3]; total];
+    offsets
+}
+
+/// Emit: every cell's triangles as three grid-edge ids `3 · v + axis` (module docs), in cell
+/// order, at the [`triangle_offsets`] of `cases`. CPU twin of `shaders/mc_emit.wgsl`.
+pub fn mc_emit(field: &Field, cases: &[u8], offsets: &[usize]) -> Vec<[u32; 3]> {
+    let mut edge_tris = vec![[0u32; 3]; offsets[cases.len()]];
     let mut slices: Vec<&mut [[u32; 3]]> = Vec::with_capacity(cases.len());
     let mut rest = &mut edge_tris[..];
     for c in 0..cases.len() {
@@ -72,9 +93,16 @@ pub fn sparse_mc(field: &Field) -> McMesh {
             });
         }
     });
+    edge_tris
+}
+
+/// The welded mesh of the grid-edge triangles `edge_tris` ([`mc_emit`]): one vertex per used
+/// grid edge, in edge-id order, at the linear zero crossing of the field along it. CPU twin of
+/// `shaders/mc_vertices.wgsl`.
+pub fn mc_vertices(field: &Field, edge_tris: &[[u32; 3]]) -> TriMesh {
     // Compact the used edges into vertex indices.
     let mut vertex_of_edge = vec![u32::MAX; field.vertices.len() * 3];
-    for t in &edge_tris {
+    for t in edge_tris {
         for &e in t {
             vertex_of_edge[e as usize] = 0;
         }
@@ -101,10 +129,7 @@ pub fn sparse_mc(field: &Field) -> McMesh {
         })
         .collect();
     let triangles = edge_tris.par_iter().map(|t| t.map(|e| vertex_of_edge[e as usize])).collect();
-    let triangle_cells = (0..cases.len())
-        .flat_map(|c| std::iter::repeat_n(c as u32, offsets[c + 1] - offsets[c]))
-        .collect();
-    McMesh { mesh: TriMesh { positions, triangles }, triangle_cells }
+    TriMesh { positions, triangles }
 }
 
 /// Drops the connected components of `mc` that have no triangle in a covered cell of `field`:
@@ -113,7 +138,15 @@ pub fn sparse_mc(field: &Field) -> McMesh {
 /// Dropping whole closed components keeps the mesh closed. Returns the mesh and the number of
 /// components dropped. Cost `O(T α(T))`.
 pub fn drop_unsupported(mc: &McMesh, field: &Field) -> (TriMesh, usize) {
-    let mesh = &mc.mesh;
+    drop_unsupported_triangles(&mc.mesh, |t| field.covered[mc.triangle_cells[t] as usize])
+}
+
+/// [`drop_unsupported`] for a mesh whose triangle `t` lies in a covered cell where
+/// `covered(t)`.
+pub fn drop_unsupported_triangles(
+    mesh: &TriMesh,
+    covered: impl Fn(usize) -> bool,
+) -> (TriMesh, usize) {
     let mut parent: Vec<u32> = (0..mesh.positions.len() as u32).collect();
     fn root(parent: &mut [u32], mut x: u32) -> u32 {
         while parent[x as usize] != x {
@@ -133,10 +166,10 @@ pub fn drop_unsupported(mc: &McMesh, field: &Field) -> (TriMesh, usize) {
     }
     let mut supported = vec![false; mesh.positions.len()];
     let mut roots = vec![false; mesh.positions.len()];
-    for (t, &c) in mesh.triangles.iter().zip(&mc.triangle_cells) {
+    for (i, t) in mesh.triangles.iter().enumerate() {
         let r = root(&mut parent, t[0]) as usize;
         roots[r] = true;
-        supported[r] |= field.covered[c as usize];
+        supported[r] |= covered(i);
     }
     let dropped = (0..roots.len()).filter(|&r| roots[r] && !supported[r]).count();
     if dropped == 0 {
