@@ -1,5 +1,6 @@
 //! Integration tests of the library on the real meshes of `shared/meshes` (one test binary).
 
 mod decode_quality;
+mod gpu_parity;
 mod loading;
 mod planes;
