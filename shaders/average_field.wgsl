@@ -8,7 +8,8 @@
 // (each cell at z gives the vertices z and z + 1) and reads every vertex's incident cells
 // there, in the CPU's corner order. No atomics, no float reductions: every value is written
 // once, by one invocation (`count_vertices` first counts the vertices per row; the host scans
-// the counts into row starts).
+// the counts into row starts). The merge also writes each cell's corner vertices (the CPU's
+// `cell_vertices`): every (cell, corner) pair belongs to exactly one vertex.
 //
 // Exactness: the sums here are f32, the CPU's f64, so values differ by up to value_margin.
 // Only the snap decides a sign (values below -snap are inside), so a vertex whose magnitude
@@ -29,13 +30,15 @@ struct List {
 @group(0) @binding(5) var<storage, read_write> vertex_rows: array<u32>;
 @group(0) @binding(6) var<storage, read_write> vertex_key: array<vec2<u32>>;
 @group(0) @binding(7) var<storage, read_write> vertex_value: array<f32>;
-// Records of UNCERTAIN_WORDS words.
-@group(0) @binding(8) var<storage, read_write> uncertain: List;
+// The vertex of corner k of held cell i: cell_corners[8 i + k].
+@group(0) @binding(8) var<storage, read_write> cell_corners: array<u32>;
 // Exact values from the host: keys ascending, host_count of them.
 @group(0) @binding(9) var<storage, read> host_keys: array<vec2<u32>>;
 @group(0) @binding(10) var<storage, read> host_values: array<f32>;
 // (vertex index, value bits), count of them.
 @group(0) @binding(11) var<storage, read> patches: array<vec2<u32>>;
+// Records of UNCERTAIN_WORDS words.
+@group(0) @binding(12) var<storage, read_write> uncertain: List;
 
 const UNCERTAIN_WORDS: u32 = 11u;
 
@@ -78,16 +81,11 @@ fn vertex_field_value(m: Merge, v: vec3<u32>, index: u32) -> f32 {
     for (var d = 0u; d < 8u; d++) {
         infos[d] = NONE;
         let o = corner_offset(d);
-        let k = o.x + 2u * o.y;
         if v.z < o.z {
             continue;
         }
-        let z = v.z - o.z;
-        var j = m.next[k];
-        if j < m.end[k] && cell_z(j) != z {
-            j++;
-        }
-        if j >= m.end[k] || cell_z(j) != z {
+        let j = merged_cell(m, o.x + 2u * o.y, v.z - o.z);
+        if j == NONE {
             continue;
         }
         let info = cell_info[j];
@@ -134,6 +132,32 @@ fn vertex_field_value(m: Merge, v: vec3<u32>, index: u32) -> f32 {
     return mean;
 }
 
+// The cell of row k (of `m`) at z, or NONE.
+fn merged_cell(m: Merge, k: u32, z: u32) -> u32 {
+    var j = m.next[k];
+    if j < m.end[k] && cell_z(j) != z {
+        j++;
+    }
+    if j >= m.end[k] || cell_z(j) != z {
+        return NONE;
+    }
+    return j;
+}
+
+// Writes vertex `index` (= v) as the corner of each cell around it.
+fn record_corners(m: Merge, v: vec3<u32>, index: u32) {
+    for (var d = 0u; d < 8u; d++) {
+        let o = corner_offset(d);
+        if v.z < o.z {
+            continue;
+        }
+        let j = merged_cell(m, o.x + 2u * o.y, v.z - o.z);
+        if j != NONE {
+            cell_corners[8u * j + d] = index;
+        }
+    }
+}
+
 // Merges the cell rows around vertex row `vrow`; writes its vertices from `out` on when
 // `write`, and returns how many there are.
 fn merge_row(vrow: u32, write: bool, out: u32) -> u32 {
@@ -172,6 +196,7 @@ fn merge_row(vrow: u32, write: bool, out: u32) -> u32 {
             let v = vec3<u32>(x, y, z);
             vertex_key[out + n] = key_pack(v);
             vertex_value[out + n] = vertex_field_value(m, v, out + n);
+            record_corners(m, v, out + n);
         }
         n++;
         after = z + 1u;

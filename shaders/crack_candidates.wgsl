@@ -13,7 +13,7 @@ struct List {
 }
 
 // Candidate keys, two words each.
-@group(0) @binding(8) var<storage, read_write> candidates: List;
+@group(0) @binding(9) var<storage, read_write> candidates: List;
 
 @compute @workgroup_size(64)
 fn crack_candidates(@builtin(global_invocation_id) gid: vec3<u32>,
@@ -24,7 +24,7 @@ fn crack_candidates(@builtin(global_invocation_id) gid: vec3<u32>,
     }
     let cell = params.base + i;
     let c = key_unpack(cell_key[cell]);
-    let case_index = cell_case(cell_vertices(c));
+    let case_index = cell_case(cell);
     for (var face = 0u; face < 6u; face++) {
         let axis = face / 2u;
         let side = face % 2u;

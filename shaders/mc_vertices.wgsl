@@ -7,12 +7,12 @@
 
 // The scanned used-edge marks of mc_emit.wgsl: edge e is vertex edge_index[e] when
 // edge_index[e + 1] > edge_index[e].
-@group(0) @binding(8) var<storage, read> edge_index: array<u32>;
+@group(0) @binding(9) var<storage, read> edge_index: array<u32>;
 // Three words per vertex.
-@group(0) @binding(9) var<storage, read_write> positions: array<f32>;
+@group(0) @binding(10) var<storage, read_write> positions: array<f32>;
 // The edge id of every vertex (for welding slabs on the host).
-@group(0) @binding(10) var<storage, read_write> vertex_edges: array<u32>;
-@group(0) @binding(11) var<storage, read_write> triangle_edges: array<u32>;
+@group(0) @binding(11) var<storage, read_write> vertex_edges: array<u32>;
+@group(0) @binding(12) var<storage, read_write> triangle_edges: array<u32>;
 
 @compute @workgroup_size(64)
 fn mc_positions(@builtin(global_invocation_id) gid: vec3<u32>,

@@ -1,9 +1,11 @@
 // The field of a slab (read-only), written by average_field.wgsl: per vertex row, the vertices
-// with ascending z from vertex_rows[row] to vertex_rows[row + 1], and their values.
+// with ascending z from vertex_rows[row] to vertex_rows[row + 1], their values, and the vertex
+// index of every corner of every cell the slab owns (cell_corners[8 * cell + corner]).
 
 @group(0) @binding(5) var<storage, read> vertex_rows: array<u32>;
 @group(0) @binding(6) var<storage, read> vertex_key: array<vec2<u32>>;
 @group(0) @binding(7) var<storage, read> vertex_value: array<f32>;
+@group(0) @binding(8) var<storage, read> cell_corners: array<u32>;
 
 // Index of grid vertex `v` of the slab, or NONE; binary search in its row.
 fn find_vertex(v: vec3<u32>) -> u32 {
@@ -25,21 +27,11 @@ fn find_vertex(v: vec3<u32>) -> u32 {
     return NONE;
 }
 
-// The vertex indices of the 8 corners of cell `c` (every corner of a slab cell is a vertex).
-fn cell_vertices(c: vec3<u32>) -> array<u32, 8> {
-    var out: array<u32, 8>;
-    for (var k = 0u; k < 8u; k++) {
-        out[k] = find_vertex(c + corner_offset(k));
-    }
-    return out;
-}
-
-// Bit k set when corner k of a cell with vertices `cv` is inside (value < 0).
-fn cell_case(vertices: array<u32, 8>) -> u32 {
-    var cv = vertices;
+// Bit k set when corner k of owned cell `cell` is inside (value < 0).
+fn cell_case(cell: u32) -> u32 {
     var case_index = 0u;
     for (var k = 0u; k < 8u; k++) {
-        if vertex_value[cv[k]] < 0.0 {
+        if vertex_value[cell_corners[8u * cell + k]] < 0.0 {
             case_index |= 1u << k;
         }
     }

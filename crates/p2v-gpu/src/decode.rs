@@ -403,7 +403,7 @@ impl Uploaded {
             center_eps: meta.center_eps as f32,
             ..Params::default()
         };
-        run_list(gpu, 1, |encoder, list, capacity| {
+        run_list(gpu, 1, 0, |encoder, list, capacity| {
             for (w, n) in self.windows() {
                 let [tok, planes] = self.token_binds(w, n);
                 let binds = [
@@ -437,13 +437,15 @@ impl Uploaded {
 }
 
 /// Runs `record` (which dispatches kernels appending `words`-word items to `list` with
-/// `capacity`) until the list holds every item; returns the items.
+/// `capacity`) until the list holds every item; returns the items. `expected` items make a
+/// first capacity that rarely overflows.
 fn run_list(
     gpu: &Gpu,
     words: u32,
+    expected: u32,
     mut record: impl FnMut(&mut wgpu::CommandEncoder, &wgpu::Buffer, u32) -> Result<()>,
 ) -> Result<Vec<u32>> {
-    let mut capacity = FIRST_LIST_CAPACITY;
+    let mut capacity = expected.max(FIRST_LIST_CAPACITY);
     loop {
         let list = gpu.buffer("list", 4 + u64::from(capacity) * u64::from(words) * 4)?;
         let mut encoder = gpu.encoder();
@@ -480,6 +482,8 @@ struct SlabCells {
     plane: wgpu::Buffer,
     /// Indices of the cells the slab owns.
     own: Range<u32>,
+    /// Cells held.
+    count: u32,
 }
 
 /// The field of a slab.
@@ -487,6 +491,8 @@ struct SlabField {
     rows: wgpu::Buffer,
     key: wgpu::Buffer,
     value: wgpu::Buffer,
+    /// The vertex of every corner of every owned cell (8 per held cell).
+    corners: wgpu::Buffer,
     count: u32,
 }
 
@@ -512,9 +518,9 @@ struct Decoder<'a> {
     plane_cells: Vec<u32>,
 }
 
-/// Bytes per held cell of the biggest per-cell buffer, with the vertex and triangle buffers
-/// that follow the cells estimated at 2 vertices and 4 triangles per cell (a surface has
-/// about 1.5 and 2): the planner's budget. A slab that exceeds it is split.
+/// Bytes per held cell of the biggest buffer that grows with the cells: the triangles, at 4
+/// per cell (a surface has about 2) of 12 bytes; the cell corners take 32. The planner's
+/// budget; a slab that exceeds a binding once counted is split.
 const PLAN_BYTES_PER_CELL: u64 = 48;
 
 impl Decoder<'_> {
@@ -572,7 +578,8 @@ impl Decoder<'_> {
             (&rows, u64::from(own_end)),
         ])?;
         let (count, own) = (words[0], words[1]..words[2]);
-        if !self.fits(u64::from(count) * 16) {
+        // The biggest per-cell buffer: 8 corner vertices (average_field.wgsl).
+        if !self.fits(u64::from(count) * 32) {
             return Ok(Fit::TooBig);
         }
         let cursor = gpu.buffer("cell cursors", u64::from(rows_count + 1) * 4)?;
@@ -588,6 +595,7 @@ impl Decoder<'_> {
             info: gpu.buffer("cell info", n * 4)?,
             plane: gpu.buffer("cell planes", n * 16)?,
             own,
+            count,
         };
         let status = gpu.buffer("lift status", 16)?;
         let mut encoder = gpu.encoder();
@@ -669,6 +677,7 @@ impl Decoder<'_> {
             rows: vrows,
             key: gpu.buffer("vertex keys", u64::from(count) * 8)?,
             value: gpu.buffer("vertex values", u64::from(count) * 4)?,
+            corners: gpu.buffer("cell corners", u64::from(cells.count) * 32)?,
             count,
         };
         let host_keys: Vec<[u32; 2]> =
@@ -681,13 +690,14 @@ impl Decoder<'_> {
             Bind::whole(5, &field.rows),
             Bind::whole(6, &field.key),
             Bind::whole(7, &field.value),
+            Bind::whole(8, &field.corners),
             Bind::whole(9, &host_keys),
             Bind::whole(10, &host_values),
         ]);
-        let records = run_list(gpu, UNCERTAIN_WORDS as u32, |encoder, list, capacity| {
+        let records = run_list(gpu, UNCERTAIN_WORDS as u32, 0, |encoder, list, capacity| {
             let p = Params { capacity, host_count: table.entries.len() as u32, ..params };
             let mut binds = binds.clone();
-            binds.push(Bind::whole(8, list));
+            binds.push(Bind::whole(12, list));
             gpu.dispatch(encoder, "average_field.wgsl", "write_vertices", p, rows_count, &binds)
         })?;
         if records.is_empty() || raw {
@@ -716,6 +726,7 @@ impl Decoder<'_> {
             Bind::whole(5, &field.rows),
             Bind::whole(6, &field.key),
             Bind::whole(7, &field.value),
+            Bind::whole(8, &field.corners),
         ]
     }
 
@@ -730,9 +741,12 @@ impl Decoder<'_> {
             return Ok(Vec::new());
         }
         let params = Params { base: cells.own.start, ..slab.params(self.grid) };
-        let items = run_list(self.gpu, 2, |encoder, list, capacity| {
+        // About one candidate per 64 cells at 512 (crack closing adds ~0.7 % of the cells, each
+        // found from a few faces).
+        let expected = cells.own.len() as u32 / 16;
+        let items = run_list(self.gpu, 2, expected, |encoder, list, capacity| {
             let mut binds = Self::view_binds(cells, field);
-            binds.push(Bind::whole(8, list));
+            binds.push(Bind::whole(9, list));
             let p = Params { capacity, ..params };
             let n = cells.own.len() as u32;
             self.gpu.dispatch(encoder, "crack_candidates.wgsl", "crack_candidates", p, n, &binds)
@@ -755,7 +769,7 @@ impl Decoder<'_> {
         let view = Self::view_binds(cells, field);
         let mut encoder = gpu.encoder();
         let mut binds = view.clone();
-        binds.extend([Bind::whole(8, &self.up.mc_table), Bind::whole(9, &counts)]);
+        binds.extend([Bind::whole(9, &self.up.mc_table), Bind::whole(10, &counts)]);
         gpu.dispatch(&mut encoder, "mc_classify.wgsl", "mc_classify", params, own_n, &binds)?;
         gpu.scan(&mut encoder, &counts, own_n + 1)?;
         gpu.finish(encoder)?;
@@ -771,11 +785,11 @@ impl Decoder<'_> {
         let mut encoder = gpu.encoder();
         let mut binds = view.clone();
         binds.extend([
-            Bind::whole(8, &self.up.mc_table),
-            Bind::whole(9, &counts),
-            Bind::whole(10, &tri_edges),
-            Bind::whole(11, &edge_index),
-            Bind::whole(12, &tri_covered),
+            Bind::whole(9, &self.up.mc_table),
+            Bind::whole(10, &counts),
+            Bind::whole(11, &tri_edges),
+            Bind::whole(12, &edge_index),
+            Bind::whole(13, &tri_covered),
         ]);
         gpu.dispatch(&mut encoder, "mc_emit.wgsl", "mc_emit", params, own_n, &binds)?;
         gpu.scan(&mut encoder, &edge_index, edge_slots)?;
@@ -787,12 +801,12 @@ impl Decoder<'_> {
         let positions = gpu.buffer("positions", u64::from(vertices) * 12)?;
         let vertex_edges = gpu.buffer("vertex edges", u64::from(vertices) * 4)?;
         let mut encoder = gpu.encoder();
-        let mut binds = view[4..].to_vec();
+        let mut binds = view.clone();
         binds.extend([
-            Bind::whole(8, &edge_index),
-            Bind::whole(9, &positions),
-            Bind::whole(10, &vertex_edges),
-            Bind::whole(11, &tri_edges),
+            Bind::whole(9, &edge_index),
+            Bind::whole(10, &positions),
+            Bind::whole(11, &vertex_edges),
+            Bind::whole(12, &tri_edges),
         ]);
         gpu.dispatch(
             &mut encoder,

@@ -3,9 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use p2v_core::{TokenSet, io, pipeline::decode};
+use p2v_core::{TokenSet, io};
 
-use super::{DecodeArgs, check_mesh_output, report_mesh};
+use super::{DecodeArgs, check_decodable, check_mesh_output, open_decoder, report_mesh};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -28,7 +28,11 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let progress = Progress::new(global, "decode");
     let mut stages = progress.stages();
     let tokens = stages.run("read", || TokenSet::read(&args.input))?;
-    let decoded = decode(&tokens, &opts, &mut stages)
+    check_decodable(&tokens, &opts)
+        .with_context(|| format!("cannot decode {}", args.input.display()))?;
+    let decoder = open_decoder(&args.decode, global, &mut stages)?;
+    let decoded = decoder
+        .decode(&tokens, &opts, &mut stages)
         .with_context(|| format!("cannot decode {}", args.input.display()))?;
     stages
         .run("write", || io::write_mesh(&decoded.mesh, &args.output))
@@ -40,6 +44,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("output", args.output.display().to_string());
     report.set("tokens", tokens.len());
     report.set("decode_res", decoded.res);
+    report.set("device", decoder.device());
     report.set("field", decoded.field);
     report_mesh(&mut report, "mesh", &decoded.mesh);
     report.timings("timings", &stages.times);

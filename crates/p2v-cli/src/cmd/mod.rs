@@ -9,9 +9,12 @@ use std::path::Path;
 
 use anyhow::Context;
 use p2v_core::field::{Averaging, FieldOptions};
+use p2v_core::grid::Grid;
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages};
-use p2v_core::{CleanReport, TriMesh, io};
+use p2v_core::{CleanReport, TokenSet, TriMesh, io};
+use p2v_gpu::{Decoder, DeviceChoice};
 
+use crate::Global;
 use crate::report::Report;
 
 /// How to tokenize.
@@ -62,6 +65,10 @@ pub struct DecodeArgs {
     /// Skip crack closing: the paper's literal decoder, which leaves holes.
     #[arg(long)]
     no_crack_closing: bool,
+    /// Where to decode: auto (a hardware GPU if there is one, else the CPU), cpu, or gpu (any
+    /// Vulkan adapter, lavapipe included). P2V_ADAPTER=NAME picks an adapter by name.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "cpu", "gpu"])]
+    device: String,
 }
 
 impl DecodeArgs {
@@ -81,6 +88,29 @@ impl DecodeArgs {
             },
         }
     }
+}
+
+/// Opens the decoder `--device` asks for, as stage `device`; prints the notice of an `auto`
+/// fallback to the CPU (unless `--quiet`).
+pub fn open_decoder(
+    args: &DecodeArgs,
+    global: &Global,
+    stages: &mut Stages<'_>,
+) -> anyhow::Result<Decoder> {
+    let choice: DeviceChoice = args.device.parse()?;
+    let (decoder, notice) = stages.run("device", || Decoder::open(choice))?;
+    if let Some(notice) = notice.filter(|_| !global.quiet) {
+        eprintln!("{notice}");
+    }
+    Ok(decoder)
+}
+
+/// Fails unless `tokens` can be decoded with `opts`, before a device is opened.
+pub fn check_decodable(tokens: &TokenSet, opts: &DecodeOptions) -> anyhow::Result<()> {
+    tokens.validate()?;
+    let grid = Grid::new(opts.res.unwrap_or(tokens.meta.r_max))?;
+    p2v_core::lift::check_levels(tokens, grid)?;
+    Ok(())
 }
 
 /// Reads and cleans the mesh at `path`.

@@ -4,10 +4,13 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use p2v_core::io::{self, MeshFormat};
-use p2v_core::pipeline::{decode, encode};
+use p2v_core::pipeline::encode;
 use p2v_core::token::SourceInfo;
 
-use super::{DecodeArgs, EncodeArgs, check_mesh_output, load_mesh, report_mesh};
+use super::{
+    DecodeArgs, EncodeArgs, check_decodable, check_mesh_output, load_mesh, open_decoder,
+    report_mesh,
+};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -55,8 +58,10 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let encoded = encode(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {name}"))?;
     let encode_times = std::mem::take(&mut stages.times);
+    check_decodable(&encoded.tokens, &dopts).context("cannot decode the tokens")?;
+    let decoder = open_decoder(&args.decode, global, &mut stages)?;
     let decoded =
-        decode(&encoded.tokens, &dopts, &mut stages).context("cannot decode the tokens")?;
+        decoder.decode(&encoded.tokens, &dopts, &mut stages).context("cannot decode the tokens")?;
     if let Some(out) = &args.output {
         stages
             .run("write", || io::write_mesh(&decoded.mesh, out))
@@ -72,6 +77,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("tokens", encoded.tokens.len());
     report.set("token_bytes", encoded.tokens.to_bytes()?.len());
     report.set("pivots_moved", encoded.pivot_stats);
+    report.set("device", decoder.device());
     report.set("field", decoded.field);
     report_mesh(&mut report, "decoded_mesh", &decoded.mesh);
     if let Some(out) = &args.output {
