@@ -71,7 +71,8 @@ fn cell_z(i: u32) -> u32 {
 }
 
 // The value of vertex (x, y, z) from the cells `m` points at; records the vertex `index` as
-// uncertain when its value is too close to the snap threshold and the host has none.
+// uncertain when its value is too close to the snap threshold and the host has none, and as
+// the corner of each of those cells.
 fn vertex_field_value(m: Merge, v: vec3<u32>, index: u32) -> f32 {
     var all_sum = 0.0;
     var all_n = 0u;
@@ -88,6 +89,7 @@ fn vertex_field_value(m: Merge, v: vec3<u32>, index: u32) -> f32 {
         if j == NONE {
             continue;
         }
+        cell_corners[8u * j + d] = index;
         let info = cell_info[j];
         if (info & INFO_COVERED) == 0u {
             continue;
@@ -144,20 +146,6 @@ fn merged_cell(m: Merge, k: u32, z: u32) -> u32 {
     return j;
 }
 
-// Writes vertex `index` (= v) as the corner of each cell around it.
-fn record_corners(m: Merge, v: vec3<u32>, index: u32) {
-    for (var d = 0u; d < 8u; d++) {
-        let o = corner_offset(d);
-        if v.z < o.z {
-            continue;
-        }
-        let j = merged_cell(m, o.x + 2u * o.y, v.z - o.z);
-        if j != NONE {
-            cell_corners[8u * j + d] = index;
-        }
-    }
-}
-
 // Merges the cell rows around vertex row `vrow`; writes its vertices from `out` on when
 // `write`, and returns how many there are.
 fn merge_row(vrow: u32, write: bool, out: u32) -> u32 {
@@ -196,7 +184,6 @@ fn merge_row(vrow: u32, write: bool, out: u32) -> u32 {
             let v = vec3<u32>(x, y, z);
             vertex_key[out + n] = key_pack(v);
             vertex_value[out + n] = vertex_field_value(m, v, out + n);
-            record_corners(m, v, out + n);
         }
         n++;
         after = z + 1u;

@@ -74,7 +74,6 @@ pub struct Gpu {
     stages: HashMap<&'static str, Stage>,
     dummies: Vec<wgpu::Buffer>,
     errors: Arc<Mutex<Vec<String>>>,
-    last: Mutex<Vec<String>>,
 }
 
 impl Gpu {
@@ -173,7 +172,7 @@ impl Gpu {
             })
             .collect();
         let binding_limit = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
-        let gpu = Gpu { device, queue, desc, limits, binding_limit, stages, dummies, errors, last: Mutex::new(Vec::new()) };
+        let gpu = Gpu { device, queue, desc, limits, binding_limit, stages, dummies, errors };
         gpu.check()?;
         Ok(gpu)
     }
@@ -255,12 +254,10 @@ impl Gpu {
 
     /// Submits `encoder` and waits until the device is idle.
     pub(crate) fn finish(&self, encoder: wgpu::CommandEncoder) -> Result<()> {
-        let t = std::time::Instant::now();
         self.queue.submit([encoder.finish()]);
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::device(format!("{}: {e}", self.desc.name)))?;
-        if std::env::var("P2V_PROF").is_ok() { eprintln!("PROF {:.4} {}", t.elapsed().as_secs_f64(), self.last.lock().unwrap().join(",")); self.last.lock().unwrap().clear(); }
         self.check()
     }
 
@@ -336,7 +333,6 @@ impl Gpu {
             label: Some(entry),
             timestamp_writes: None,
         });
-        self.last.lock().unwrap().push(entry.to_string());
         pass.set_pipeline(pipeline);
         pass.set_bind_group(0, &group, &[]);
         pass.dispatch_workgroups(x, y, 1);

@@ -30,12 +30,12 @@ pub const STAGES: [(&str, &[&str], &str); 8] = [
     ),
     (
         "mc_classify.wgsl",
-        &["shared/grid.wgsl", "shared/cells.wgsl", "shared/vertices.wgsl"],
+        &["shared/grid.wgsl", "shared/vertices.wgsl"],
         include_str!("../../../shaders/mc_classify.wgsl"),
     ),
     (
         "mc_emit.wgsl",
-        &["shared/grid.wgsl", "shared/cells.wgsl", "shared/vertices.wgsl"],
+        &["shared/grid.wgsl", "shared/vertices.wgsl"],
         include_str!("../../../shaders/mc_emit.wgsl"),
     ),
     (
