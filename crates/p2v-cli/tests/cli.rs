@@ -146,3 +146,54 @@ fn bundled_roundtrip_and_info_work() {
     assert_eq!(info["cleaned"]["triangles"], 5856);
     assert_eq!(info["cleaned"]["watertight"], true);
 }
+
+#[test]
+fn decode_runs_on_the_device_asked_for_and_says_which() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let tokens = dir.path().join("fandisk.p2v");
+    let fandisk = meshes().join("fandisk.obj");
+    let ok = p2v(&["encode", s(&fandisk), "-o", s(&tokens), "--res", "64", "--quiet"]);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let decode = |device: &str| {
+        let out = dir.path().join(format!("{device}.ply"));
+        let res = p2v(&["decode", s(&tokens), "-o", s(&out), "--device", device, "--json"]);
+        (res, out)
+    };
+    let report = |res: &Output| -> serde_json::Value {
+        serde_json::from_slice(&res.stdout).expect("json report")
+    };
+    // Counts and topology; positions (and so bounds) may differ by f32 rounding on a GPU.
+    let shape = |r: &serde_json::Value| {
+        ["vertices", "triangles", "watertight", "components", "euler"].map(|k| r["mesh"][k].clone())
+    };
+
+    let (cpu, _) = decode("cpu");
+    assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
+    let cpu = report(&cpu);
+    assert_eq!(cpu["device"], "cpu");
+
+    let (auto, _) = decode("auto");
+    assert!(auto.status.success(), "{}", String::from_utf8_lossy(&auto.stderr));
+    let auto_report = report(&auto);
+    let stderr = String::from_utf8_lossy(&auto.stderr);
+    if auto_report["device"] == "cpu" {
+        assert_eq!(stderr.lines().count(), 1, "one notice line: {stderr:?}");
+        assert!(stderr.starts_with("notice: "), "{stderr:?}");
+    }
+    assert_eq!(shape(&auto_report), shape(&cpu));
+
+    let (gpu, out) = decode("gpu");
+    match p2v_gpu::test_gpu().unwrap_or_else(|e| panic!("{e}")) {
+        Some(adapter) => {
+            assert!(gpu.status.success(), "{}", String::from_utf8_lossy(&gpu.stderr));
+            let gpu = report(&gpu);
+            assert_eq!(gpu["device"], adapter.adapter().to_string());
+            assert!(gpu["timings"]["upload"].is_number(), "{gpu}");
+            assert_eq!(shape(&gpu), shape(&cpu), "the GPU's mesh differs from the CPU's");
+        }
+        None => assert_clean_failure(&gpu, &out, "--device gpu without an adapter"),
+    }
+
+    let bad = p2v(&["decode", s(&tokens), "-o", s(&dir.path().join("x.ply")), "--device", "tpu"]);
+    assert!(!bad.status.success());
+}
