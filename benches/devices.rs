@@ -125,33 +125,29 @@ fn main() {
     print_table(&name, &table);
 }
 
+/// One resolution: its token count and, per device, the median seconds of every stage.
 type Row = (u32, usize, Vec<(String, [f64; 6])>);
 
 fn print_table(name: &str, table: &[Row]) {
-    println!("\nmedian seconds per stage, {name} (pivot-R tokens decoded at R):");
+    println!("\nmedian seconds per stage, {name}, pivot-R tokens decoded at R");
     for (res, tokens, medians) in table {
-        println!("\nres {res}, {tokens} tokens");
-        for (device, _) in medians {
-            println!("  {device}");
+        println!("\nres {res} ({tokens} tokens)");
+        for (label, (device, _)) in ["cpu", "gpu"].iter().zip(medians) {
+            println!("  {label}: {device}");
         }
-        print!("  {:<16}", "stage");
-        for (i, _) in medians.iter().enumerate() {
-            print!("{:>12}", if i == 0 { "cpu".to_string() } else { format!("gpu {i}") });
-        }
-        println!("{:>10}", if medians.len() > 1 { "cpu/gpu" } else { "" });
+        println!("  {:<16}{:>10}{:>10}{:>10}", "stage", "cpu", "gpu", "cpu/gpu");
         for (s, (stage, _)) in STAGES.iter().enumerate() {
-            print!("  {stage:<16}");
-            for (_, m) in medians {
-                if m[s] == 0.0 {
-                    print!("{:>12}", "-");
-                } else {
-                    print!("{:>12.4}", m[s]);
+            let cell = |d: usize| match medians.get(d).map(|m| m.1[s]) {
+                Some(x) if x > 0.0 => format!("{x:>10.4}"),
+                _ => format!("{:>10}", "-"),
+            };
+            let ratio = match (medians.first(), medians.get(1)) {
+                (Some(c), Some(g)) if c.1[s] > 0.0 && g.1[s] > 0.0 => {
+                    format!("{:>9.2}x", c.1[s] / g.1[s])
                 }
-            }
-            if medians.len() > 1 && medians[0].1[s] > 0.0 {
-                print!("{:>9.2}x", medians[0].1[s] / medians[1].1[s]);
-            }
-            println!();
+                _ => String::new(),
+            };
+            println!("  {stage:<16}{}{}{ratio}", cell(0), cell(1));
         }
     }
 }

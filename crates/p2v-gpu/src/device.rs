@@ -18,8 +18,11 @@ use crate::shaders::{Params, SCAN_BLOCK, STAGES, WORKGROUP, stage_source};
 /// (e.g. `P2V_ADAPTER=llvmpipe`, `P2V_ADAPTER=4090`).
 pub const ADAPTER_ENV: &str = "P2V_ADAPTER";
 
-/// Storage buffers one stage binds at most (`mc_emit.wgsl`); adapters with fewer are skipped.
+/// Storage buffers one stage binds at most (`average_field.wgsl`); adapters with fewer are
+/// skipped.
 const STORAGE_BUFFERS_NEEDED: u32 = 12;
+/// Invocations of the scan's workgroups (`SCAN_WG` in `shaders/scan.wgsl`).
+const INVOCATIONS_NEEDED: u32 = 256;
 /// Most workgroups per dispatch dimension that WebGPU guarantees.
 const MAX_GROUPS_PER_DIMENSION: u32 = 65_535;
 
@@ -101,8 +104,10 @@ impl Gpu {
                     Some(n) => info.name.to_lowercase().contains(&n.trim().to_lowercase()),
                     None => kinds == AdapterKinds::Any || rank < 3,
                 };
-                let able = a.limits().max_storage_buffers_per_shader_stage
-                    >= STORAGE_BUFFERS_NEEDED
+                let limits = a.limits();
+                let able = limits.max_storage_buffers_per_shader_stage >= STORAGE_BUFFERS_NEEDED
+                    && limits.max_compute_invocations_per_workgroup >= INVOCATIONS_NEEDED
+                    && limits.max_compute_workgroup_size_x >= INVOCATIONS_NEEDED
                     && a.get_downlevel_capabilities()
                         .flags
                         .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS);
