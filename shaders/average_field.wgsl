@@ -11,13 +11,16 @@
 // the counts into row starts). The merge also writes each cell's corner vertices (the CPU's
 // `cell_vertices`): every (cell, corner) pair belongs to exactly one vertex.
 //
+// The host table: a vertex whose key it holds takes the table's value, whatever the cells say.
+// It holds what the host computed with the CPU's functions: exact values of uncertain
+// vertices, crack closing's sign fixes, and the values of vertices that no covered cell
+// touches (corners of grown cells only; 0 where the table has none, as on the CPU).
+//
 // Exactness: the sums here are f32, the CPU's f64, so values differ by up to value_margin.
 // Only the snap decides a sign (values below -snap are inside), so a vertex whose magnitude
-// lies within value_margin of snap takes its value from the host table of exact values, or,
-// when the table lacks it, is listed in `uncertain` (vertex index, key, and the info words of
-// its 8 incident cells) for the host to compute with the CPU twin and `patch_values` to write.
-// A vertex no covered cell touches (a corner of grown cells only) takes its value from the
-// table too: crack closing computed it on the host.
+// lies within value_margin of snap and that the table lacks is listed in `uncertain` (vertex
+// index, key, and the info words of its 8 incident cells) for the host to compute with the
+// CPU twin and `patch_values` to write.
 //
 // Prepended: shared/grid.wgsl, shared/cells.wgsl.
 
@@ -105,18 +108,18 @@ fn vertex_field_value(m: Merge, v: vec3<u32>, index: u32) -> f32 {
         }
     }
     let key = key_pack(v);
+    let host = host_value(key);
+    if host.x == 1u {
+        return bitcast<f32>(host.y);
+    }
     if all_n == 0u {
-        return bitcast<f32>(host_value(key).y);
+        return 0.0;
     }
     var mean = all_sum / f32(all_n);
     if (params.flags & 1u) == 0u && unmoved_n > 0u {
         mean = unmoved_sum / f32(unmoved_n);
     }
     if abs(abs(mean) - params.snap) <= params.value_margin {
-        let exact = host_value(key);
-        if exact.x == 1u {
-            return bitcast<f32>(exact.y);
-        }
         let slot = atomicAdd(&uncertain.count, 1u);
         if slot < params.capacity {
             let w = slot * UNCERTAIN_WORDS;

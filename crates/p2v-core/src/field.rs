@@ -16,14 +16,17 @@
 //! value there. When a round adds nothing, no sign change faces an unmeshed cell and the marching
 //! cubes surface is closed. Growth is bounded (rounds and added cells): planes extrapolated past
 //! a sharp edge or a sign-inconsistent region can otherwise grow sheets without end; hitting a
-//! bound is reported in [`FieldStats::growth_capped`].
+//! bound is reported in [`FieldStats::cracks_left`]. By default ([`CrackRule::FixSigns`]) the
+//! border vertices first take the sign of the uncovered cells they touch
+//! ([`fix_crack_signs`]), and growth closes what that leaves.
 //!
 //! **Steps**, named for the GPU stages of `p2v-gpu` they are the CPU twins of:
 //! [`average_field`] (`shaders/average_field.wgsl`; one vertex: [`vertex_value`]), and crack
-//! closing as [`crack_candidates`] (`shaders/crack_candidates.wgsl`: the cells one round adds)
-//! and [`grow_cracks`] (the rounds, which the GPU decoder runs on the host too). The planes of
-//! covered cells are read through [`Planes`] and the grown field through [`CrackField`], so the
-//! GPU decoder can run the same code over cells it reads back from the device.
+//! closing as [`crack_candidates`] (`shaders/crack_candidates.wgsl`: the cells across
+//! sign-changing faces), then [`crack_sign_fixes`] and [`grow_cracks`] (which the GPU decoder
+//! runs on the host too). The planes of covered cells are read through [`Planes`] and the field
+//! being closed through [`CrackField`], so the GPU decoder runs the same code over cells it
+//! reads back from the device.
 //!
 //! Cost: `O(C log C)` for `C` cells (one sort of the corner keys), lookups through
 //! [`CellIndex`] rows; parallel and deterministic.
@@ -63,13 +66,27 @@ pub enum Averaging {
     PreferUnmoved,
 }
 
+/// How the decoder closes cracks at the border of the covered cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum CrackRule {
+    /// Leave them: the paper's literal decoder.
+    Off,
+    /// Grow the meshed cells across sign-changing faces, extrapolating planes ([`close_cracks`]).
+    Grow,
+    /// Make the border vertices agree with the side of the uncovered cells they touch
+    /// ([`fix_crack_signs`]), so the surface stays in the covered cells; where that cannot be
+    /// made consistent, grow ([`close_cracks`]) for what is left.
+    #[default]
+    FixSigns,
+}
+
 /// Options of the field and crack-closing step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FieldOptions {
     /// Averaging rule.
     pub averaging: Averaging,
-    /// Close cracks at all (the paper's literal decoder does not).
-    pub close_cracks: bool,
+    /// How cracks are closed (the paper's literal decoder does not close them).
+    pub cracks: CrackRule,
     /// Most growth rounds.
     pub max_rounds: u32,
     /// Most added cells, as a fraction of the covered cells.
@@ -82,7 +99,7 @@ impl Default for FieldOptions {
     fn default() -> Self {
         FieldOptions {
             averaging: Averaging::PreferUnmoved,
-            close_cracks: true,
+            cracks: CrackRule::default(),
             max_rounds: 16,
             max_grown_fraction: 0.25,
             max_ring: 4,
@@ -99,8 +116,10 @@ pub struct FieldStats {
     pub grown_cells: usize,
     /// Growth rounds that added cells.
     pub rounds: u32,
-    /// Whether growth stopped at a bound with cracks left open. Best: false.
-    pub growth_capped: bool,
+    /// Whether crack closing stopped at a bound with cracks left open. Best: false.
+    pub cracks_left: bool,
+    /// Border vertices whose sign [`fix_crack_signs`] set.
+    pub fixed_vertices: usize,
     /// Cells that crack closing wanted but could not value (no plane within `max_ring`).
     pub unvalued_cells: usize,
 }
@@ -253,9 +272,15 @@ impl Planes for LiftedPlanes<'_> {
 /// The vertex-consistent field of the lifted cells on `grid`, with cracks closed.
 pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
     let mut field = average_field(lifted, grid, opts);
-    if opts.close_cracks {
-        let planes = LiftedPlanes::new(lifted, grid);
-        close_cracks(&mut field, opts, |v| ring_value(&planes, grid, v, opts));
+    let planes = LiftedPlanes::new(lifted, grid);
+    let ring = |v| ring_value(&planes, grid, v, opts);
+    match opts.cracks {
+        CrackRule::Off => {}
+        CrackRule::Grow => close_cracks(&mut field, opts, None, ring),
+        CrackRule::FixSigns => {
+            let touched = fix_crack_signs(&mut field);
+            close_cracks(&mut field, opts, Some(&touched), ring);
+        }
     }
     field
 }
@@ -354,29 +379,145 @@ pub struct Growth {
     pub unvalued: usize,
 }
 
+/// Magnitude given to a border vertex whose sign [`fix_crack_signs`] sets, as a fraction of `h`:
+/// the vertex's planes disagreed with the side it must be on, so the surface is pulled onto it
+/// (within the [`ZERO_SNAP`] noise level) rather than guessed farther away.
+const FIXED_MAGNITUDE: f32 = ZERO_SNAP;
+
+/// Closes most cracks without leaving the covered cells. The surface lies inside the active
+/// voxels, so an uncovered cell is wholly inside or wholly outside, and so is every grid vertex
+/// it touches. A crack is a face between a covered cell and an uncovered cell `U` whose corners
+/// disagree in sign; such cells `U` are grouped when they share a valued corner (they then lie
+/// on the same side), each group takes the sign its valued corners vote for (weighted by value,
+/// clamped to `±h`), and every valued corner of the group that disagrees gets that sign with
+/// magnitude [`FIXED_MAGNITUDE`]` · h` ([`crack_sign_fixes`]). One pass, from the averaged
+/// values only: repeating it would let one wrong vote cascade along a thin part (measured on
+/// ADIS16480 at 256), so what the pass creates or leaves is closed by [`close_cracks`].
+///
+/// Returns the covered cells that touch a changed vertex: the only places a crack can be left.
+pub fn fix_crack_signs(field: &mut Field) -> Vec<usize> {
+    let grid = field.grid;
+    let indexed =
+        IndexedField { field: &*field, cell_index: CellIndex::new(grid.res(), &field.cells) };
+    let frontier: Vec<(u64, [f32; 8])> = (0..field.cells.len())
+        .into_par_iter()
+        .map(|c| (field.cells[c], field.cell_vertices[c].map(|v| field.values[v as usize])))
+        .collect();
+    let cracked = crack_candidates(&frontier, grid, |n| indexed.is_meshed(n));
+    let fixes = crack_sign_fixes(&cracked, &indexed, grid);
+    let touched = fixed_cells(&fixes, &indexed);
+    let cell_index = indexed.cell_index;
+    for &(v, value) in &fixes {
+        if let Some(i) = field.vertex(unpack(v)) {
+            field.values[i] = value;
+        }
+    }
+    field.stats.fixed_vertices += fixes.len();
+    touched.iter().filter_map(|&c| cell_index.find(&field.cells, unpack(c))).collect()
+}
+
+/// The sign fixes of [`fix_crack_signs`] for the `cracked` cells (ascending keys: the unmeshed
+/// cells across sign-changing faces of `field`'s cells, [`crack_candidates`]): the new value of
+/// every fixed vertex, by packed key, in the order they are fixed.
+pub fn crack_sign_fixes(cracked: &[u64], field: &impl CrackField, grid: Grid) -> Vec<(u64, f32)> {
+    let h = grid.h() as f32;
+    // Valued corners of each cracked cell, and groups of cells sharing one.
+    let corners: Vec<Vec<(u64, f32)>> = cracked
+        .iter()
+        .map(|&k| {
+            let idx = unpack(k);
+            CORNER_OFFSETS
+                .iter()
+                .filter_map(|o| {
+                    let v = idx + UVec3::from(o.map(u32::from));
+                    field.vertex_value(v).map(|x| (pack(v), x))
+                })
+                .collect()
+        })
+        .collect();
+    let mut group: Vec<usize> = (0..cracked.len()).collect();
+    fn root(g: &mut [usize], mut x: usize) -> usize {
+        while g[x] != x {
+            g[x] = g[g[x]];
+            x = g[x];
+        }
+        x
+    }
+    let mut owner: FxHashMap<u64, usize> = FxHashMap::default();
+    for (c, vs) in corners.iter().enumerate() {
+        for &(v, _) in vs {
+            let first = *owner.entry(v).or_insert(c);
+            let (a, b) = (root(&mut group, first), root(&mut group, c));
+            if a != b {
+                group[a.max(b)] = a.min(b);
+            }
+        }
+    }
+    let mut votes = vec![0.0f64; cracked.len()];
+    for (c, vs) in corners.iter().enumerate() {
+        let g = root(&mut group, c);
+        votes[g] += vs.iter().map(|&(_, x)| f64::from(x.clamp(-h, h))).sum::<f64>();
+    }
+    let mut fixed: FxHashSet<u64> = FxHashSet::default();
+    let mut fixes = Vec::new();
+    for (c, vs) in corners.iter().enumerate() {
+        let inside = votes[root(&mut group, c)] < 0.0;
+        for &(v, x) in vs {
+            if !fixed.contains(&v) && (x < 0.0) != inside {
+                fixes.push((v, if inside { -FIXED_MAGNITUDE * h } else { FIXED_MAGNITUDE * h }));
+                fixed.insert(v);
+            }
+        }
+    }
+    fixes
+}
+
+/// The meshed cells of `field` that have a vertex of `fixes` as a corner: ascending keys.
+pub fn fixed_cells(fixes: &[(u64, f32)], field: &impl CrackField) -> Vec<u64> {
+    let mut cells: Vec<u64> = fixes
+        .iter()
+        .flat_map(|&(v, _)| {
+            let idx = unpack(v);
+            CORNER_OFFSETS.iter().filter_map(move |o| {
+                let o = UVec3::from(o.map(u32::from));
+                if idx.cmplt(o).any() { None } else { Some(idx - o) }
+            })
+        })
+        .filter(|&c| field.is_meshed(c))
+        .map(pack)
+        .collect();
+    cells.sort_unstable();
+    cells.dedup();
+    cells
+}
+
 /// Grows `field` across every sign-changing face that looks at an unmeshed cell (module docs).
 ///
 /// `new_value` gives the value of a grid vertex that no meshed cell touches yet (`None`: no
 /// value can be had there, and the cell that needs it is not added).
+///
+/// Only faces of the cells in `from` (indices into `field.cells`; `None`: all) are checked in
+/// the first round.
 pub fn close_cracks(
     field: &mut Field,
     opts: &FieldOptions,
+    from: Option<&[usize]>,
     new_value: impl Fn(UVec3) -> Option<f32> + Sync,
 ) {
     let grid = field.grid;
     let indexed =
         IndexedField { field: &*field, cell_index: CellIndex::new(grid.res(), &field.cells) };
-    let frontier: Vec<(u64, [f32; 8])> = field
-        .cells
-        .par_iter()
-        .zip(&field.cell_vertices)
-        .map(|(&c, cv)| (c, cv.map(|v| field.values[v as usize])))
-        .collect();
+    let corners_of =
+        |c: usize| (field.cells[c], field.cell_vertices[c].map(|v| field.values[v as usize]));
+    let frontier: Vec<(u64, [f32; 8])> = match from {
+        Some(cells) => cells.iter().map(|&c| corners_of(c)).collect(),
+        None => (0..field.cells.len()).into_par_iter().map(corners_of).collect(),
+    };
     let first = crack_candidates(&frontier, grid, |n| indexed.is_meshed(n));
     let growth = grow_cracks(&indexed, grid, field.cells.len(), first, opts, new_value);
     let cell_index = indexed.cell_index;
     field.stats.rounds = growth.rounds;
-    field.stats.growth_capped = growth.capped;
+    field.stats.cracks_left = growth.capped;
     field.stats.grown_cells = growth.cells.len();
     field.stats.unvalued_cells = growth.unvalued;
     if growth.cells.is_empty() {
@@ -449,7 +590,7 @@ pub fn crack_candidates(
 }
 
 /// Crack closing's growth rounds (module docs) from the first round's candidates `first`
-/// ([`crack_candidates`] of every cell of `field`), for a field of `meshed_cells` cells.
+/// ([`crack_candidates`] of the cells to start from), for a field of `meshed_cells` cells.
 /// `new_value` values vertices that no meshed cell touches.
 pub fn grow_cracks(
     field: &impl CrackField,

@@ -28,7 +28,10 @@
 
 use std::ops::Range;
 
-use p2v_core::field::{Averaging, FieldStats, Growth, ZERO_SNAP, grow_cracks, ring_value};
+use p2v_core::field::{
+    Averaging, CrackField, CrackRule, FieldStats, Growth, ZERO_SNAP, crack_candidates,
+    crack_sign_fixes, fixed_cells, grow_cracks, ring_value,
+};
 use p2v_core::glam::Vec3;
 use p2v_core::grid::{Grid, pack};
 use p2v_core::lift::{check_levels, lift};
@@ -38,7 +41,7 @@ use p2v_core::pipeline::{DecodeOptions, Decoded, Stages};
 use p2v_core::{Error, ErrorKind, Result, TokenSet, TriMesh};
 
 use crate::device::{Bind, Gpu};
-use crate::host::{HostCells, exact_vertex_values, key_of, token_record};
+use crate::host::{FixedCells, HostCells, exact_vertex_values, frontier, key_of, token_record};
 use crate::shaders::{
     GpuLevel, GpuToken, GpuTokenPlane, INFO_TOKEN, PLANE_VALID, Params, UNCERTAIN_WORDS,
 };
@@ -111,7 +114,7 @@ pub fn decode(
             else {
                 return Ok(None);
             };
-            if opts.field.close_cracks {
+            if opts.field.cracks != CrackRule::Off {
                 candidates.extend(d.candidates_slab(&slab, &cells, &field)?);
                 let own = cells.own.clone();
                 keys.extend(read_u64(gpu, &cells.key, own.clone())?);
@@ -129,26 +132,37 @@ pub fn decode(
         }
     }
 
-    // Crack closing's growth rounds, on the host.
-    let growth = stages.run("crack closing", || -> Result<Growth> {
-        if !opts.field.close_cracks {
-            return Ok(Growth::default());
-        }
+    // Crack closing on the host: the sign fixes and the growth rounds.
+    let (fixes, growth) = stages.run("crack closing", || -> (Vec<(u64, f32)>, Growth) {
         candidates.sort_unstable();
         candidates.dedup();
         let host = HostCells::new(tokens, grid, opts.field.averaging, keys, infos);
         let cells = host.len();
-        Ok(grow_cracks(&host, grid, cells, candidates, &opts.field, |v| {
-            ring_value(&host, grid, v, &opts.field)
-        }))
-    })?;
+        let ring = |v| ring_value(&host, grid, v, &opts.field);
+        match opts.field.cracks {
+            CrackRule::Off => (Vec::new(), Growth::default()),
+            CrackRule::Grow => {
+                (Vec::new(), grow_cracks(&host, grid, cells, candidates, &opts.field, ring))
+            }
+            CrackRule::FixSigns => {
+                let fixes = crack_sign_fixes(&candidates, &host, grid);
+                let fixed = FixedCells::new(&host, &fixes);
+                let from = frontier(&fixed_cells(&fixes, &fixed), &fixed);
+                let first = crack_candidates(&from, grid, |n| fixed.is_meshed(n));
+                let growth = grow_cracks(&fixed, grid, cells, first, &opts.field, ring);
+                (fixes, growth)
+            }
+        }
+    });
+    table.add(&fixes);
     table.add(&growth.new_values);
 
     // Phase 2: the field of the covered and grown cells, marching cubes.
     let mut meshes = Vec::new();
     let mut slabs = d.plan();
     while let Some(slab) = slabs.pop() {
-        let reuse = kept.take().filter(|k| growth.cells.is_empty() && k.0.own == slab.own);
+        let unchanged = growth.cells.is_empty() && fixes.is_empty();
+        let reuse = kept.take().filter(|k| unchanged && k.0.own == slab.own);
         let fitted = match reuse {
             Some((_, cells, field)) => Some((cells, field)),
             None => stages.run("crack closing", || -> Result<_> {
@@ -189,7 +203,8 @@ pub fn decode(
         covered_cells: covered_cells as usize,
         grown_cells: growth.cells.len(),
         rounds: growth.rounds,
-        growth_capped: growth.capped,
+        cracks_left: growth.capped,
+        fixed_vertices: fixes.len(),
         unvalued_cells: growth.unvalued,
     };
     Ok((Decoded { mesh, res, field, dropped_components, degenerate_tokens }, stats))
@@ -460,17 +475,17 @@ fn run_list(
     }
 }
 
-/// Exact vertex values from the host, by vertex key: what `average_field.wgsl` looks up.
+/// Vertex values from the host, by vertex key, which `average_field.wgsl` takes in place of
+/// its own: exact values of uncertain vertices, crack closing's sign fixes (added later, so
+/// they win) and the values of grown vertices.
 #[derive(Default)]
 struct HostTable {
-    entries: Vec<(u64, f32)>,
+    entries: std::collections::BTreeMap<u64, f32>,
 }
 
 impl HostTable {
     fn add(&mut self, values: &[(u64, f32)]) {
-        self.entries.extend_from_slice(values);
-        self.entries.sort_unstable_by_key(|e| e.0);
-        self.entries.dedup_by_key(|e| e.0);
+        self.entries.extend(values.iter().copied());
     }
 }
 
@@ -681,8 +696,8 @@ impl Decoder<'_> {
             count,
         };
         let host_keys: Vec<[u32; 2]> =
-            table.entries.iter().map(|e| [e.0 as u32, (e.0 >> 32) as u32]).collect();
-        let host_values: Vec<f32> = table.entries.iter().map(|e| e.1).collect();
+            table.entries.keys().map(|&k| [k as u32, (k >> 32) as u32]).collect();
+        let host_values: Vec<f32> = table.entries.values().copied().collect();
         let host_keys = gpu.upload("host keys", bytemuck::cast_slice(&host_keys))?;
         let host_values = gpu.upload("host values", bytemuck::cast_slice(&host_values))?;
         let mut binds = cell_binds.to_vec();
@@ -737,9 +752,6 @@ impl Decoder<'_> {
         cells: &SlabCells,
         field: &SlabField,
     ) -> Result<Vec<u64>> {
-        if !self.opts.field.close_cracks {
-            return Ok(Vec::new());
-        }
         let params = Params { base: cells.own.start, ..slab.params(self.grid) };
         // About one candidate per 64 cells at 512 (crack closing adds ~0.7 % of the cells, each
         // found from a few faces).

@@ -5,13 +5,14 @@
 //!   (`lift::lift_token`);
 //! - the values of vertices whose GPU value was too close to the snap threshold
 //!   (`field::vertex_value` over the vertex's incident cells);
-//! - crack closing's growth rounds (`field::grow_cracks`, `field::ring_value`) over the
-//!   covered cells read back from the device.
+//! - crack closing (`field::crack_sign_fixes`, `field::grow_cracks`, `field::ring_value`) over
+//!   the covered cells read back from the device.
 
 use p2v_core::active::CellIndex;
 use p2v_core::field::{CrackField, Planes, vertex_value};
+use rustc_hash::FxHashMap;
 use p2v_core::glam::UVec3;
-use p2v_core::grid::{Grid, unpack};
+use p2v_core::grid::{Grid, pack, unpack};
 use p2v_core::lift::{CellPlane, TokenPlane, fine_cell_value, lift_token};
 use p2v_core::mc::tables::CORNER_OFFSETS;
 use p2v_core::{TokenSet, field::Averaging};
@@ -132,6 +133,45 @@ impl CrackField for HostCells<'_> {
     fn vertex_value(&self, v: UVec3) -> Option<f32> {
         vertex_value(self, self.grid, v, self.averaging)
     }
+}
+
+/// [`HostCells`] with the vertex values that `field::crack_sign_fixes` set.
+pub struct FixedCells<'a> {
+    cells: &'a HostCells<'a>,
+    fixes: FxHashMap<u64, f32>,
+}
+
+impl<'a> FixedCells<'a> {
+    /// `cells` with the values `fixes` (vertex key, value) in place of their own.
+    pub fn new(cells: &'a HostCells<'a>, fixes: &[(u64, f32)]) -> Self {
+        FixedCells { cells, fixes: fixes.iter().copied().collect() }
+    }
+}
+
+impl CrackField for FixedCells<'_> {
+    fn is_meshed(&self, cell: UVec3) -> bool {
+        self.cells.is_meshed(cell)
+    }
+
+    fn vertex_value(&self, v: UVec3) -> Option<f32> {
+        match self.fixes.get(&pack(v)) {
+            Some(&x) => Some(x),
+            None => self.cells.vertex_value(v),
+        }
+    }
+}
+
+/// The cells `cells` (keys) with their 8 corner values in `field`: a crack-closing frontier.
+pub fn frontier(cells: &[u64], field: &impl CrackField) -> Vec<(u64, [f32; 8])> {
+    cells
+        .iter()
+        .map(|&c| {
+            let idx = unpack(c);
+            let values = CORNER_OFFSETS
+                .map(|o| field.vertex_value(idx + UVec3::from(o.map(u32::from))).unwrap_or(0.0));
+            (c, values)
+        })
+        .collect()
 }
 
 /// Packed key of a vertex given as two words, low first.

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use p2v_core::pipeline::DecodeOptions;
 use p2v_core::{TokenSet, io};
 
 use super::{DecodeArgs, check_decodable, check_mesh_output, open_decoder, report_mesh};
@@ -24,7 +25,7 @@ pub struct Args {
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     check_mesh_output(&args.output)?;
-    let opts = args.decode.options();
+    let opts = DecodeOptions { memory_limit: global.memory_limit(), ..args.decode.options() };
     let progress = Progress::new(global, "decode");
     let mut stages = progress.stages();
     let tokens = stages.run("read", || TokenSet::read(&args.input))?;
