@@ -4,7 +4,7 @@
 //! Without a Vulkan adapter these tests skip with a message, unless `P2V_REQUIRE_GPU=1`
 //! (CI), where they fail.
 
-use p2v_core::field::{FieldOptions, ZERO_SNAP, average_field};
+use p2v_core::field::{CrackRule, FieldOptions, ZERO_SNAP, average_field};
 use p2v_core::grid::Grid;
 use p2v_core::lift::{lift, lift_tokens};
 use p2v_core::pipeline::{DecodeOptions, Decoded, EncodeOptions, Preset, Stages, decode, encode};
@@ -165,7 +165,15 @@ fn gpu_decode_options_match_cpu() {
             "no crack closing",
             DecodeOptions {
                 normalized: true,
-                field: FieldOptions { close_cracks: false, ..FieldOptions::default() },
+                field: FieldOptions { cracks: CrackRule::Off, ..FieldOptions::default() },
+                ..base
+            },
+        ),
+        (
+            "cracks closed by growth only",
+            DecodeOptions {
+                normalized: true,
+                field: FieldOptions { cracks: CrackRule::Grow, ..FieldOptions::default() },
                 ..base
             },
         ),

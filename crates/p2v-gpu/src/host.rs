@@ -10,12 +10,12 @@
 
 use p2v_core::active::CellIndex;
 use p2v_core::field::{CrackField, Planes, vertex_value};
-use rustc_hash::FxHashMap;
 use p2v_core::glam::UVec3;
 use p2v_core::grid::{Grid, pack, unpack};
 use p2v_core::lift::{CellPlane, TokenPlane, fine_cell_value, lift_token};
 use p2v_core::mc::tables::CORNER_OFFSETS;
 use p2v_core::{TokenSet, field::Averaging};
+use rustc_hash::FxHashMap;
 
 use crate::shaders::{
     GpuTokenPlane, INFO_COVERED, INFO_TOKEN, PLANE_MOVED, PLANE_VALID, UNCERTAIN_WORDS,
