@@ -4,7 +4,7 @@
 //! Without a Vulkan adapter these tests skip with a message, unless `P2V_REQUIRE_GPU=1`
 //! (CI), where they fail.
 
-use p2v_core::field::{CrackRule, FieldOptions, ZERO_SNAP, average_field};
+use p2v_core::field::{CrackRule, FieldOptions, FieldStats, ZERO_SNAP, average_field};
 use p2v_core::grid::Grid;
 use p2v_core::lift::{lift, lift_tokens};
 use p2v_core::pipeline::{DecodeOptions, Decoded, EncodeOptions, Preset, Stages, decode, encode};
@@ -85,8 +85,12 @@ fn compare(cpu: &TriMesh, gpu: &TriMesh) -> Result<f32, String> {
 }
 
 /// Decodes `tokens` on both devices with `opts`; a description of any difference, else the
-/// GPU's statistics and the largest vertex distance in decode cells.
-fn parity(gpu: &Gpu, tokens: &TokenSet, opts: &DecodeOptions) -> Result<(GpuStats, f32), String> {
+/// GPU's statistics, the field's (equal on both) and the largest vertex distance in decode cells.
+fn parity(
+    gpu: &Gpu,
+    tokens: &TokenSet,
+    opts: &DecodeOptions,
+) -> Result<(GpuStats, FieldStats, f32), String> {
     let cpu = decode(tokens, opts, &mut Stages::default()).map_err(|e| format!("cpu: {e}"))?;
     let (g, stats): (Decoded, GpuStats) =
         p2v_gpu::decode::decode(gpu, tokens, opts, &mut Stages::default())
@@ -113,7 +117,7 @@ fn parity(gpu: &Gpu, tokens: &TokenSet, opts: &DecodeOptions) -> Result<(GpuStat
     if worst > POSITION_TOL_CELLS {
         return Err(format!("a vertex is {worst:.2e} cells from the CPU's"));
     }
-    Ok((stats, worst))
+    Ok((stats, g.field, worst))
 }
 
 #[test]
@@ -123,17 +127,19 @@ fn gpu_decode_equals_cpu_decode_on_every_watertight_mesh() {
     for &preset in PARITY_PRESETS {
         let sets: Vec<TokenSet> = WATERTIGHT.par_iter().map(|&name| tokens(name, preset)).collect();
         println!(
-            "{preset}: mesh, tokens, slabs, tokens and vertices re-made on the host, worst vertex (cells)"
+            "{preset}: mesh, tokens, slabs, tokens and vertices re-made on the host, vertices fixed and cells grown by crack closing, worst vertex (cells)"
         );
         for (name, t) in WATERTIGHT.iter().zip(&sets) {
             let opts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
             match parity(&gpu, t, &opts) {
-                Ok((s, worst)) => println!(
-                    "  {name:<15} {:>8} {} {:>5} {:>5} {worst:.2e}",
+                Ok((s, f, worst)) => println!(
+                    "  {name:<15} {:>8} {} {:>5} {:>5} {:>5} {:>5} {worst:.2e}",
                     t.len(),
                     s.slabs,
                     s.tokens_rechecked,
-                    s.vertices_rechecked
+                    s.vertices_rechecked,
+                    f.fixed_vertices,
+                    f.grown_cells
                 ),
                 Err(e) => failures.push(format!("{name} {preset}: {e}")),
             }
@@ -192,7 +198,7 @@ fn gpu_decode_in_slabs_equals_cpu_decode() {
     for name in ["fandisk.obj", "rocker-arm.obj"] {
         let t = tokens(name, "pivot-256");
         let opts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
-        let (stats, worst) = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let (stats, _, worst) = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{name}: {e}"));
         println!("{name} at 256 in {} slabs: worst vertex {worst:.2e} cells", stats.slabs);
         assert!(stats.slabs > 2, "{name}: only {} slabs", stats.slabs);
     }
@@ -204,7 +210,7 @@ fn gpu_decodes_igea_at_1024_within_the_lavapipe_binding_limit() {
     gpu.set_binding_limit(gpu.binding_limit().min(LAVAPIPE_BINDING));
     let t = tokens("igea.ply", "pivot-1024");
     let opts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
-    let (stats, worst) = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{e}"));
+    let (stats, _, worst) = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{e}"));
     println!(
         "igea pivot-1024: {} tokens in {} slabs of at most {} MiB per binding, worst vertex {worst:.2e} cells",
         t.len(),
