@@ -4,7 +4,7 @@
 //! ```text
 //! upload → lift_tokens (+ host re-check of uncertain tokens) → per slab:
 //!   phase 1: lift_cells → average_field (+ host values of uncertain vertices) → crack_candidates
-//! → crack closing's growth rounds on the host (few cells)
+//! → crack closing on the host (few cells): the sign fixes, then growth rounds
 //! → per slab, phase 2: lift_cells (+ grown cells) → average_field → mc_classify → mc_emit
 //!   → mc_vertices → read back → weld slabs → prune → input frame
 //! ```
@@ -22,9 +22,14 @@
 //! moved or not, and the snap of a vertex value (the only thing that decides a sign). So cells,
 //! signs, connectivity and vertex order equal the CPU's; positions differ by `f32` rounding.
 //!
-//! **Crack closing** runs its growth rounds on the host: its first round's candidates come
-//! from the device (every cell), the later rounds touch a few thousand cells, reading the
-//! covered cells read back from the device and the CPU planes of their tokens.
+//! **Crack closing** runs on the host with the CPU's functions, by `FieldOptions::cracks`: the
+//! unmeshed cells across sign-changing faces come from the device (every cell); with the
+//! default `CrackRule::FixSigns` the host makes the one sign-fixing pass
+//! (`field::crack_sign_fixes`) over them and grows (`field::grow_cracks`) from the covered
+//! cells that touch a fixed vertex; with `Grow` it grows from the device's candidates. Both
+//! touch a few thousand cells, reading the covered cells read back from the device and the CPU
+//! planes of their tokens. The fixed and the grown vertex values go to phase 2 in the host
+//! table, which `average_field.wgsl` prefers over its own mean.
 
 use std::ops::Range;
 
