@@ -2,6 +2,7 @@
 
 mod active_closest;
 mod decode_quality;
+mod gpu_parity;
 mod loading;
 mod planes;
 mod pyramid;
