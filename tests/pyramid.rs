@@ -21,10 +21,6 @@ const P2S_VS_PIVOT_256: f64 = 1.12;
 /// The error score must do at least this well against the paper's score (p2s ratio per mesh):
 /// it is the default because it is the better of the two (measured 0.83–0.99).
 const ERROR_VS_PAPER: f64 = 1.02;
-/// Open edges a pyramid decode may have, per mesh: fandisk has one seam (between a coarse block
-/// and a 512 block, where a coarse plane crosses past a sharp edge) that crack closing leaves
-/// open; every other mesh must be closed.
-const KNOWN_OPEN_EDGES: [(&str, usize); 1] = [("fandisk.obj", 40)];
 /// Lifted corner values against the plane's own distances: `f32` sums of small numbers.
 const LIFT_TOL: f64 = 1e-6;
 
@@ -101,13 +97,12 @@ fn pyramid_512_beats_uniform_resolution_at_the_same_budget() {
             e.1,
             p.1
         );
-        let allowed_open = KNOWN_OPEN_EDGES.iter().find(|k| k.0 == r.name).map_or(0, |k| k.1);
         for (score, (n, open, _)) in [("error", e), ("paper", p)] {
             if n as f64 > TOKEN_SHARE * r.pivot_512 as f64 {
                 failures
                     .push(format!("{}: {score} pyramid has {n} tokens of {}", r.name, r.pivot_512));
             }
-            if open > allowed_open {
+            if open > 0 {
                 failures.push(format!("{}: {score} pyramid decode has {open} open edges", r.name));
             }
         }

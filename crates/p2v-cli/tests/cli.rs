@@ -179,9 +179,11 @@ fn decode_runs_on_the_device_asked_for_and_says_which() {
     assert!(auto.status.success(), "{}", String::from_utf8_lossy(&auto.stderr));
     let auto_report = report(&auto);
     let stderr = String::from_utf8_lossy(&auto.stderr);
+    // Mesa's Vulkan drivers print this themselves when XDG_RUNTIME_DIR is unset.
+    let ours: Vec<&str> = stderr.lines().filter(|l| !l.contains("XDG_RUNTIME_DIR")).collect();
     if auto_report["device"] == "cpu" {
-        assert_eq!(stderr.lines().count(), 1, "one notice line: {stderr:?}");
-        assert!(stderr.starts_with("notice: "), "{stderr:?}");
+        assert_eq!(ours.len(), 1, "one notice line: {stderr:?}");
+        assert!(ours[0].starts_with("notice: "), "{stderr:?}");
     }
     assert_eq!(shape(&auto_report), shape(&cpu));
 

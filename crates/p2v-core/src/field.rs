@@ -384,13 +384,21 @@ pub struct Growth {
 /// (within the [`ZERO_SNAP`] noise level) rather than guessed farther away.
 const FIXED_MAGNITUDE: f32 = ZERO_SNAP;
 
+/// A corner's vote in [`crack_sign_fixes`] saturates at this fraction of `h`, so that a group's
+/// side is the majority of its corners' signs, values only weighing corners that sit on the
+/// surface. Votes proportional to the value up to `h` let a few far corners outvote many near
+/// ones, and far values are the least trustworthy: they come from planes extrapolated past a
+/// sharp edge (measured: a pyramid-512 of fandisk kept a 33-edge hole at a seam with votes
+/// clamped at `h`, none at `0.01 h`; ADIS16480 at 256 needed no growth instead of 84 cells).
+const VOTE_SATURATION: f32 = 0.01;
+
 /// Closes most cracks without leaving the covered cells. The surface lies inside the active
 /// voxels, so an uncovered cell is wholly inside or wholly outside, and so is every grid vertex
 /// it touches. A crack is a face between a covered cell and an uncovered cell `U` whose corners
 /// disagree in sign; such cells `U` are grouped when they share a valued corner (they then lie
-/// on the same side), each group takes the sign its valued corners vote for (weighted by value,
-/// clamped to `±h`), and every valued corner of the group that disagrees gets that sign with
-/// magnitude [`FIXED_MAGNITUDE`]` · h` ([`crack_sign_fixes`]). One pass, from the averaged
+/// on the same side), each group takes the sign most of its valued corners have (each vote
+/// saturates at [`VOTE_SATURATION`]` · h`), and every valued corner of the group that disagrees
+/// gets that sign with magnitude [`FIXED_MAGNITUDE`]` · h` ([`crack_sign_fixes`]). One pass, from the averaged
 /// values only: repeating it would let one wrong vote cascade along a thin part (measured on
 /// ADIS16480 at 256), so what the pass creates or leaves is closed by [`close_cracks`].
 ///
@@ -456,7 +464,8 @@ pub fn crack_sign_fixes(cracked: &[u64], field: &impl CrackField, grid: Grid) ->
     let mut votes = vec![0.0f64; cracked.len()];
     for (c, vs) in corners.iter().enumerate() {
         let g = root(&mut group, c);
-        votes[g] += vs.iter().map(|&(_, x)| f64::from(x.clamp(-h, h))).sum::<f64>();
+        let clamp = VOTE_SATURATION * h;
+        votes[g] += vs.iter().map(|&(_, x)| f64::from(x.clamp(-clamp, clamp))).sum::<f64>();
     }
     let mut fixed: FxHashSet<u64> = FxHashSet::default();
     let mut fixes = Vec::new();

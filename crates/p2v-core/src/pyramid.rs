@@ -422,6 +422,49 @@ pub fn pivots_in_blocks(
     pivots
 }
 
+/// Colours of the levels in [`level_map_mesh`], finest first: red, blue, green, cyan (the
+/// paper's figure 8 for 512, 256, 128, …), then magenta and yellow.
+pub const LEVEL_COLORS: [[u8; 4]; 6] = [
+    [220, 40, 40, 255],
+    [40, 80, 220, 255],
+    [40, 180, 60, 255],
+    [40, 200, 210, 255],
+    [200, 60, 200, 255],
+    [220, 200, 40, 255],
+];
+/// Colour of faces outside every active block (or of levels past [`LEVEL_COLORS`]).
+pub const NO_LEVEL_COLOR: [u8; 4] = [150, 150, 150, 255];
+
+/// The allocation map drawn on a mesh: `mesh` (any frame) with every face coloured by the
+/// level of the block its centroid falls in, reading positions through `unit` (the same mesh
+/// in the normalized frame of `map`) and `levels` levels. Faces get vertices of their own, so
+/// that colours do not bleed across block walls; returns the mesh and one colour per vertex.
+pub fn level_map_mesh(
+    mesh: &TriMesh,
+    unit: &TriMesh,
+    map: &BlockMap,
+    levels: usize,
+) -> Result<(TriMesh, Vec<[u8; 4]>)> {
+    let blocks = Grid::new(map.blocks().max(2))?;
+    let mut positions = Vec::with_capacity(3 * mesh.triangles.len());
+    let mut colors = Vec::with_capacity(3 * mesh.triangles.len());
+    for t in 0..mesh.triangles.len() {
+        let [a, b, c] = unit.corners(t);
+        let centroid = (a + b + c) / 3.0;
+        let block = if map.blocks() == 1 { UVec3::ZERO } else { blocks.cell_of(centroid) };
+        let color = map
+            .level(block)
+            .and_then(|l| levels.checked_sub(1 + usize::from(l)))
+            .and_then(|rank| LEVEL_COLORS.get(rank).copied())
+            .unwrap_or(NO_LEVEL_COLOR);
+        positions.extend(mesh.corners(t));
+        colors.extend([color; 3]);
+    }
+    let triangles =
+        (0..mesh.triangles.len() as u32).map(|t| [3 * t, 3 * t + 1, 3 * t + 2]).collect();
+    Ok((TriMesh::new(positions, triangles)?, colors))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

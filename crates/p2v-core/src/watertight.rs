@@ -121,6 +121,27 @@ impl WatertightOptions {
         }
     }
 
+    /// The conversion before encoding tokens of the levels `levels` (ascending). A block of the
+    /// coarsest level holds one plane per coarse voxel, so the thinnest part must span 3 of
+    /// *those*: an offset of [`TOKEN_OFFSET`] voxels of the coarsest grid. Offsets that large
+    /// are cheaper on a coarser conversion grid (see [`MAX_OFFSET`]): the conversion runs at
+    /// twice the coarsest resolution (at most the finest) with an offset of twice
+    /// [`TOKEN_OFFSET`]. One level is [`WatertightOptions::for_tokens`]. Measured with
+    /// pyramid-512: the conversion of [`WatertightOptions::for_tokens`]`(512)` left decodes with
+    /// holes (ADIS16480.STL 24 boundary edges, bunny.ply 702).
+    pub fn for_levels(levels: &[u32]) -> WatertightOptions {
+        let (r_min, r_max) = match levels {
+            [] => return WatertightOptions::for_tokens(MIN_RESOLUTION),
+            [r] => return WatertightOptions::for_tokens(*r),
+            [first, .., last] => (*first, *last),
+        };
+        let res = (2 * r_min).min(r_max);
+        WatertightOptions {
+            offset: TOKEN_OFFSET * f64::from(res) / f64::from(r_min),
+            ..WatertightOptions::for_tokens(res)
+        }
+    }
+
     /// Rejects out-of-range options.
     pub fn validate(&self) -> Result<()> {
         if !(MIN_RESOLUTION..=MAX_RESOLUTION).contains(&self.res) {

@@ -12,20 +12,29 @@ use crate::report::{Progress, Report};
 
 /// Decode pivot-voxel tokens into a watertight mesh (OBJ, binary PLY or GLB by extension).
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Example:\n  p2v decode bunny.p2v -o bunny.glb")]
+#[command(
+    after_help = "Examples:\n  p2v decode bunny.p2v -o bunny.glb\n  p2v decode bunny-256.p2v -o bunny.ply --res 512   # lift pivot-256 tokens to the 512 grid"
+)]
 pub struct Args {
     /// Input token file (.p2v).
     input: PathBuf,
     /// Output mesh: .obj, .ply or .glb.
     #[arg(short, long)]
     output: PathBuf,
+    /// Decode grid resolution (the same as --decode-res): a multiple of every token level,
+    /// finer than the tokens' own to lift them (default: the tokens' finest level).
+    #[arg(long, value_name = "R", conflicts_with = "decode_res")]
+    res: Option<u32>,
     #[command(flatten)]
     decode: DecodeArgs,
 }
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     check_mesh_output(&args.output)?;
-    let opts = DecodeOptions { memory_limit: global.memory_limit(), ..args.decode.options() };
+    let mut opts = DecodeOptions { memory_limit: global.memory_limit(), ..args.decode.options() };
+    if args.res.is_some() {
+        opts.res = args.res;
+    }
     let progress = Progress::new(global, "decode");
     let mut stages = progress.stages();
     let tokens = stages.run("read", || TokenSet::read(&args.input))?;

@@ -3,7 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use p2v_core::pipeline::encode;
+use p2v_core::io;
+use p2v_core::pipeline::{Preset, encode};
+use p2v_core::pyramid::level_map_mesh;
 use p2v_core::token::SourceInfo;
 
 use super::{EncodeArgs, load_mesh};
@@ -13,7 +15,7 @@ use crate::report::{Progress, Report};
 /// Encode a mesh (OBJ, glTF/GLB, STL, PLY) into pivot-voxel tokens.
 #[derive(Debug, clap::Args)]
 #[command(
-    after_help = "Examples:\n  p2v encode bunny.obj -o bunny.p2v --preset pivot-256\n  p2v encode scan.ply -o scan.p2v --watertight --watertight-res 512"
+    after_help = "Examples:\n  p2v encode bunny.obj -o bunny.p2v --preset pivot-256\n  p2v encode bunny.obj -o bunny.p2v --preset pyramid-512 --map-out bunny.map.glb\n  p2v encode bunny.obj -o bunny.p2v --levels 128,256,512 --ratios 0.7,0.2,0.1 --score paper\n  p2v encode scan.ply -o scan.p2v --watertight --watertight-res 512"
 )]
 pub struct Args {
     /// Input mesh.
@@ -21,12 +23,19 @@ pub struct Args {
     /// Output token file (.p2v, a safetensors container).
     #[arg(short, long)]
     output: PathBuf,
+    /// Pyramids: also write the input mesh as GLB with every face coloured by the level of its
+    /// block (finest red, then blue, green, cyan; grey outside the blocks).
+    #[arg(long, value_name = "GLB")]
+    map_out: Option<PathBuf>,
     #[command(flatten)]
     encode: EncodeArgs,
 }
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let mut opts = args.encode.options()?;
+    if args.map_out.is_some() && !matches!(opts.preset, Preset::Pyramid { .. }) {
+        anyhow::bail!("--map-out needs a pyramid preset (e.g. --preset pyramid-512)");
+    }
     opts.memory_limit = global.memory_limit();
     let progress = Progress::new(global, "encode");
     let mut stages = progress.stages();
@@ -40,6 +49,16 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     stages
         .run("write", || encoded.tokens.write(&args.output))
         .with_context(|| format!("cannot write {}", args.output.display()))?;
+    if let (Some(path), Some(map)) = (&args.map_out, &encoded.tokens.block_map) {
+        let unit = encoded.tokens.meta.normalization.apply(&mesh);
+        stages
+            .run("map", || {
+                let (colored, colors) =
+                    level_map_mesh(&mesh, &unit, map, encoded.tokens.meta.levels.len())?;
+                io::write_colored_glb(&colored, &colors, path)
+            })
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
     progress.finish();
 
     let mut report = Report::default();
@@ -51,6 +70,11 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("sign", encoded.tokens.meta.pivot.sign);
     report.set("watertight", encoded.tokens.meta.watertight);
     report.set("tokens", encoded.tokens.len());
+    if let Some(map) = &encoded.tokens.block_map {
+        report.set("levels", &encoded.tokens.meta.levels);
+        report.set("tokens_per_level", encoded.tokens.tokens_per_level());
+        report.set("blocks_per_level", map.blocks_per_level(encoded.tokens.meta.levels.len()));
+    }
     report.set("pivots_moved", encoded.pivot_stats);
     report.timings("timings", &stages.times);
     report.print(global);

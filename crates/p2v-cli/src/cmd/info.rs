@@ -43,7 +43,12 @@ fn token_info(path: &Path) -> anyhow::Result<Report> {
     report.set("file", path.display().to_string());
     report.set("bytes", bytes);
     report.set("tokens", tokens.len());
+    report.set("levels", &tokens.meta.levels);
     report.set("tokens_per_level", tokens.tokens_per_level());
+    if let Some(map) = &tokens.block_map {
+        report.set("blocks_per_axis", map.blocks());
+        report.set("blocks_per_level", map.blocks_per_level(tokens.meta.levels.len()));
+    }
     report.set("metadata", &tokens.meta);
     Ok(report)
 }

@@ -106,7 +106,7 @@ pub struct ConversionArgs {
     #[arg(long, value_name = "R")]
     watertight_res: Option<u32>,
     /// Distance of the converted surface from the input, in voxels of the conversion grid
-    /// (default 1.5: thinner parts would not decode closed).
+    /// (default 1.5 voxels of the coarsest token level: thinner parts would not decode closed).
     #[arg(long, value_name = "VOXELS")]
     watertight_offset: Option<f64>,
     /// Keep every component of the converted surface, not only the largest.
@@ -115,9 +115,9 @@ pub struct ConversionArgs {
 }
 
 impl ConversionArgs {
-    /// The library options these arguments describe, for tokens whose finest level is `r_max`.
-    pub fn options(&self, r_max: u32) -> anyhow::Result<WatertightOptions> {
-        let base = WatertightOptions::for_tokens(r_max);
+    /// The library options these arguments describe, for tokens of the levels `levels`.
+    pub fn options(&self, levels: &[u32]) -> anyhow::Result<WatertightOptions> {
+        let base = WatertightOptions::for_levels(levels);
         let opts = WatertightOptions {
             res: self.watertight_res.unwrap_or(base.res),
             offset: self.watertight_offset.unwrap_or(base.offset),
@@ -149,8 +149,7 @@ impl EncodeArgs {
             opts.pivot.sign = sign.into();
         }
         if self.watertight {
-            let r_max = preset.levels().last().copied().unwrap_or_default();
-            opts.watertight = Some(self.conversion.options(r_max)?);
+            opts.watertight = Some(self.conversion.options(&preset.levels())?);
         }
         Ok(opts)
     }

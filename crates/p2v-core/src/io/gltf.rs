@@ -454,14 +454,24 @@ fn elements<'b>(
     Ok(bytes.chunks(stride).map(move |c| &c[..size]))
 }
 
-/// Writes `mesh` as GLB: one buffer (positions, then `u32` triangle corners), one mesh with one
-/// triangle primitive, one node without a transform, one scene.
-pub(super) fn write_glb(mesh: &TriMesh, w: &mut dyn Write, path: &Path) -> Result<()> {
+/// Writes `mesh` as GLB: one buffer (positions, then `u32` triangle corners, then the optional
+/// per-vertex RGBA `colors` as normalized bytes, `COLOR_0`), one mesh with one triangle
+/// primitive, one node without a transform, one scene.
+pub(super) fn write_glb(
+    mesh: &TriMesh,
+    colors: Option<&[[u8; 4]]>,
+    w: &mut dyn Write,
+    path: &Path,
+) -> Result<()> {
     let label = path.display().to_string();
     let mut bin = Vec::with_capacity(12 * (mesh.positions.len() + mesh.triangles.len()));
     bin.extend(mesh.positions.iter().flat_map(|p| p.to_array()).flat_map(f32::to_le_bytes));
     let positions_len = bin.len();
     bin.extend(mesh.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()));
+    let indices_end = bin.len();
+    if let Some(c) = colors {
+        bin.extend(c.iter().flatten());
+    }
     let (lo, hi) = mesh
         .positions
         .iter()
@@ -489,7 +499,9 @@ pub(super) fn write_glb(mesh: &TriMesh, w: &mut dyn Write, path: &Path) -> Resul
         })
     };
     let positions_view = view(0, positions_len, Target::ArrayBuffer);
-    let indices_view = view(positions_len, bin.len() - positions_len, Target::ElementArrayBuffer);
+    let indices_view = view(positions_len, indices_end - positions_len, Target::ElementArrayBuffer);
+    let colors_view =
+        colors.map(|_| view(indices_end, bin.len() - indices_end, Target::ArrayBuffer));
     let accessor =
         |view, count: usize, component, type_, bounds: Option<[Vec3; 2]>| json::Accessor {
             buffer_view: Some(view),
@@ -500,7 +512,7 @@ pub(super) fn write_glb(mesh: &TriMesh, w: &mut dyn Write, path: &Path) -> Resul
             min: bounds.map(|[lo, _]| json::Value::from(lo.to_array().to_vec())),
             max: bounds.map(|[_, hi]| json::Value::from(hi.to_array().to_vec())),
             name: None,
-            normalized: false,
+            normalized: component == ComponentType::U8,
             sparse: None,
             extensions: Default::default(),
             extras: Default::default(),
@@ -519,8 +531,20 @@ pub(super) fn write_glb(mesh: &TriMesh, w: &mut dyn Write, path: &Path) -> Resul
         json::accessor::Type::Scalar,
         None,
     ));
+    let mut attributes =
+        std::collections::BTreeMap::from([(Valid(json::mesh::Semantic::Positions), positions)]);
+    if let Some(view) = colors_view {
+        let colors = root.push(accessor(
+            view,
+            mesh.positions.len(),
+            ComponentType::U8,
+            json::accessor::Type::Vec4,
+            None,
+        ));
+        attributes.insert(Valid(json::mesh::Semantic::Colors(0)), colors);
+    }
     let primitive = json::mesh::Primitive {
-        attributes: [(Valid(json::mesh::Semantic::Positions), positions)].into(),
+        attributes,
         indices: Some(indices),
         material: None,
         mode: Valid(Mode::Triangles),
@@ -570,7 +594,7 @@ mod tests {
     /// The GLB of the unit cube, with its JSON edited by `edit`.
     fn edited_cube(edit: impl FnOnce(&mut json::Root)) -> Vec<u8> {
         let mut bytes = Vec::new();
-        write_glb(&cube(), &mut bytes, Path::new("cube.glb")).expect("write cube");
+        write_glb(&cube(), None, &mut bytes, Path::new("cube.glb")).expect("write cube");
         let glb = ::gltf::binary::Glb::from_slice(&bytes).expect("own GLB");
         let mut root: json::Root = json::deserialize::from_slice(&glb.json).expect("own JSON");
         edit(&mut root);

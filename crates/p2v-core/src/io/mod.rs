@@ -153,9 +153,22 @@ pub fn write_mesh(mesh: &TriMesh, path: &Path) -> Result<()> {
         MeshFormat::Ply => {
             write_atomic(path, |w| ply::write(mesh, w).map_err(|e| Error::io(path, e)))
         }
-        MeshFormat::Glb => write_atomic(path, |w| gltf::write_glb(mesh, w, path)),
+        MeshFormat::Glb => write_atomic(path, |w| gltf::write_glb(mesh, None, w, path)),
         MeshFormat::Gltf | MeshFormat::Stl => Err(unsupported()),
     }
+}
+
+/// Writes `mesh` as a GLB file (whatever `path`'s extension) with one RGBA colour per vertex
+/// (`COLOR_0`, bytes), atomically like [`write_mesh`].
+pub fn write_colored_glb(mesh: &TriMesh, colors: &[[u8; 4]], path: &Path) -> Result<()> {
+    mesh.validate()?;
+    if colors.len() != mesh.positions.len() {
+        return Err(Error::new(
+            ErrorKind::Unsupported,
+            format!("{} colours for {} vertices", colors.len(), mesh.positions.len()),
+        ));
+    }
+    write_atomic(path, |w| gltf::write_glb(mesh, Some(colors), w, path))
 }
 
 /// Writes a file atomically: `f` writes into a buffered temporary file in `path`'s directory,
