@@ -15,9 +15,11 @@ use p2v_gpu::{Gpu, GpuStats, VALUE_MARGIN_ULPS};
 use p2v_tests::{WATERTIGHT, load};
 use rayon::prelude::*;
 
-/// Token presets whose GPU decode must equal the CPU decode on every watertight mesh.
-/// pyramid-512 joins the list once the pyramid preset exists.
-const PARITY_PRESETS: &[&str] = &["pivot-256", "pivot-512"];
+/// Token presets whose GPU decode must equal the CPU decode on every watertight mesh (issue 5).
+/// pyramid-512 decodes tokens of levels 128 and 256 lifted onto the 512 grid (factors 4 and 2)
+/// beside tokens of level 512; where its CPU decode is not watertight (a seam on fandisk),
+/// parity still asks the GPU for the same mesh.
+const PARITY_PRESETS: &[&str] = &["pivot-256", "pivot-512", "pyramid-512"];
 
 /// Largest distance of a GPU vertex from the CPU's, in decode cells. A vertex sits at
 /// `t = fa / (fa - fb)` along its grid edge; the device's values differ from the CPU's by a few
@@ -27,7 +29,7 @@ const PARITY_PRESETS: &[&str] = &["pivot-256", "pivot-512"];
 /// decoder's error (p2s ~1e-4).
 const POSITION_TOL_CELLS: f32 = 1e-3;
 
-/// Bytes per storage binding on lavapipe by default: the 1024 test decodes within it.
+/// Bytes per storage binding on lavapipe by default: the pyramid-1024 test decodes within it.
 const LAVAPIPE_BINDING: u64 = 128 << 20;
 
 /// A binding budget small enough to cut a 256 decode into several slabs.
@@ -84,13 +86,21 @@ fn compare(cpu: &TriMesh, gpu: &TriMesh) -> Result<f32, String> {
         .fold(0.0, f32::max))
 }
 
-/// Decodes `tokens` on both devices with `opts`; a description of any difference, else the
-/// GPU's statistics, the field's (equal on both) and the largest vertex distance in decode cells.
-fn parity(
-    gpu: &Gpu,
-    tokens: &TokenSet,
-    opts: &DecodeOptions,
-) -> Result<(GpuStats, FieldStats, f32), String> {
+/// What [`parity`] found when the decodes agree.
+struct Agreement {
+    /// The GPU decoder's statistics.
+    gpu: GpuStats,
+    /// The field's statistics (equal on both devices).
+    field: FieldStats,
+    /// Boundary edges of the mesh (equal on both devices: same connectivity).
+    boundary_edges: usize,
+    /// Largest distance of a GPU vertex from the CPU's, in decode cells.
+    worst: f32,
+}
+
+/// Decodes `tokens` on both devices with `opts`; a description of any difference, else what
+/// they agree on.
+fn parity(gpu: &Gpu, tokens: &TokenSet, opts: &DecodeOptions) -> Result<Agreement, String> {
     let cpu = decode(tokens, opts, &mut Stages::default()).map_err(|e| format!("cpu: {e}"))?;
     let (g, stats): (Decoded, GpuStats) =
         p2v_gpu::decode::decode(gpu, tokens, opts, &mut Stages::default())
@@ -117,7 +127,12 @@ fn parity(
     if worst > POSITION_TOL_CELLS {
         return Err(format!("a vertex is {worst:.2e} cells from the CPU's"));
     }
-    Ok((stats, g.field, worst))
+    Ok(Agreement {
+        gpu: stats,
+        field: g.field,
+        boundary_edges: g.mesh.topology().boundary_edges,
+        worst,
+    })
 }
 
 #[test]
@@ -127,19 +142,21 @@ fn gpu_decode_equals_cpu_decode_on_every_watertight_mesh() {
     for &preset in PARITY_PRESETS {
         let sets: Vec<TokenSet> = WATERTIGHT.par_iter().map(|&name| tokens(name, preset)).collect();
         println!(
-            "{preset}: mesh, tokens, slabs, tokens and vertices re-made on the host, vertices fixed and cells grown by crack closing, worst vertex (cells)"
+            "{preset}: mesh, tokens, slabs, tokens and vertices re-made on the host, vertices fixed and cells grown by crack closing, boundary edges, worst vertex (cells)"
         );
         for (name, t) in WATERTIGHT.iter().zip(&sets) {
             let opts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
             match parity(&gpu, t, &opts) {
-                Ok((s, f, worst)) => println!(
-                    "  {name:<15} {:>8} {} {:>5} {:>5} {:>5} {:>5} {worst:.2e}",
+                Ok(a) => println!(
+                    "  {name:<15} {:>8} {} {:>5} {:>5} {:>5} {:>5} {:>5} {:.2e}",
                     t.len(),
-                    s.slabs,
-                    s.tokens_rechecked,
-                    s.vertices_rechecked,
-                    f.fixed_vertices,
-                    f.grown_cells
+                    a.gpu.slabs,
+                    a.gpu.tokens_rechecked,
+                    a.gpu.vertices_rechecked,
+                    a.field.fixed_vertices,
+                    a.field.grown_cells,
+                    a.boundary_edges,
+                    a.worst
                 ),
                 Err(e) => failures.push(format!("{name} {preset}: {e}")),
             }
@@ -198,25 +215,28 @@ fn gpu_decode_in_slabs_equals_cpu_decode() {
     for name in ["fandisk.obj", "rocker-arm.obj"] {
         let t = tokens(name, "pivot-256");
         let opts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
-        let (stats, _, worst) = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{name}: {e}"));
-        println!("{name} at 256 in {} slabs: worst vertex {worst:.2e} cells", stats.slabs);
-        assert!(stats.slabs > 2, "{name}: only {} slabs", stats.slabs);
+        let a = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{name}: {e}"));
+        println!("{name} at 256 in {} slabs: worst vertex {:.2e} cells", a.gpu.slabs, a.worst);
+        assert!(a.gpu.slabs > 2, "{name}: only {} slabs", a.gpu.slabs);
     }
 }
 
 #[test]
-fn gpu_decodes_igea_at_1024_within_the_lavapipe_binding_limit() {
+fn gpu_decodes_igea_pyramid_1024_within_the_lavapipe_binding_limit() {
     let Some(mut gpu) = gpu() else { return };
     gpu.set_binding_limit(gpu.binding_limit().min(LAVAPIPE_BINDING));
-    let t = tokens("igea.ply", "pivot-1024");
+    let t = tokens("igea.ply", "pyramid-1024");
     let opts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
-    let (stats, _, worst) = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{e}"));
+    let a = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{e}"));
     println!(
-        "igea pivot-1024: {} tokens in {} slabs of at most {} MiB per binding, worst vertex {worst:.2e} cells",
+        "igea pyramid-1024: {} tokens in {} slabs of at most {} MiB per binding, {} boundary edges, worst vertex {:.2e} cells",
         t.len(),
-        stats.slabs,
-        gpu.binding_limit() >> 20
+        a.gpu.slabs,
+        gpu.binding_limit() >> 20,
+        a.boundary_edges,
+        a.worst
     );
+    assert!(a.gpu.slabs > 1, "pyramid-1024 fits one slab: the test no longer shows chunking");
 }
 
 #[test]
@@ -250,7 +270,8 @@ fn gpu_decode_errors_match_cpu() {
 /// Each stage on the device against its CPU twin: `lift_tokens.wgsl` (decisions equal where
 /// not flagged, planes to rounding), `lift_cells.wgsl` (through the field's vertices), and
 /// `average_field.wgsl` (same vertices, values within the margin the host's re-check
-/// assumes, and the same sign wherever the device did not flag the value).
+/// assumes, and the same sign wherever the device did not flag the value). On tokens at their
+/// own level, tokens lifted to twice it, and a pyramid (factors 4, 2 and 1 in one decode).
 #[test]
 fn gpu_stages_match_their_cpu_twins() {
     let Some(gpu) = gpu() else { return };
@@ -258,6 +279,7 @@ fn gpu_stages_match_their_cpu_twins() {
         ("spot.obj", "pivot-128", 128),
         ("ADIS16480.STL", "pivot-128", 256),
         ("igea.ply", "pivot-256", 256),
+        ("spot.obj", "pyramid-512", 512),
     ] {
         let t = tokens(name, preset);
         let grid = Grid::new(res).expect("grid");
@@ -291,7 +313,8 @@ fn gpu_stages_match_their_cpu_twins() {
         let (keys, values) = device_field(&gpu, &t, &opts).expect("gpu field");
         assert_eq!(keys, field.vertices, "{name}: vertices");
         let h = grid.h() as f32;
-        let factor = (res / t.meta.r_max) as f32;
+        // The coarsest level has the largest factor (as `max_factor` in p2v-gpu's decode).
+        let factor = (res / t.meta.levels[0]) as f32;
         let margin = VALUE_MARGIN_ULPS * f32::EPSILON * (factor + 1.0) * h;
         let (mut worst, mut near) = (0.0f32, 0);
         for (&c, &g) in field.values.iter().zip(&values) {
