@@ -44,7 +44,7 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> params: Params;
 
-// Invocations per workgroup of every stage but the scan.
+// Invocations per workgroup of every stage but exclusive_scan.wgsl.
 const WG: u32 = 64u;
 const NONE: u32 = 0xffffffffu;
 const Z_MASK: u32 = 0x1fffffu;

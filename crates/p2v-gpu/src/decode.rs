@@ -588,7 +588,7 @@ impl Decoder<'_> {
         }
         let binds = [Bind::whole(2, &extra_buf), Bind::whole(3, &rows)];
         gpu.dispatch(&mut encoder, "lift_cells.wgsl", "count_extra", params, extra_n, &binds)?;
-        gpu.scan(&mut encoder, &rows, rows_count + 1)?;
+        gpu.exclusive_scan(&mut encoder, &rows, rows_count + 1)?;
         gpu.finish(encoder)?;
         let own_first = (slab.own.start - slab.held.start) * res;
         let own_end = (slab.own.end - slab.held.start) * res;
@@ -687,7 +687,7 @@ impl Decoder<'_> {
             rows_count,
             &binds,
         )?;
-        gpu.scan(&mut encoder, &vrows, rows_count + 1)?;
+        gpu.exclusive_scan(&mut encoder, &vrows, rows_count + 1)?;
         gpu.finish(encoder)?;
         let count = gpu.read_words(&[(&vrows, u64::from(rows_count))])?[0];
         if !self.fits(u64::from(count) * 12 + 4) {
@@ -788,7 +788,7 @@ impl Decoder<'_> {
         let mut binds = view.clone();
         binds.extend([Bind::whole(9, &self.up.mc_table), Bind::whole(10, &counts)]);
         gpu.dispatch(&mut encoder, "mc_classify.wgsl", "mc_classify", params, own_n, &binds)?;
-        gpu.scan(&mut encoder, &counts, own_n + 1)?;
+        gpu.exclusive_scan(&mut encoder, &counts, own_n + 1)?;
         gpu.finish(encoder)?;
         let triangles = gpu.read_words(&[(&counts, u64::from(own_n))])?[0];
         let edge_slots = 3 * field.count + 1;
@@ -809,7 +809,7 @@ impl Decoder<'_> {
             Bind::whole(13, &tri_covered),
         ]);
         gpu.dispatch(&mut encoder, "mc_emit.wgsl", "mc_emit", params, own_n, &binds)?;
-        gpu.scan(&mut encoder, &edge_index, edge_slots)?;
+        gpu.exclusive_scan(&mut encoder, &edge_index, edge_slots)?;
         gpu.finish(encoder)?;
         let vertices = gpu.read_words(&[(&edge_index, u64::from(edge_slots - 1))])?[0];
         if !self.fits(u64::from(vertices) * 12) {

@@ -21,7 +21,7 @@ pub const ADAPTER_ENV: &str = "P2V_ADAPTER";
 /// Storage buffers one stage binds at most (`average_field.wgsl`); adapters with fewer are
 /// skipped.
 const STORAGE_BUFFERS_NEEDED: u32 = 12;
-/// Invocations of the scan's workgroups (`SCAN_WG` in `shaders/scan.wgsl`).
+/// Invocations of the scan's workgroups (`SCAN_WG` in `shaders/exclusive_scan.wgsl`).
 const INVOCATIONS_NEEDED: u32 = 256;
 /// Most workgroups per dispatch dimension that WebGPU guarantees.
 const MAX_GROUPS_PER_DIMENSION: u32 = 65_535;
@@ -345,8 +345,9 @@ impl Gpu {
     }
 
     /// Scans the first `items` words of `buffer` in place into their exclusive prefix sums
-    /// (`shaders/scan.wgsl`); with a zero after the counts, that word becomes their total.
-    pub(crate) fn scan(
+    /// (`shaders/exclusive_scan.wgsl`, CPU twin `p2v_core::mc::exclusive_scan`); with a zero
+    /// after the counts, that word becomes their total.
+    pub(crate) fn exclusive_scan(
         &self,
         encoder: &mut wgpu::CommandEncoder,
         buffer: &wgpu::Buffer,
@@ -356,10 +357,26 @@ impl Gpu {
         let sums = self.buffer("scan sums", u64::from(blocks + 1) * 4)?;
         let params = Params::default();
         let bind = [Bind::whole(1, buffer), Bind::whole(2, &sums)];
-        self.dispatch_groups(encoder, "scan.wgsl", "scan_blocks", params, items, blocks, &bind)?;
+        self.dispatch_groups(
+            encoder,
+            "exclusive_scan.wgsl",
+            "scan_blocks",
+            params,
+            items,
+            blocks,
+            &bind,
+        )?;
         if blocks > 1 {
-            self.scan(encoder, &sums, blocks)?;
-            self.dispatch_groups(encoder, "scan.wgsl", "add_sums", params, items, blocks, &bind)?;
+            self.exclusive_scan(encoder, &sums, blocks)?;
+            self.dispatch_groups(
+                encoder,
+                "exclusive_scan.wgsl",
+                "add_sums",
+                params,
+                items,
+                blocks,
+                &bind,
+            )?;
         }
         Ok(())
     }
@@ -502,7 +519,7 @@ fn compile(device: &wgpu::Device, name: &'static str) -> Result<Stage> {
 #[cfg(test)]
 mod tests {
     #[test]
-    fn scan_matches_a_plain_prefix_sum() {
+    fn exclusive_scan_matches_its_cpu_twin() {
         let Some(gpu) = crate::test_gpu().expect("GPU required") else {
             eprintln!("skipped: no Vulkan adapter (set P2V_REQUIRE_GPU=1 to fail instead)");
             return;
@@ -515,17 +532,13 @@ mod tests {
             data.push(0);
             let buffer = gpu.upload("scan test", bytemuck::cast_slice(&data)).expect("upload");
             let mut encoder = gpu.encoder();
-            gpu.scan(&mut encoder, &buffer, n + 1).expect("scan");
+            gpu.exclusive_scan(&mut encoder, &buffer, n + 1).expect("scan");
             gpu.finish(encoder).expect("finish");
             let got: Vec<u32> = bytemuck::pod_collect_to_vec(
                 &gpu.read(&buffer, 0, u64::from(n + 1) * 4).expect("read"),
             );
-            let mut want = Vec::with_capacity(data.len());
-            let mut sum = 0u32;
-            for c in data {
-                want.push(sum);
-                sum += c;
-            }
+            let mut want = data;
+            p2v_core::mc::exclusive_scan(&mut want);
             assert_eq!(got, want, "n = {n}");
         }
     }

@@ -14,8 +14,8 @@
 //!
 //! Each stage is one file of `shaders/` (repository root) with a CPU twin of the same name in
 //! `p2v-core` (`lift::lift_tokens`, `lift::lift_cells`, `field::average_field`,
-//! `field::crack_candidates`, `mc::mc_classify`, `mc::mc_emit`, `mc::mc_vertices`; `scan`
-//! is the prefix sum between them). The CPU functions are the reference; the parity tests run
+//! `field::crack_candidates`, `mc::mc_classify`, `mc::mc_emit`, `mc::mc_vertices`, and
+//! `mc::exclusive_scan`, the prefix sum between them). The CPU functions are the reference; the parity tests run
 //! both on the real meshes.
 //!
 //! **Design choices**, each explained where it is made:

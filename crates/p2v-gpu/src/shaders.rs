@@ -43,7 +43,11 @@ pub const STAGES: [(&str, &[&str], &str); 8] = [
         &["shared/grid.wgsl", "shared/vertices.wgsl"],
         include_str!("../../../shaders/mc_vertices.wgsl"),
     ),
-    ("scan.wgsl", &["shared/grid.wgsl"], include_str!("../../../shaders/scan.wgsl")),
+    (
+        "exclusive_scan.wgsl",
+        &["shared/grid.wgsl"],
+        include_str!("../../../shaders/exclusive_scan.wgsl"),
+    ),
 ];
 
 /// The full source of stage `name` (shared files first), or `None` for an unknown name.
@@ -164,7 +168,7 @@ pub const INFO_COVERED: u32 = 0x8000_0000;
 pub const UNCERTAIN_WORDS: usize = 11;
 /// Invocations per workgroup of every stage but the scan (`WG` in the shaders).
 pub const WORKGROUP: u32 = 64;
-/// Items per block of the scan (`BLOCK` in `shaders/scan.wgsl`).
+/// Items per block of the scan (`BLOCK` in `shaders/exclusive_scan.wgsl`).
 pub const SCAN_BLOCK: u32 = 1024;
 
 #[cfg(test)]

@@ -3,7 +3,7 @@
 //!
 //! Three passes, the same as the GPU twin: **classify** ([`mc_classify`]: case index per cell,
 //! bit `c` set when corner `c` is negative; zero counts as outside), **prefix sum** of the
-//! triangle counts ([`triangle_offsets`]), and **emit** ([`mc_emit`]: each triangle as three
+//! triangle counts ([`triangle_offsets`], an [`exclusive_scan`]), and **emit** ([`mc_emit`]: each triangle as three
 //! grid-edge ids), then [`mc_vertices`] welds; `p2v-gpu` runs them as `shaders/mc_*.wgsl`. A grid edge's id is `3 · v + axis` for its
 //! lower vertex `v` (index into `field.vertices`), so the cells sharing an edge share its vertex:
 //! the output is welded by construction, and with the face-consistent table of [`tables`] it is
@@ -61,16 +61,26 @@ pub fn mc_classify(field: &Field) -> Vec<u8> {
         .collect()
 }
 
-/// The exclusive prefix sum of the triangle counts of `cases`: cell `c` emits triangles
-/// `offsets[c]..offsets[c + 1]`; `offsets` has one entry more than `cases`.
+/// The exclusive prefix sum ([`exclusive_scan`]) of the triangle counts of `cases`: cell `c`
+/// emits triangles `offsets[c]..offsets[c + 1]`; `offsets` has one entry more than `cases`.
 pub fn triangle_offsets(cases: &[u8]) -> Vec<usize> {
-    let mut offsets = Vec::with_capacity(cases.len() + 1);
-    offsets.push(0usize);
-    for &case in cases {
-        let last = offsets[offsets.len() - 1];
-        offsets.push(last + case_triangles(case).len());
-    }
+    let mut offsets: Vec<usize> =
+        cases.iter().map(|&case| case_triangles(case).len()).chain([0]).collect();
+    exclusive_scan(&mut offsets);
     offsets
+}
+
+/// Replaces `data` in place by its exclusive prefix sums: item `i` becomes the sum of the
+/// items before it. With a zero appended to the counts, the last item becomes their total.
+/// CPU twin of `shaders/exclusive_scan.wgsl`, which the GPU decoder uses for every prefix sum
+/// (row starts, first triangles, vertex indices).
+pub fn exclusive_scan<T: Copy + Default + std::ops::AddAssign>(data: &mut [T]) {
+    let mut sum = T::default();
+    for item in data {
+        let count = *item;
+        *item = sum;
+        sum += count;
+    }
 }
 
 /// Emit: every cell's triangles as three grid-edge ids `3 · v + axis` (module docs), in cell

@@ -1,7 +1,7 @@
 // Exclusive prefix sum of u32 counts, in place: row counts into row starts, triangle counts
 // into first triangles, used-edge marks into vertex indices. CPU twin: p2v-core's
-// `mc::triangle_offsets` is the same sum over triangle counts (and the tests check this scan
-// against a plain loop).
+// `mc::exclusive_scan` (`mc::triangle_offsets` runs it over triangle counts; p2v-gpu's
+// `exclusive_scan_matches_its_cpu_twin` checks the two agree).
 //
 // Blocks of BLOCK items: `scan_blocks` scans each block in workgroup memory and writes its
 // total to `sums`; the host scans `sums` the same way (recursively, one level per 1024× fewer
