@@ -24,7 +24,8 @@ Examples:
   p2v roundtrip                                 encode + decode the bundled mesh, print a report
   p2v encode bunny.obj -o bunny.p2v --preset pivot-256
   p2v decode bunny.p2v -o bunny.glb
-  p2v info bunny.p2v";
+  p2v info bunny.p2v
+  p2v vae roundtrip spot.obj -o spot.vae.obj     tokens through the shipped Pyramid VAE";
 
 /// Options every command takes.
 #[derive(Debug, clap::Args)]
@@ -46,6 +47,7 @@ enum Command {
     Decode(cmd::decode::Args),
     Roundtrip(cmd::roundtrip::Args),
     Info(cmd::info::Args),
+    Vae(cmd::vae::Args),
 }
 
 fn main() -> ExitCode {
@@ -69,5 +71,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Decode(a) => cmd::decode::run(a, &cli.global),
         Command::Roundtrip(a) => cmd::roundtrip::run(a, &cli.global),
         Command::Info(a) => cmd::info::run(a, &cli.global),
+        Command::Vae(a) => cmd::vae::run(a, &cli.global),
     }
 }

@@ -24,6 +24,8 @@ pub enum ErrorKind {
     TokenFormat,
     /// The work would need more memory than allowed.
     ResourceLimit,
+    /// A learned model (e.g. the VAE's ONNX files) or its runtime library is missing or failed.
+    Model,
 }
 
 impl fmt::Display for ErrorKind {
@@ -36,6 +38,7 @@ impl fmt::Display for ErrorKind {
             ErrorKind::InvalidOptions => "invalid options",
             ErrorKind::TokenFormat => "invalid token file",
             ErrorKind::ResourceLimit => "resource limit",
+            ErrorKind::Model => "model error",
         })
     }
 }

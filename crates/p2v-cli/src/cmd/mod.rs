@@ -4,6 +4,7 @@ pub mod decode;
 pub mod encode;
 pub mod info;
 pub mod roundtrip;
+pub mod vae;
 
 use std::path::Path;
 

@@ -1,0 +1,174 @@
+//! Tokens → latents → tokens through a [`VaeModel`], blocks batched per stage.
+//!
+//! Encoding cuts the tokens into macro-blocks ([`Blocks::cut`]), groups them by block
+//! resolution and runs the stage's encoder on batches of `batch` blocks; the latent of a block
+//! is its posterior mean (the log-variance is kept in the file). Decoding runs the decoder of
+//! each block's own stage (the pyramid map M says which) and turns every voxel predicted
+//! non-empty into a token ([`tokens_of_prediction`]). Deterministic: blocks keep the order of
+//! [`Blocks`], tokens are sorted by level and voxel key as the token format requires.
+
+use std::time::Instant;
+
+use p2v_core::grid::pack;
+use p2v_core::token::{FORMAT_VERSION, TokenSet};
+use p2v_core::{Error, Result};
+use serde::Serialize;
+
+use crate::blocks::{Blocks, DecodedToken, IN_CHANNELS, OUT_CHANNELS, tokens_of_prediction};
+use crate::latents::{LATENT_FORMAT_VERSION, LatentMeta, Latents};
+use crate::model::VaeModel;
+
+/// Blocks per ONNX Runtime call (paper: block batch 64).
+pub const DEFAULT_BATCH: usize = 64;
+
+/// Time spent on the blocks of one stage.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StageRun {
+    /// Block resolution `R`.
+    pub res: u32,
+    /// Blocks of this resolution.
+    pub blocks: usize,
+    /// ONNX Runtime calls.
+    pub batches: usize,
+    /// Seconds in ONNX Runtime (tensor filling and token extraction excluded).
+    pub seconds: f64,
+    /// Seconds per full batch of `batch` blocks, extrapolated from the time per block.
+    pub seconds_per_batch: f64,
+}
+
+fn by_stage(res: &[u32]) -> Vec<(u32, Vec<usize>)> {
+    let mut stages: Vec<u32> = res.to_vec();
+    stages.sort_unstable();
+    stages.dedup();
+    stages
+        .into_iter()
+        .rev()
+        .map(|r| (r, (0..res.len()).filter(|&b| res[b] == r).collect()))
+        .collect()
+}
+
+fn finish(run: &mut StageRun, batch: usize) {
+    run.seconds_per_batch =
+        if run.blocks > 0 { run.seconds / run.blocks as f64 * batch as f64 } else { 0.0 };
+}
+
+/// Encodes `tokens` into latents with `model`, `batch` blocks per call; `model_name` is recorded
+/// in the file. `blocks_per_axis`: the macro-block grid (default `r_max / 32`).
+pub fn encode_tokens(
+    model: &mut VaeModel,
+    model_name: &str,
+    tokens: &TokenSet,
+    blocks_per_axis: Option<u32>,
+    batch: usize,
+) -> Result<(Latents, Vec<StageRun>)> {
+    tokens.validate()?;
+    let batch = batch.max(1);
+    let blocks = Blocks::cut(tokens, blocks_per_axis)?;
+    let len = model.latent_len();
+    let mut mean = vec![0.0; blocks.len() * len];
+    let mut logvar = vec![0.0; blocks.len() * len];
+    let mut runs = Vec::new();
+    for (res, ids) in by_stage(&blocks.res) {
+        let cube = (res as usize).pow(3);
+        let mut run = StageRun { res, blocks: ids.len(), ..StageRun::default() };
+        for chunk in ids.chunks(batch) {
+            let mut input = vec![0.0; chunk.len() * IN_CHANNELS * cube];
+            for (row, &b) in chunk.iter().enumerate() {
+                blocks.fill_dense(
+                    b,
+                    &mut input[row * IN_CHANNELS * cube..(row + 1) * IN_CHANNELS * cube],
+                );
+            }
+            let t = Instant::now();
+            let (m, lv) = model.encode(res, chunk.len(), &input)?;
+            run.seconds += t.elapsed().as_secs_f64();
+            run.batches += 1;
+            for (row, &b) in chunk.iter().enumerate() {
+                mean[b * len..(b + 1) * len].copy_from_slice(&m[row * len..(row + 1) * len]);
+                logvar[b * len..(b + 1) * len].copy_from_slice(&lv[row * len..(row + 1) * len]);
+            }
+        }
+        finish(&mut run, batch);
+        runs.push(run);
+    }
+    let latents = Latents {
+        meta: LatentMeta {
+            format: "p2v-latents".into(),
+            version: LATENT_FORMAT_VERSION,
+            blocks_per_axis: blocks.blocks_per_axis,
+            latent_channels: model.meta.latent_channels,
+            latent_res: model.meta.latent_res,
+            model: model_name.to_string(),
+            tokens: tokens.meta.clone(),
+        },
+        mean,
+        logvar,
+        blocks: blocks.index.clone(),
+        block_levels: blocks.level.clone(),
+    };
+    latents.validate()?;
+    Ok((latents, runs))
+}
+
+/// Decodes `latents` into tokens with `model`, `batch` blocks per call.
+pub fn decode_latents(
+    model: &mut VaeModel,
+    latents: &Latents,
+    batch: usize,
+) -> Result<(TokenSet, Vec<StageRun>)> {
+    latents.validate()?;
+    if latents.latent_len() != model.latent_len() {
+        return Err(Error::options(format!(
+            "the latents have {} floats per block, the model takes {}",
+            latents.latent_len(),
+            model.latent_len()
+        )));
+    }
+    let batch = batch.max(1);
+    let meta = &latents.meta.tokens;
+    let res: Vec<u32> = (0..latents.len()).map(|b| latents.block_res(b)).collect::<Result<_>>()?;
+    let len = latents.latent_len();
+    let mut tokens: Vec<DecodedToken> = Vec::new();
+    let mut runs = Vec::new();
+    for (r, ids) in by_stage(&res) {
+        let cube = (r as usize).pow(3);
+        let mut run = StageRun { res: r, blocks: ids.len(), ..StageRun::default() };
+        for chunk in ids.chunks(batch) {
+            let mut input = Vec::with_capacity(chunk.len() * len);
+            for &b in chunk {
+                input.extend_from_slice(&latents.mean[b * len..(b + 1) * len]);
+            }
+            let t = Instant::now();
+            let pred = model.decode(r, chunk.len(), &input)?;
+            run.seconds += t.elapsed().as_secs_f64();
+            run.batches += 1;
+            for (row, &b) in chunk.iter().enumerate() {
+                let level = latents.block_levels[b];
+                tokens_of_prediction(
+                    &pred[row * OUT_CHANNELS * cube..(row + 1) * OUT_CHANNELS * cube],
+                    latents.blocks[b],
+                    level,
+                    meta.levels[usize::from(level)],
+                    r,
+                    meta,
+                    &mut tokens,
+                )?;
+            }
+        }
+        finish(&mut run, batch);
+        runs.push(run);
+    }
+    tokens.sort_unstable_by_key(|t| (t.level, pack(t.voxel)));
+    let set = TokenSet {
+        meta: p2v_core::token::TokenMeta {
+            version: FORMAT_VERSION,
+            tool_version: env!("CARGO_PKG_VERSION").into(),
+            ..meta.clone()
+        },
+        pivots: tokens.iter().map(|t| t.pivot).collect(),
+        signs: tokens.iter().map(|t| t.sign).collect(),
+        levels: tokens.iter().map(|t| t.level).collect(),
+    };
+    set.validate()?;
+    Ok((set, runs))
+}

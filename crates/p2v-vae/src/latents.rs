@@ -1,0 +1,214 @@
+//! The latent file (`latents.safetensors`): one Gaussian posterior per active macro-block, and
+//! what is needed to turn the decoded blocks back into a token file.
+//!
+//! | tensor         | dtype | shape               | meaning                                   |
+//! |----------------|-------|---------------------|-------------------------------------------|
+//! | `mean`         | F32   | `[K, C_z, 4, 4, 4]` | posterior mean per block                  |
+//! | `logvar`       | F32   | `[K, C_z, 4, 4, 4]` | posterior log-variance per block          |
+//! | `blocks`       | U32   | `[K, 3]`            | block index (block-grid units, x y z)     |
+//! | `block_levels` | U8    | `[K]`               | index into the tokens' `levels` (the map M) |
+//!
+//! The JSON metadata under the key `p2v_vae` ([`LatentMeta`]) holds the block grid, the latent
+//! shape, the model's name and the token metadata (levels, normalization, pivot options) of
+//! the tokens that were encoded. Blocks are in the order of [`crate::blocks::Blocks`].
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use glam::UVec3;
+use p2v_core::token::TokenMeta;
+use p2v_core::{Error, ErrorKind, Result};
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+use serde::{Deserialize, Serialize};
+
+use crate::blocks::block_resolution;
+
+/// The metadata key of latent files.
+pub const LATENT_META_KEY: &str = "p2v_vae";
+/// The latent file version this build writes and reads.
+pub const LATENT_FORMAT_VERSION: u32 = 1;
+
+/// JSON metadata of a latent file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LatentMeta {
+    /// Always `"p2v-latents"`.
+    pub format: String,
+    /// [`LATENT_FORMAT_VERSION`].
+    pub version: u32,
+    /// Macro-blocks per axis, `B`.
+    pub blocks_per_axis: u32,
+    /// Latent channels `C_z`.
+    pub latent_channels: usize,
+    /// Latent grid side (4).
+    pub latent_res: usize,
+    /// Name of the model folder that made the latents.
+    pub model: String,
+    /// The metadata of the encoded tokens.
+    pub tokens: TokenMeta,
+}
+
+/// The content of a latent file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Latents {
+    /// Metadata.
+    pub meta: LatentMeta,
+    /// Posterior means, `K · C_z · 4³` floats.
+    pub mean: Vec<f32>,
+    /// Posterior log-variances, same layout.
+    pub logvar: Vec<f32>,
+    /// Block index per block.
+    pub blocks: Vec<UVec3>,
+    /// Level index per block.
+    pub block_levels: Vec<u8>,
+}
+
+fn bad(what: impl Into<String>) -> Error {
+    Error::new(ErrorKind::TokenFormat, what)
+}
+
+impl Latents {
+    /// Number of blocks.
+    pub fn len(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Whether there are no blocks.
+    pub fn is_empty(&self) -> bool {
+        self.blocks.is_empty()
+    }
+
+    /// Floats per block latent.
+    pub fn latent_len(&self) -> usize {
+        self.meta.latent_channels * self.meta.latent_res.pow(3)
+    }
+
+    /// The block resolution of block `b`.
+    pub fn block_res(&self, b: usize) -> Result<u32> {
+        let level = self.meta.tokens.levels[usize::from(self.block_levels[b])];
+        block_resolution(level, self.meta.blocks_per_axis)
+    }
+
+    /// Checks the invariants a decoder relies on.
+    pub fn validate(&self) -> Result<()> {
+        let m = &self.meta;
+        if m.format != "p2v-latents" || m.version != LATENT_FORMAT_VERSION {
+            return Err(bad(format!(
+                "format {:?} version {} is not p2v-latents version {LATENT_FORMAT_VERSION}",
+                m.format, m.version
+            )));
+        }
+        let k = self.blocks.len();
+        if self.block_levels.len() != k
+            || self.mean.len() != k * self.latent_len()
+            || self.logvar.len() != self.mean.len()
+        {
+            return Err(bad("tensor sizes of the latent file differ"));
+        }
+        if let Some(b) =
+            self.block_levels.iter().position(|&l| usize::from(l) >= m.tokens.levels.len())
+        {
+            return Err(bad(format!("block {b} has level index {}", self.block_levels[b])));
+        }
+        if let Some(b) = self.blocks.iter().position(|b| b.max_element() >= m.blocks_per_axis) {
+            return Err(bad(format!(
+                "block {} is outside the block grid of {}",
+                self.blocks[b], m.blocks_per_axis
+            )));
+        }
+        for b in 0..k {
+            self.block_res(b)?;
+        }
+        let mut seen: Vec<UVec3> = self.blocks.clone();
+        seen.sort_unstable_by_key(|b| b.to_array());
+        if seen.windows(2).any(|w| w[0] == w[1]) {
+            return Err(bad("a block appears twice in the latent file"));
+        }
+        if self.mean.iter().chain(&self.logvar).any(|x| !x.is_finite()) {
+            return Err(bad("the latent file holds non-finite values"));
+        }
+        Ok(())
+    }
+
+    /// The file's bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        self.validate()?;
+        let k = self.len();
+        let (cz, s) = (self.meta.latent_channels, self.meta.latent_res);
+        let f32s = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let (mean, logvar) = (f32s(&self.mean), f32s(&self.logvar));
+        let blocks: Vec<u8> =
+            self.blocks.iter().flat_map(|b| b.to_array()).flat_map(u32::to_le_bytes).collect();
+        let view = |dtype, shape, data| {
+            TensorView::new(dtype, shape, data)
+                .map_err(|e| Error::with_source(ErrorKind::TokenFormat, "cannot build tensor", e))
+        };
+        let tensors = [
+            ("block_levels", view(Dtype::U8, vec![k], &self.block_levels[..])?),
+            ("blocks", view(Dtype::U32, vec![k, 3], &blocks[..])?),
+            ("logvar", view(Dtype::F32, vec![k, cz, s, s, s], &logvar[..])?),
+            ("mean", view(Dtype::F32, vec![k, cz, s, s, s], &mean[..])?),
+        ];
+        let meta = serde_json::to_string(&self.meta)
+            .map_err(|e| Error::with_source(ErrorKind::TokenFormat, "cannot encode metadata", e))?;
+        let info = HashMap::from([(LATENT_META_KEY.to_string(), meta)]);
+        safetensors::serialize(tensors, Some(info))
+            .map_err(|e| Error::with_source(ErrorKind::TokenFormat, "cannot serialize latents", e))
+    }
+
+    /// Parses and validates a latent file's bytes.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Latents> {
+        let st = SafeTensors::deserialize(bytes).map_err(|e| {
+            Error::with_source(
+                ErrorKind::TokenFormat,
+                format!("not a readable safetensors file: {e}"),
+                e,
+            )
+        })?;
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| Error::with_source(ErrorKind::TokenFormat, "unreadable header", e))?;
+        let json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(LATENT_META_KEY))
+            .ok_or_else(|| bad("no p2v_vae metadata: not a latent file"))?;
+        let meta: LatentMeta =
+            serde_json::from_str(json).map_err(|e| bad(format!("bad latent metadata: {e}")))?;
+        let tensor = |name: &str, dtype: Dtype, rank: usize| -> Result<&[u8]> {
+            let t = st.tensor(name).map_err(|_| bad(format!("missing tensor {name:?}")))?;
+            if t.dtype() != dtype || t.shape().len() != rank {
+                return Err(bad(format!("tensor {name:?} is {:?} {:?}", t.dtype(), t.shape())));
+            }
+            Ok(t.data())
+        };
+        let f32s = |d: &[u8]| -> Vec<f32> {
+            d.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+        };
+        let u32s: Vec<u32> = tensor("blocks", Dtype::U32, 2)?
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        let latents = Latents {
+            mean: f32s(tensor("mean", Dtype::F32, 5)?),
+            logvar: f32s(tensor("logvar", Dtype::F32, 5)?),
+            blocks: u32s.chunks_exact(3).map(|c| UVec3::new(c[0], c[1], c[2])).collect(),
+            block_levels: tensor("block_levels", Dtype::U8, 1)?.to_vec(),
+            meta,
+        };
+        latents.validate()?;
+        Ok(latents)
+    }
+
+    /// Writes the file atomically.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let bytes = self.to_bytes()?;
+        p2v_core::io::write_atomic(path, |w| w.write_all(&bytes).map_err(|e| Error::io(path, e)))
+    }
+
+    /// Reads and validates the file at `path`.
+    pub fn read(path: &Path) -> Result<Latents> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Latents::from_bytes(&bytes)
+            .map_err(|e| Error::new(e.kind(), format!("{}: {e}", path.display())))
+    }
+}
