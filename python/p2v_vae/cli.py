@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         info = {"training": {"checkpoint": Path(a.checkpoint).name, "step": ck["step"], "config": ck["config"]}}
         out = export_model(model, a.out, stages, info)
         if a.test_vectors:
-            write_test_vectors(model, out, a.test_tokens)
+            write_test_vectors(model, out, stages, a.test_tokens)
         print(f"wrote {out}")
     elif a.command == "plot":
         from .plot import plot_run

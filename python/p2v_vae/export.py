@@ -135,9 +135,11 @@ def export_model(model: PyramidVAE, out: str | Path, stages: list[int], info: di
     return out
 
 
-def write_test_vectors(model: PyramidVAE, out: str | Path, tokens_path: str | Path | None = None) -> Path:
+def write_test_vectors(
+    model: PyramidVAE, out: str | Path, stages: list[int], tokens_path: str | Path | None = None
+) -> Path:
     """Writes ``test_tokens.p2v`` (the given file, or the synthetic multi-level sphere) and
-    ``test_vectors.safetensors`` into ``out``; see the module docs."""
+    ``test_vectors.safetensors`` into ``out``, model outputs for ``stages``; see the module docs."""
     out = Path(out)
     dst = out / "test_tokens.p2v"
     if tokens_path is None:
@@ -155,7 +157,7 @@ def write_test_vectors(model: PyramidVAE, out: str | Path, tokens_path: str | Pa
     }
     model = model.eval().to(memory_format=torch.contiguous_format)
     with torch.no_grad():
-        for r in sorted(set(blocks.res.tolist())):
+        for r in sorted(set(blocks.res.tolist()) & set(stages)):
             which = blocks.with_res(r)[:1]
             x = blocks.dense(which)
             mean, logvar = model.encode(torch.from_numpy(x), r)

@@ -60,11 +60,12 @@ def test_onnx_runtime_equals_pytorch(exported, res, batch):
 
 def test_test_vectors_hold_the_cut_and_the_outputs(exported, tmp_path):
     model, _ = exported
-    path = write_test_vectors(model, tmp_path)
+    path = write_test_vectors(model, tmp_path, [16, 8])
     v = load_file(str(path))
     blocks = cut_blocks(read_tokens(tmp_path / "test_tokens.p2v"))
     assert np.array_equal(v["cut_start"], blocks.start) and np.array_equal(v["cut_offsets"], blocks.offsets)
-    for r in (32, 16, 8):
+    assert "blocks_32" not in v
+    for r in (16, 8):
         assert np.array_equal(v[f"blocks_{r}"], blocks.dense(v[f"block_ids_{r}"]))
         with torch.no_grad():
             pred = model.decode(torch.from_numpy(v[f"mean_{r}"]), r).numpy()

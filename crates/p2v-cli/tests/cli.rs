@@ -146,3 +146,73 @@ fn bundled_roundtrip_and_info_work() {
     assert_eq!(info["cleaned"]["triangles"], 5856);
     assert_eq!(info["cleaned"]["watertight"], true);
 }
+
+/// `p2v` with extra environment variables.
+fn p2v_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_p2v"));
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.args(args).output().expect("run p2v")
+}
+
+#[test]
+fn vae_roundtrip_of_a_watertight_mesh_is_watertight_and_scored() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("spot.vae.obj");
+    let spot = meshes().join("spot.obj");
+    let args = [
+        "vae",
+        "roundtrip",
+        s(&spot),
+        "-o",
+        s(&out),
+        "--preset",
+        "pivot-128",
+        "--samples",
+        "20000",
+    ];
+    let res = p2v(&[&args[..], &["--json", "--threads", "2"]].concat());
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
+    assert_eq!(report["vae_mesh"]["watertight"], true, "{report}");
+    assert_eq!(report["direct_mesh"]["watertight"], true, "{report}");
+    for key in ["metrics_direct", "metrics_vae"] {
+        let f = report[key]["fscore"]["0.002"].as_f64().expect("F-score at 0.002");
+        assert!((0.0..=1.0).contains(&f), "{key}: {f}");
+    }
+    assert!(report["vae_tokens"].as_u64().is_some_and(|n| n > 0), "{report}");
+    assert!(out.exists());
+}
+
+#[test]
+fn vae_encode_and_decode_files_and_fail_cleanly() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (tokens, latents, back) =
+        (dir.path().join("s.p2v"), dir.path().join("s.latents"), dir.path().join("s.vae.p2v"));
+    let spot = meshes().join("spot.obj");
+    assert!(
+        p2v(&["encode", s(&spot), "-o", s(&tokens), "--res", "64", "--quiet"]).status.success()
+    );
+    let res = p2v(&["vae", "encode", s(&tokens), "-o", s(&latents), "--json"]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
+    assert!(report["blocks"].as_u64().is_some_and(|n| n > 0), "{report}");
+    let res = p2v(&["vae", "decode", s(&latents), "-o", s(&back), "--json"]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let info: serde_json::Value =
+        serde_json::from_slice(&p2v(&["info", s(&back), "--json"]).stdout).expect("token info");
+    assert_eq!(info["metadata"]["preset"], "pivot-64");
+
+    let missing = dir.path().join("missing.latents");
+    let res = p2v_env(
+        &["vae", "encode", s(&tokens), "-o", s(&missing)],
+        &[("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")],
+    );
+    assert_clean_failure(&res, &missing, "no ONNX Runtime");
+    assert!(String::from_utf8_lossy(&res.stderr).contains("pip install onnxruntime"));
+    let res = p2v(&["vae", "decode", s(&tokens), "-o", s(&missing)]);
+    assert_clean_failure(&res, &missing, "a token file given as latents");
+    let res = p2v(&["vae", "encode", s(&tokens), "-o", s(&missing), "--model", s(dir.path())]);
+    assert_clean_failure(&res, &missing, "no model");
+}

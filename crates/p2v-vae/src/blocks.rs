@@ -272,3 +272,110 @@ pub fn tokens_of_prediction(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use p2v_core::Normalization;
+    use p2v_core::pivot::PivotOptions;
+    use p2v_core::token::{FORMAT_VERSION, TokenSet};
+
+    fn tokens(levels: Vec<u32>, pivots: Vec<Vec3>, token_levels: Vec<u8>) -> TokenSet {
+        let n = pivots.len();
+        TokenSet {
+            meta: TokenMeta {
+                format: "p2v".into(),
+                version: FORMAT_VERSION,
+                preset: "test".into(),
+                r_max: *levels.last().expect("a level"),
+                levels,
+                ratios: vec![],
+                margin: 1.0 / 64.0,
+                normalization: Normalization::identity(),
+                pivot: PivotOptions::default(),
+                source: None,
+                tool_version: "test".into(),
+            },
+            pivots,
+            signs: (0..n).map(|i| if i % 2 == 0 { 1 } else { -1 }).collect(),
+            levels: token_levels,
+        }
+    }
+
+    #[test]
+    fn tokens_land_in_their_block_with_their_offset() {
+        // Level 64, B = 2: blocks of 32³. Voxel (33, 2, 31) is block (1, 0, 0), local (1, 2, 31).
+        let h = 1.0 / 64.0;
+        let p =
+            Vec3::new((33.25 * h - 0.5) as f32, (2.5 * h - 0.5) as f32, (31.75 * h - 0.5) as f32);
+        let t = tokens(vec![64], vec![p, Vec3::ZERO], vec![0, 0]);
+        let b = Blocks::cut(&t, None).expect("cut");
+        assert_eq!(b.blocks_per_axis, 2);
+        assert_eq!(b.index, [UVec3::new(1, 0, 0), UVec3::new(1, 1, 1)]);
+        assert_eq!(b.local[0], (32 + 2) * 32 + 31);
+        for (got, want) in b.offsets[0].iter().zip([0.25, 0.5, 0.75]) {
+            assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        }
+        let mut dense = vec![1.0; IN_CHANNELS * 32 * 32 * 32];
+        b.fill_dense(0, &mut dense);
+        let cube = 32 * 32 * 32;
+        assert_eq!(dense[3 * cube + b.local[0] as usize], 1.0);
+        assert_eq!(dense.iter().filter(|&&x| x != 0.0).count(), 4);
+    }
+
+    #[test]
+    fn bad_block_grids_and_mixed_blocks_fail() {
+        let t = tokens(vec![64], vec![Vec3::ZERO], vec![0]);
+        assert!(Blocks::cut(&t, Some(3)).is_err());
+        assert!(Blocks::cut(&t, Some(32)).is_err(), "blocks of 2 voxels");
+        let mixed = tokens(vec![32, 64], vec![Vec3::splat(0.01), Vec3::splat(0.02)], vec![0, 1]);
+        let err = Blocks::cut(&mixed, Some(2)).expect_err("two levels in one block");
+        assert!(err.to_string().contains("holds tokens of levels"), "{err}");
+        let dup = tokens(vec![64], vec![Vec3::splat(0.001), Vec3::splat(0.002)], vec![0, 0]);
+        assert!(Blocks::cut(&dup, None).is_err());
+    }
+
+    #[test]
+    fn predictions_become_feasible_tokens_of_their_voxels() {
+        let meta = tokens(vec![64], vec![Vec3::ZERO], vec![0]).meta;
+        let res = 4u32;
+        let cube = 64;
+        let mut pred = vec![0.0f32; OUT_CHANNELS * cube];
+        let logits = |pred: &mut Vec<f32>, l: usize, c: [f32; 3]| {
+            for (k, v) in c.into_iter().enumerate() {
+                pred[(3 + k) * cube + l] = v;
+            }
+        };
+        for l in 0..cube {
+            logits(&mut pred, l, [0.0, 1.0, 0.0]);
+        }
+        // Voxel 5: inside, offset (0.2, 0.3, 0.4). Voxel 9: outside, offset outside [0, 1]
+        // (clamped onto the shrunk box). Voxel 12: on the centre (pushed off it).
+        logits(&mut pred, 5, [2.0, 1.0, 0.0]);
+        pred[5] = 0.2;
+        pred[cube + 5] = 0.3;
+        pred[2 * cube + 5] = 0.4;
+        logits(&mut pred, 9, [0.0, 1.0, 3.0]);
+        pred[9] = 1.7;
+        pred[cube + 9] = -0.4;
+        pred[2 * cube + 9] = 0.5;
+        logits(&mut pred, 12, [0.0, 1.0, 3.0]);
+        for c in 0..3 {
+            pred[c * cube + 12] = 0.5;
+        }
+        let mut out = Vec::new();
+        tokens_of_prediction(&pred, UVec3::new(1, 0, 2), 0, 64, res, &meta, &mut out)
+            .expect("tokens");
+        assert_eq!(out.len(), 3);
+        let grid = Grid::new(64).expect("grid");
+        for t in &out {
+            assert_eq!(grid.cell_of(t.pivot), t.voxel, "pivot in its voxel");
+            assert!((grid.cell_center(t.voxel) - t.pivot.as_dvec3()).length() > 0.5e-2 * grid.h());
+        }
+        assert_eq!(out[0].voxel, UVec3::new(4, 1, 9));
+        assert_eq!(out[0].sign, -1);
+        assert_eq!((out[1].sign, out[2].sign), (1, 1));
+        let (_, o) = voxel_and_offset(out[0].pivot, 64);
+        assert!((o[0] - 0.2).abs() < 1e-4 && (o[2] - 0.4).abs() < 1e-4);
+    }
+}

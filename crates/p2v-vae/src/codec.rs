@@ -52,8 +52,32 @@ fn finish(run: &mut StageRun, batch: usize) {
         if run.blocks > 0 { run.seconds / run.blocks as f64 * batch as f64 } else { 0.0 };
 }
 
+/// The macro-block grid for `tokens` and a model with block resolutions `stages`: SPEC §4's
+/// `r_max / 32` when the model has a stage for every level's blocks; otherwise, for tokens of
+/// one level, blocks of the model's largest stage (`r_max / max(stages)`), so that a model
+/// trained on coarse stages only still encodes `pivot-R` tokens.
+pub fn choose_blocks_per_axis(meta: &p2v_core::token::TokenMeta, stages: &[u32]) -> Result<u32> {
+    let spec = crate::blocks::default_blocks_per_axis(meta);
+    if let Ok(b) = spec {
+        if meta
+            .levels
+            .iter()
+            .all(|&r| crate::blocks::block_resolution(r, b).is_ok_and(|s| stages.contains(&s)))
+        {
+            return Ok(b);
+        }
+    }
+    match (meta.levels.as_slice(), stages.iter().max()) {
+        ([r], Some(&s)) if r % s == 0 => Ok(r / s),
+        _ => Err(Error::options(format!(
+            "the model's stages {stages:?} do not cover the blocks of levels {:?}; give the blocks per axis",
+            meta.levels
+        ))),
+    }
+}
+
 /// Encodes `tokens` into latents with `model`, `batch` blocks per call; `model_name` is recorded
-/// in the file. `blocks_per_axis`: the macro-block grid (default `r_max / 32`).
+/// in the file. `blocks_per_axis`: the macro-block grid (default [`choose_blocks_per_axis`]).
 pub fn encode_tokens(
     model: &mut VaeModel,
     model_name: &str,
@@ -63,7 +87,11 @@ pub fn encode_tokens(
 ) -> Result<(Latents, Vec<StageRun>)> {
     tokens.validate()?;
     let batch = batch.max(1);
-    let blocks = Blocks::cut(tokens, blocks_per_axis)?;
+    let b_axis = match blocks_per_axis {
+        Some(b) => b,
+        None => choose_blocks_per_axis(&tokens.meta, &model.stages())?,
+    };
+    let blocks = Blocks::cut(tokens, Some(b_axis))?;
     let len = model.latent_len();
     let mut mean = vec![0.0; blocks.len() * len];
     let mut logvar = vec![0.0; blocks.len() * len];

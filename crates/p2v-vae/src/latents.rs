@@ -212,3 +212,63 @@ impl Latents {
             .map_err(|e| Error::new(e.kind(), format!("{}: {e}", path.display())))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use p2v_core::Normalization;
+    use p2v_core::pivot::PivotOptions;
+
+    fn sample() -> Latents {
+        Latents {
+            meta: LatentMeta {
+                format: "p2v-latents".into(),
+                version: LATENT_FORMAT_VERSION,
+                blocks_per_axis: 16,
+                latent_channels: 2,
+                latent_res: 4,
+                model: "test".into(),
+                tokens: TokenMeta {
+                    format: "p2v".into(),
+                    version: p2v_core::token::FORMAT_VERSION,
+                    preset: "pivot-512".into(),
+                    levels: vec![512],
+                    ratios: vec![],
+                    r_max: 512,
+                    margin: 1.0 / 64.0,
+                    normalization: Normalization::identity(),
+                    pivot: PivotOptions::default(),
+                    source: None,
+                    tool_version: "test".into(),
+                },
+            },
+            mean: (0..256).map(|i| i as f32 * 0.5).collect(),
+            logvar: vec![-1.0; 256],
+            blocks: vec![UVec3::new(1, 2, 3), UVec3::new(15, 0, 7)],
+            block_levels: vec![0, 0],
+        }
+    }
+
+    #[test]
+    fn round_trips_and_rejects_broken_files() {
+        let l = sample();
+        let bytes = l.to_bytes().expect("bytes");
+        assert_eq!(Latents::from_bytes(&bytes).expect("parse"), l);
+        assert_eq!(l.block_res(1).expect("res"), 32);
+        for cut in [0, 10, bytes.len() - 1] {
+            assert!(Latents::from_bytes(&bytes[..cut]).is_err());
+        }
+        let mut outside = l.clone();
+        outside.blocks[0].x = 16;
+        assert!(outside.to_bytes().is_err());
+        let mut twice = l.clone();
+        twice.blocks[1] = twice.blocks[0];
+        assert!(twice.validate().is_err());
+        let mut short = l.clone();
+        short.mean.pop();
+        assert!(short.validate().is_err());
+        let mut nan = l;
+        nan.logvar[3] = f32::NAN;
+        assert!(nan.validate().is_err());
+    }
+}

@@ -89,7 +89,8 @@ fn rust_block_cut_equals_the_python_cut_bit_for_bit() {
     let mut stages: Vec<u32> = blocks.res.clone();
     stages.dedup();
     assert_eq!(stages, [8, 16, 32], "the test file holds all three stages");
-    for r in [8u32, 16, 32] {
+    let model = VaeModel::open(&model_dir(), 1).expect("open the shipped model");
+    for r in model.stages() {
         let ids = v.ints(&format!("block_ids_{r}"));
         let cube = (r as usize).pow(3);
         let mut dense = vec![0.0; ids.len() * IN_CHANNELS * cube];
@@ -111,7 +112,7 @@ fn rust_block_cut_equals_the_python_cut_bit_for_bit() {
 fn onnx_runtime_equals_pytorch_on_the_test_vectors() {
     let v = Vectors::load();
     let mut model = VaeModel::open(&model_dir(), 2).expect("open the shipped model");
-    for r in [32u32, 16, 8] {
+    for r in model.stages() {
         let blocks = v.f32s(&format!("blocks_{r}"));
         let n = blocks.len() / (IN_CHANNELS * (r as usize).pow(3));
         let (mean, logvar) = model.encode(r, n, &blocks).expect("encode");
@@ -126,10 +127,26 @@ fn onnx_runtime_equals_pytorch_on_the_test_vectors() {
 
 #[test]
 fn latents_do_not_depend_on_threads_or_batch_size_and_survive_the_file() {
-    let tokens = test_tokens();
     let mut one = VaeModel::open(&model_dir(), 1).expect("model");
     let mut two = VaeModel::open(&model_dir(), 2).expect("model");
-    let (a, runs) = encode_tokens(&mut one, "vae-small", &tokens, None, 64).expect("encode");
+    // The test tokens' blocks (16 per axis) of the stages the model has.
+    let all = test_tokens();
+    let bpa = Some(16);
+    let keep: Vec<bool> = all
+        .levels
+        .iter()
+        .map(|&l| one.stages().contains(&(all.meta.levels[usize::from(l)] / 16)))
+        .collect();
+    let pick =
+        |v: &[_]| v.iter().zip(&keep).filter(|(_, k)| **k).map(|(x, _)| *x).collect::<Vec<_>>();
+    let tokens = TokenSet {
+        pivots: pick(&all.pivots),
+        signs: pick(&all.signs),
+        levels: pick(&all.levels),
+        meta: all.meta.clone(),
+    };
+    assert!(!tokens.is_empty());
+    let (a, runs) = encode_tokens(&mut one, "vae-small", &tokens, bpa, 64).expect("encode");
     for (threads, batch, what) in [
         (2, 64, "2 threads"),
         (1, 1, "batch 1"),
@@ -137,7 +154,7 @@ fn latents_do_not_depend_on_threads_or_batch_size_and_survive_the_file() {
         (2, 1, "2 threads, batch 1"),
     ] {
         let model = if threads == 1 { &mut one } else { &mut two };
-        let (b, _) = encode_tokens(model, "vae-small", &tokens, None, batch).expect("encode");
+        let (b, _) = encode_tokens(model, "vae-small", &tokens, bpa, batch).expect("encode");
         println!("{what}: max difference {:e}", max_diff(&a.mean, &b.mean));
         assert!(a == b, "{what}");
     }

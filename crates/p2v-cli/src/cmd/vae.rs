@@ -4,10 +4,10 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use p2v_core::TokenSet;
 use p2v_core::metrics::{Comparison, MetricOptions, compare_meshes};
-use p2v_core::pipeline::{DecodeOptions, decode, encode};
+use p2v_core::pipeline::{DecodeOptions, Decoded, decode, encode};
 use p2v_core::token::SourceInfo;
-use p2v_core::{TokenSet, TriMesh};
 use p2v_vae::codec::{DEFAULT_BATCH, StageRun, decode_latents, encode_tokens};
 use p2v_vae::latents::Latents;
 use p2v_vae::model::VaeModel;
@@ -75,7 +75,8 @@ struct EncodeCmd {
     /// Output latent file (.safetensors).
     #[arg(short, long)]
     output: PathBuf,
-    /// Macro-blocks per axis (default: the tokens' r_max / 32).
+    /// Macro-blocks per axis (default: r_max / 32, or for one-level tokens and a model without
+    /// that stage, blocks of the model's largest stage).
     #[arg(long, value_name = "B")]
     blocks_per_axis: Option<u32>,
     #[command(flatten)]
@@ -107,6 +108,9 @@ struct RoundtripCmd {
     /// Surface samples per mesh for the metrics.
     #[arg(long, default_value_t = MetricOptions::default().samples, value_name = "N")]
     samples: usize,
+    /// Macro-blocks per axis (default as for `p2v vae encode`).
+    #[arg(long, value_name = "B")]
+    blocks_per_axis: Option<u32>,
     #[command(flatten)]
     encode: EncodeArgs,
     #[command(flatten)]
@@ -202,11 +206,9 @@ fn decode_normalized(
     dopts: &DecodeOptions,
     stages: &mut p2v_core::pipeline::Stages<'_>,
     what: &str,
-) -> anyhow::Result<TriMesh> {
+) -> anyhow::Result<Decoded> {
     let opts = DecodeOptions { normalized: true, ..*dopts };
-    Ok(decode(tokens, &opts, stages)
-        .with_context(|| format!("cannot decode the {what} tokens"))?
-        .mesh)
+    decode(tokens, &opts, stages).with_context(|| format!("cannot decode the {what} tokens"))
 }
 
 fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
@@ -226,18 +228,21 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
         .with_context(|| format!("cannot encode {}", a.input.display()))?;
     let tokens = &encoded.tokens;
     let (latents, enc_runs) = stages
-        .run("vae encode", || encode_tokens(&mut model, &name, tokens, None, a.model.batch))
+        .run("vae encode", || {
+            encode_tokens(&mut model, &name, tokens, a.blocks_per_axis, a.model.batch)
+        })
         .context("cannot encode the tokens with the VAE")?;
     let (vae_tokens, dec_runs) = stages
         .run("vae decode", || decode_latents(&mut model, &latents, a.model.batch))
         .context("cannot decode the latents")?;
-    let vae_mesh = decode_normalized(&vae_tokens, &dopts, &mut stages, "VAE")?;
-    let direct_mesh = decode_normalized(tokens, &dopts, &mut stages, "direct")?;
+    let vae_decoded = decode_normalized(&vae_tokens, &dopts, &mut stages, "VAE")?;
+    let direct_decoded = decode_normalized(tokens, &dopts, &mut stages, "direct")?;
+    let (vae_mesh, direct_mesh) = (&vae_decoded.mesh, &direct_decoded.mesh);
     let unit = stages.run("normalize input", || tokens.meta.normalization.apply(&mesh));
     let (direct, vae) = stages.run("metrics", || {
         rayon::join(
-            || compare_meshes(&unit, &direct_mesh, &metric_opts),
-            || compare_meshes(&unit, &vae_mesh, &metric_opts),
+            || compare_meshes(&unit, direct_mesh, &metric_opts),
+            || compare_meshes(&unit, vae_mesh, &metric_opts),
         )
     });
     let (direct, vae) = (direct?, vae?);
@@ -245,7 +250,7 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
         let written = if dopts.normalized {
             vae_mesh.clone()
         } else {
-            tokens.meta.normalization.unapply(&vae_mesh)
+            tokens.meta.normalization.unapply(vae_mesh)
         };
         stages
             .run("write", || p2v_core::io::write_mesh(&written, out))
@@ -263,8 +268,10 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
     report.set("vae_tokens", vae_tokens.len());
     report.set("metrics_direct", metrics_json(&direct));
     report.set("metrics_vae", metrics_json(&vae));
-    report_mesh(&mut report, "direct_mesh", &direct_mesh);
-    report_mesh(&mut report, "vae_mesh", &vae_mesh);
+    report.set("field_direct", direct_decoded.field);
+    report.set("field_vae", vae_decoded.field);
+    report_mesh(&mut report, "direct_mesh", direct_mesh);
+    report_mesh(&mut report, "vae_mesh", vae_mesh);
     report.set("vae_encode_stages", stage_report(&enc_runs));
     report.set("vae_decode_stages", stage_report(&dec_runs));
     if let Some(out) = &a.output {
