@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -67,16 +68,19 @@ def _export(module: torch.nn.Module, example: torch.Tensor, path: Path, input_na
     # The TorchScript exporter (dynamo=False): the same operators as the dynamo exporter here,
     # in about a tenth of its time (2 s instead of 30 s per graph on 2 cores).
     module.eval()
-    torch.onnx.export(
-        module,
-        (example,),
-        str(path),
-        input_names=[input_name],
-        output_names=output_names,
-        opset_version=OPSET,
-        dynamo=False,
-        dynamic_axes={name: {0: "blocks"} for name in [input_name, *output_names]},
-    )
+    with warnings.catch_warnings():
+        # The TorchScript exporter warns that it is deprecated; it is chosen on purpose.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            module,
+            (example,),
+            str(path),
+            input_names=[input_name],
+            output_names=output_names,
+            opset_version=OPSET,
+            dynamo=False,
+            dynamic_axes={name: {0: "blocks"} for name in [input_name, *output_names]},
+        )
 
 
 def share_weights(folder: Path, graphs: list[str]) -> None:

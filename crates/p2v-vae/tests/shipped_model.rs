@@ -137,12 +137,13 @@ fn latents_do_not_depend_on_threads_or_batch_size_and_survive_the_file() {
         .iter()
         .map(|&l| one.stages().contains(&(all.meta.levels[usize::from(l)] / 16)))
         .collect();
-    let pick =
-        |v: &[_]| v.iter().zip(&keep).filter(|(_, k)| **k).map(|(x, _)| *x).collect::<Vec<_>>();
+    fn pick<T: Copy>(v: &[T], keep: &[bool]) -> Vec<T> {
+        v.iter().zip(keep).filter(|(_, k)| **k).map(|(x, _)| *x).collect()
+    }
     let tokens = TokenSet {
-        pivots: pick(&all.pivots),
-        signs: pick(&all.signs),
-        levels: pick(&all.levels),
+        pivots: pick(&all.pivots, &keep),
+        signs: pick(&all.signs, &keep),
+        levels: pick(&all.levels, &keep),
         meta: all.meta.clone(),
     };
     assert!(!tokens.is_empty());
