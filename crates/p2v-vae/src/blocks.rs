@@ -32,7 +32,7 @@ pub const OUT_CHANNELS: usize = 6;
 
 /// SPEC §4: `B = r_max / R_max` blocks per axis.
 pub fn default_blocks_per_axis(meta: &TokenMeta) -> Result<u32> {
-    if meta.r_max % R_MAX != 0 {
+    if !meta.r_max.is_multiple_of(R_MAX) {
         return Err(Error::options(format!(
             "r_max {} is not a multiple of {R_MAX}: give the blocks per axis",
             meta.r_max
@@ -43,7 +43,7 @@ pub fn default_blocks_per_axis(meta: &TokenMeta) -> Result<u32> {
 
 /// The block resolution `R = r / B` of level `r`, checked against [`BLOCK_RESOLUTIONS`].
 pub fn block_resolution(r: u32, blocks_per_axis: u32) -> Result<u32> {
-    if blocks_per_axis == 0 || r % blocks_per_axis != 0 {
+    if blocks_per_axis == 0 || !r.is_multiple_of(blocks_per_axis) {
         return Err(Error::options(format!(
             "level {r} is not a multiple of {blocks_per_axis} blocks per axis"
         )));

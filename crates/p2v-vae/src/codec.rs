@@ -57,18 +57,16 @@ fn finish(run: &mut StageRun, batch: usize) {
 /// one level, blocks of the model's largest stage (`r_max / max(stages)`), so that a model
 /// trained on coarse stages only still encodes `pivot-R` tokens.
 pub fn choose_blocks_per_axis(meta: &p2v_core::token::TokenMeta, stages: &[u32]) -> Result<u32> {
-    let spec = crate::blocks::default_blocks_per_axis(meta);
-    if let Ok(b) = spec {
-        if meta
-            .levels
+    let covers = |b: u32| {
+        meta.levels
             .iter()
             .all(|&r| crate::blocks::block_resolution(r, b).is_ok_and(|s| stages.contains(&s)))
-        {
-            return Ok(b);
-        }
+    };
+    if let Some(b) = crate::blocks::default_blocks_per_axis(meta).ok().filter(|&b| covers(b)) {
+        return Ok(b);
     }
     match (meta.levels.as_slice(), stages.iter().max()) {
-        ([r], Some(&s)) if r % s == 0 => Ok(r / s),
+        ([r], Some(&s)) if r.is_multiple_of(s) => Ok(r / s),
         _ => Err(Error::options(format!(
             "the model's stages {stages:?} do not cover the blocks of levels {:?}; give the blocks per axis",
             meta.levels

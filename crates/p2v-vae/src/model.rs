@@ -155,7 +155,7 @@ impl VaeModel {
     /// Runs graph (`res`, `encoder`) on `n` items of `input` (`n · item` floats, item shape
     /// `shape`), split into contiguous parts over the sessions in parallel; returns each output
     /// of `outputs` (`per_item` floats per item) for all items in order.
-    #[allow(clippy::too_many_arguments)]
+    #[expect(clippy::too_many_arguments, reason = "one private helper for both graphs")]
     fn run_split(
         &mut self,
         res: u32,
