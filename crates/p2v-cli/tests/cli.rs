@@ -1,5 +1,8 @@
 //! The `p2v` binary end to end: bad input fails cleanly, output is deterministic, the bundled
-//! roundtrip works.
+//! roundtrip works; `batch`, `watertight` and the sign choice in [`batch`].
+
+#[path = "cli/batch.rs"]
+mod batch;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -218,4 +221,183 @@ fn vae_encode_and_decode_files_and_fail_cleanly() {
     assert_clean_failure(&res, &missing, "a token file given as latents");
     let res = p2v(&["vae", "encode", s(&tokens), "-o", s(&missing), "--model", s(dir.path())]);
     assert_clean_failure(&res, &missing, "no model");
+}
+
+#[test]
+fn decode_runs_on_the_device_asked_for_and_says_which() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let tokens = dir.path().join("fandisk.p2v");
+    let fandisk = meshes().join("fandisk.obj");
+    let ok = p2v(&["encode", s(&fandisk), "-o", s(&tokens), "--res", "64", "--quiet"]);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let decode = |device: &str| {
+        let out = dir.path().join(format!("{device}.ply"));
+        let res = p2v(&["decode", s(&tokens), "-o", s(&out), "--device", device, "--json"]);
+        (res, out)
+    };
+    let report = |res: &Output| -> serde_json::Value {
+        serde_json::from_slice(&res.stdout).expect("json report")
+    };
+    // Counts and topology; positions (and so bounds) may differ by f32 rounding on a GPU.
+    let shape = |r: &serde_json::Value| {
+        ["vertices", "triangles", "watertight", "components", "euler"].map(|k| r["mesh"][k].clone())
+    };
+
+    let (cpu, _) = decode("cpu");
+    assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
+    let cpu = report(&cpu);
+    assert_eq!(cpu["device"], "cpu");
+
+    let (auto, _) = decode("auto");
+    assert!(auto.status.success(), "{}", String::from_utf8_lossy(&auto.stderr));
+    let auto_report = report(&auto);
+    let stderr = String::from_utf8_lossy(&auto.stderr);
+    if auto_report["device"] == "cpu" {
+        assert_eq!(stderr.lines().count(), 1, "one notice line: {stderr:?}");
+        assert!(stderr.starts_with("notice: "), "{stderr:?}");
+    }
+    assert_eq!(shape(&auto_report), shape(&cpu));
+
+    let (gpu, out) = decode("gpu");
+    match p2v_gpu::test_gpu().unwrap_or_else(|e| panic!("{e}")) {
+        Some(adapter) => {
+            assert!(gpu.status.success(), "{}", String::from_utf8_lossy(&gpu.stderr));
+            let gpu = report(&gpu);
+            assert_eq!(gpu["device"], adapter.adapter().to_string());
+            assert!(gpu["timings"]["upload"].is_number(), "{gpu}");
+            assert_eq!(shape(&gpu), shape(&cpu), "the GPU's mesh differs from the CPU's");
+        }
+        None => assert_clean_failure(&gpu, &out, "--device gpu without an adapter"),
+    }
+
+    let bad = p2v(&["decode", s(&tokens), "-o", s(&dir.path().join("x.ply")), "--device", "tpu"]);
+    assert!(!bad.status.success());
+}
+
+#[test]
+fn eval_of_a_mesh_against_itself_is_perfect_and_shows_the_floor() {
+    let spot = meshes().join("spot.obj");
+    let res =
+        p2v(&["eval", s(&spot), s(&spot), "--samples", "20000", "--emd-points", "512", "--json"]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
+    let m = &r["metrics"];
+    for key in ["cd_l1_e3", "cd_l2_e3", "emd_e3"] {
+        assert_eq!(m[key], 0.0, "{key}: {r}");
+    }
+    let fs = m["fscores"].as_array().expect("fscores");
+    assert_eq!(fs.len(), 3);
+    assert!(fs.iter().all(|f| f["f"] == 1.0), "{r}");
+    // Two independent samples of 20,000 points on Spot: CD-L1 of a few 10⁻³ (×10³: a few).
+    let floor = r["floor"]["cd_l1_e3"].as_f64().expect("floor");
+    assert!(floor > 1.0 && floor < 20.0, "{r}");
+
+    let bad = p2v(&["eval", s(&spot), s(&meshes().join("MANIFEST.md"))]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).starts_with("error: "));
+}
+
+#[test]
+fn analyze_gives_shares_per_resolution() {
+    let fandisk = meshes().join("fandisk.obj");
+    let res = p2v(&["analyze", s(&fandisk), "--res", "32,64", "--json"]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
+    let mut any = Vec::new();
+    for key in ["res_32", "res_64"] {
+        let e = &r[key];
+        assert!(e["active_voxels"].as_u64().is_some_and(|n| n > 0), "{r}");
+        for share in ["topo_c_pct", "high_curv_pct", "any_pct"] {
+            let v = e[share].as_f64().expect("share");
+            assert!((0.0..=100.0).contains(&v), "{key} {share}: {v}");
+        }
+        any.push(e["any_pct"].as_f64().expect("any"));
+    }
+    // Fandisk's sharp edges flag voxels at every resolution, fewer of them on a finer grid.
+    assert!(any[1] > 0.0 && any[1] < any[0], "{any:?}");
+}
+
+/// A report on a small folder: two watertight meshes, a garbage file, an open mesh and a file
+/// that is no mesh at all.
+#[test]
+fn report_runs_to_the_end_and_lists_what_it_skipped() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let input = dir.path().join("meshes");
+    std::fs::create_dir(&input).expect("mkdir");
+    for name in ["spot.obj", "Duck.glb", "suzanne.obj"] {
+        std::fs::copy(meshes().join(name), input.join(name)).expect("copy");
+    }
+    std::fs::write(input.join("garbage.stl"), b"solid x\nfacet normal oops\n").expect("write");
+    std::fs::write(input.join("notes.txt"), b"not a mesh").expect("write");
+    let out = dir.path().join("report");
+    let res = p2v(&[
+        "report",
+        s(&input),
+        "--presets",
+        "pivot-32,pivot-64,grid-sdf-64",
+        "--analyze-res",
+        "16,32",
+        "--samples",
+        "5000",
+        "--emd-points",
+        "256",
+        "-o",
+        s(&out),
+        "--json",
+    ]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let stdout: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json stdout");
+    assert_eq!(stdout["evaluated"], serde_json::json!(["Duck.glb", "spot.obj"]), "{stdout}");
+
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json")).expect("results.json"))
+            .expect("parseable json");
+    let skipped: Vec<(String, String)> = json["skipped"]
+        .as_array()
+        .expect("skipped")
+        .iter()
+        .map(|s| {
+            (s["file"].as_str().unwrap_or("").into(), s["reason"].as_str().unwrap_or("").into())
+        })
+        .collect();
+    let reason =
+        |file: &str| skipped.iter().find(|s| s.0 == file).map(|s| s.1.clone()).unwrap_or_default();
+    assert_eq!(skipped.len(), 3, "{skipped:?}");
+    assert!(reason("garbage.stl").starts_with("cannot read"), "{skipped:?}");
+    assert!(reason("suzanne.obj").starts_with("not watertight"), "{skipped:?}");
+    assert!(reason("notes.txt").starts_with("not a mesh file"), "{skipped:?}");
+    assert_eq!(json["failures"], serde_json::json!([]));
+
+    let mut csv = csv::Reader::from_path(out.join("results.csv")).expect("results.csv");
+    let header = csv.headers().expect("header").clone();
+    let col = |name: &str| header.iter().position(|h| h == name).expect(name);
+    let rows: Vec<csv::StringRecord> = csv.records().map(|r| r.expect("row")).collect();
+    assert_eq!(rows.len(), 2 * 3, "two meshes, three presets");
+    for r in &rows {
+        assert_eq!(r[col("boundary_edges")].parse::<u64>().expect("int"), 0, "{r:?}");
+        let p2s: f64 = r[col("p2s_mean_e3")].parse().expect("float");
+        let floor: f64 = r[col("floor_cd_l1_e3")].parse().expect("float");
+        assert!(p2s > 0.0 && floor > 0.0, "{r:?}");
+        assert!(r[col("tokens")].parse::<u64>().expect("int") > 0);
+    }
+    let artifacts = csv::Reader::from_path(out.join("artifacts.csv"))
+        .expect("artifacts.csv")
+        .records()
+        .collect::<Result<Vec<_>, _>>()
+        .expect("parseable rows")
+        .len();
+    assert_eq!(artifacts, 2 * 2, "two meshes, two resolutions");
+    assert_eq!(json["p2s_ratios"].as_array().map(Vec::len), Some(2), "pivot-64 on two meshes");
+
+    for svg in ["tradeoff.svg", "artifacts.svg"] {
+        let text = std::fs::read_to_string(out.join(svg)).expect(svg);
+        let doc = roxmltree::Document::parse(&text).unwrap_or_else(|e| panic!("{svg}: {e}"));
+        assert_eq!(doc.root_element().tag_name().name(), "svg", "{svg}");
+        let marks = doc.descendants().filter(|n| n.has_tag_name("circle")).count();
+        assert!(marks >= 2, "{svg}: {marks} markers");
+    }
+    let md = std::fs::read_to_string(out.join("summary.md")).expect("summary.md");
+    for needle in ["`pivot-64`", "`grid-sdf-64`", "suzanne.obj: not watertight", "tradeoff.svg"] {
+        assert!(md.contains(needle), "summary.md lacks {needle:?}");
+    }
 }

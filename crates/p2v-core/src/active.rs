@@ -14,7 +14,7 @@
 use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
 
-use crate::closest::{Feature, Hit, closest_on_triangle};
+use crate::closest::{Feature, Hit, PreparedTriangles};
 use crate::grid::{Grid, pack, unpack};
 use crate::mesh::TriMesh;
 
@@ -38,6 +38,16 @@ pub struct ActiveVoxels {
 impl ActiveVoxels {
     /// Finds the active voxels of `mesh` (normalized frame) on `grid`.
     pub fn find(mesh: &TriMesh, grid: Grid) -> ActiveVoxels {
+        Self::find_where(mesh, grid, |_| true)
+    }
+
+    /// Finds the active voxels of `mesh` (normalized frame) on `grid` among the voxels that
+    /// `keep` accepts; the others are skipped before their overlap test.
+    pub fn find_where(
+        mesh: &TriMesh,
+        grid: Grid,
+        keep: impl Fn(UVec3) -> bool + Sync,
+    ) -> ActiveVoxels {
         let r = f64::from(grid.res());
         let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
         let mut pairs: Vec<(u64, u32)> = (0..mesh.triangles.len())
@@ -47,7 +57,9 @@ impl ActiveVoxels {
                 let mut out = Vec::with_capacity(chunk.len() * 4);
                 for t in chunk {
                     let tri = mesh.corners(t).map(to_grid);
-                    overlapping_voxels(tri, grid.res(), |idx| out.push((pack(idx), t as u32)));
+                    overlapping_voxels(tri, grid.res(), &keep, |idx| {
+                        out.push((pack(idx), t as u32));
+                    });
                 }
                 out
             })
@@ -87,7 +99,7 @@ impl ActiveVoxels {
         self.index.find(&self.keys, idx)
     }
 
-    /// The exact closest point of the mesh to the centre of active voxel `v`.
+    /// The exact closest point of the mesh (its triangles `tris`) to the centre of active voxel `v`.
     ///
     /// Exact without a global search: voxel `v` is intersected by one of its own triangles, so
     /// the closest distance `d` is at most the half diagonal `h√3/2`, and every triangle closer
@@ -96,15 +108,15 @@ impl ActiveVoxels {
     /// and lists it. Neighbours farther than the best distance so far are skipped, so a voxel
     /// whose surface passes within `h/2` of its centre reads only its own list. Ties go to the
     /// smallest triangle index, like [`crate::closest::MeshBvh::closest`].
-    pub fn closest_hit(&self, mesh: &TriMesh, v: usize) -> Hit {
+    pub fn closest_hit(&self, tris: &PreparedTriangles, v: usize) -> Hit {
         let idx = unpack(self.keys[v]);
         let h = self.grid.h();
         let c = self.grid.cell_center(idx).as_vec3();
         let mut best =
             Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
-        let consider = |tris: &[u32], best: &mut Hit| {
-            for &t in tris {
-                let (p, feature) = closest_on_triangle(c, mesh.corners(t as usize));
+        let consider = |list: &[u32], best: &mut Hit| {
+            for &t in list {
+                let (p, feature) = tris.closest(t, c);
                 let d = (p - c).length_squared();
                 if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
                     *best = Hit { point: p, triangle: t, feature, dist_sq: d };
@@ -139,9 +151,14 @@ impl ActiveVoxels {
     }
 }
 
-/// Calls `emit` for every voxel (grid of resolution `res`) whose closed cube intersects the
-/// triangle `tri`, given in grid units (voxel `i` spans `[i, i + 1]`).
-pub fn overlapping_voxels(tri: [DVec3; 3], res: u32, mut emit: impl FnMut(UVec3)) {
+/// Calls `emit` for every voxel (grid of resolution `res`) that `keep` accepts and whose closed
+/// cube intersects the triangle `tri`, given in grid units (voxel `i` spans `[i, i + 1]`).
+pub fn overlapping_voxels(
+    tri: [DVec3; 3],
+    res: u32,
+    keep: impl Fn(UVec3) -> bool,
+    mut emit: impl FnMut(UVec3),
+) {
     let lo = tri[0].min(tri[1]).min(tri[2]);
     let hi = tri[0].max(tri[1]).max(tri[2]);
     let top = f64::from(res - 1);
@@ -154,7 +171,8 @@ pub fn overlapping_voxels(tri: [DVec3; 3], res: u32, mut emit: impl FnMut(UVec3)
         for j in first.y..=last.y {
             for k in first.z..=last.z {
                 let center = DVec3::new(f64::from(i), f64::from(j), f64::from(k)) + 0.5;
-                if (normal.dot(center - tri[0])).abs() > plane_radius {
+                if !keep(UVec3::new(i, j, k)) || (normal.dot(center - tri[0])).abs() > plane_radius
+                {
                     continue;
                 }
                 if triangle_box_overlap(tri.map(|v| v - center), [e0, e1, e2]) {
@@ -169,11 +187,9 @@ pub fn overlapping_voxels(tri: [DVec3; 3], res: u32, mut emit: impl FnMut(UVec3)
 /// size 1/2; the box-face and triangle-plane axes are tested by the caller. Closed: a
 /// separating axis must separate strictly.
 fn triangle_box_overlap(v: [DVec3; 3], edges: [DVec3; 3]) -> bool {
-    for a in 0..3 {
-        let (mn, mx) = (v[0][a].min(v[1][a]).min(v[2][a]), v[0][a].max(v[1][a]).max(v[2][a]));
-        if mn > 0.5 || mx < -0.5 {
-            return false;
-        }
+    let (mn, mx) = (v[0].min(v[1]).min(v[2]), v[0].max(v[1]).max(v[2]));
+    if mn.cmpgt(DVec3::splat(0.5)).any() || mx.cmplt(DVec3::splat(-0.5)).any() {
+        return false;
     }
     for e in edges {
         for axis in [DVec3::X, DVec3::Y, DVec3::Z] {
@@ -274,18 +290,18 @@ mod tests {
         ];
         for tri in tris {
             let mut fast = Vec::new();
-            overlapping_voxels(tri, 8, |v| fast.push(v));
+            overlapping_voxels(tri, 8, |_| true, |v| fast.push(v));
             fast.sort_by_key(|v| pack(*v));
             let mut slow = brute(tri, 8);
             slow.sort_by_key(|v| pack(*v));
             assert_eq!(fast, slow);
         }
         let mut on_plane = Vec::new();
-        overlapping_voxels(tris[1], 8, |v| on_plane.push(v.z));
+        overlapping_voxels(tris[1], 8, |_| true, |v| on_plane.push(v.z));
         assert!(on_plane.contains(&2) && on_plane.contains(&3));
         // The corner voxel (1,1,1) touches the point (2,2,2) only at its corner, and counts.
         let mut at_corner = Vec::new();
-        overlapping_voxels(tris[2], 8, |v| at_corner.push(v));
+        overlapping_voxels(tris[2], 8, |_| true, |v| at_corner.push(v));
         assert!(at_corner.contains(&UVec3::new(1, 1, 1)));
     }
 

@@ -26,6 +26,8 @@ pub enum ErrorKind {
     ResourceLimit,
     /// A learned model (e.g. the VAE's ONNX files) or its runtime library is missing or failed.
     Model,
+    /// No GPU adapter could be used, or the GPU failed.
+    Device,
 }
 
 impl fmt::Display for ErrorKind {
@@ -39,6 +41,7 @@ impl fmt::Display for ErrorKind {
             ErrorKind::TokenFormat => "invalid token file",
             ErrorKind::ResourceLimit => "resource limit",
             ErrorKind::Model => "model error",
+            ErrorKind::Device => "GPU device error",
         })
     }
 }
@@ -89,6 +92,11 @@ impl Error {
     /// Shorthand for an [`ErrorKind::TokenFormat`] error.
     pub fn token(message: impl Into<String>) -> Self {
         Error::new(ErrorKind::TokenFormat, message)
+    }
+
+    /// Shorthand for an [`ErrorKind::Device`] error.
+    pub fn device(message: impl Into<String>) -> Self {
+        Error::new(ErrorKind::Device, message)
     }
 
     /// An [`ErrorKind::Io`] error about `path`.

@@ -14,8 +14,9 @@
 //! ```
 //!
 //! [`pipeline`] runs the steps in order with timings; `closest` (BVH closest point) serves
-//! queries away from the voxels, [`grid_sdf`] is the exact-distance baseline decoder and
-//! `metrics` compares meshes.
+//! queries away from the voxels, [`grid_sdf`] is the exact-distance baseline decoder,
+//! `metrics` compares meshes and [`diagnostics`] flags the voxels where one plane is not enough
+//! (the paper's appendix A).
 //!
 //! ```no_run
 //! use p2v_core::{io, pipeline::{self, Stages}};
@@ -33,20 +34,25 @@
 
 pub mod active;
 pub mod closest;
+pub mod curvature;
+pub mod diagnostics;
 pub mod error;
 pub mod field;
 pub mod grid;
 pub mod grid_sdf;
 pub mod io;
 pub mod lift;
+pub mod limits;
 pub mod mc;
 pub mod mesh;
 pub mod metrics;
 pub mod normalize;
 pub mod pipeline;
 pub mod pivot;
+pub mod pyramid;
 pub mod sign;
 pub mod token;
+pub mod watertight;
 pub mod winding;
 
 pub use error::{Error, ErrorKind, Result};

@@ -293,12 +293,16 @@ mod tests {
                 margin: 1.0 / 64.0,
                 normalization: Normalization::identity(),
                 pivot: PivotOptions::default(),
+                watertight: None,
+                block_voxels: None,
+                allocation: None,
                 source: None,
                 tool_version: "test".into(),
             },
             pivots,
             signs: (0..n).map(|i| if i % 2 == 0 { 1 } else { -1 }).collect(),
             levels: token_levels,
+            block_map: None,
         }
     }
 

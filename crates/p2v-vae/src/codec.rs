@@ -10,6 +10,7 @@
 use std::time::Instant;
 
 use p2v_core::grid::pack;
+use p2v_core::pyramid::BlockMap;
 use p2v_core::token::{FORMAT_VERSION, TokenSet};
 use p2v_core::{Error, Result};
 use serde::Serialize;
@@ -136,6 +137,26 @@ pub fn encode_tokens(
     Ok((latents, runs))
 }
 
+/// The allocation map of decoded tokens and its `block_voxels`: for a pyramid (more than one
+/// level, or a source file that had a map) the latents' own block grid, each block with a latent
+/// at its level and the others [`BlockMap::INACTIVE`]; `(None, None)` for tokens of one level.
+/// Every decoded token lies in the block it was decoded from, at that block's level, so the map
+/// passes [`TokenSet::validate`].
+pub fn block_map_of(latents: &Latents) -> Result<(Option<BlockMap>, Option<u32>)> {
+    let meta = &latents.meta.tokens;
+    if meta.levels.len() < 2 && meta.block_voxels.is_none() {
+        return Ok((None, None));
+    }
+    let b = latents.meta.blocks_per_axis;
+    let mut levels = vec![BlockMap::INACTIVE; (b as usize).pow(3)];
+    for (index, &level) in latents.blocks.iter().zip(&latents.block_levels) {
+        let flat =
+            (index.x as usize * b as usize + index.y as usize) * b as usize + index.z as usize;
+        levels[flat] = level;
+    }
+    Ok((Some(BlockMap::new(b, levels)?), Some(meta.r_max / b)))
+}
+
 /// Decodes `latents` into tokens with `model`, `batch` blocks per call.
 pub fn decode_latents(
     model: &mut VaeModel,
@@ -185,16 +206,75 @@ pub fn decode_latents(
         runs.push(run);
     }
     tokens.sort_unstable_by_key(|t| (t.level, pack(t.voxel)));
+    let (block_map, block_voxels) = block_map_of(latents)?;
     let set = TokenSet {
         meta: p2v_core::token::TokenMeta {
             version: FORMAT_VERSION,
             tool_version: env!("CARGO_PKG_VERSION").into(),
+            block_voxels,
             ..meta.clone()
         },
         pivots: tokens.iter().map(|t| t.pivot).collect(),
         signs: tokens.iter().map(|t| t.sign).collect(),
         levels: tokens.iter().map(|t| t.level).collect(),
+        block_map,
     };
     set.validate()?;
     Ok((set, runs))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use p2v_core::Normalization;
+    use p2v_core::glam::UVec3;
+    use p2v_core::pivot::PivotOptions;
+    use p2v_core::token::TokenMeta;
+
+    fn latents(levels: Vec<u32>, block_levels: Vec<u8>) -> Latents {
+        let blocks = vec![UVec3::new(1, 0, 0), UVec3::new(0, 1, 1)];
+        Latents {
+            meta: LatentMeta {
+                format: "p2v-latents".into(),
+                version: LATENT_FORMAT_VERSION,
+                blocks_per_axis: 2,
+                latent_channels: 1,
+                latent_res: 1,
+                model: "test".into(),
+                tokens: TokenMeta {
+                    format: "p2v".into(),
+                    version: FORMAT_VERSION,
+                    preset: "test".into(),
+                    r_max: *levels.last().expect("a level"),
+                    ratios: if levels.len() > 1 { vec![0.5; levels.len()] } else { vec![] },
+                    levels,
+                    margin: 1.0 / 64.0,
+                    normalization: Normalization::identity(),
+                    pivot: PivotOptions::default(),
+                    watertight: None,
+                    block_voxels: None,
+                    allocation: None,
+                    source: None,
+                    tool_version: "test".into(),
+                },
+            },
+            mean: vec![0.0; 2],
+            logvar: vec![0.0; 2],
+            blocks,
+            block_levels,
+        }
+    }
+
+    #[test]
+    fn decoded_pyramids_carry_the_latents_block_map_and_single_levels_none() {
+        assert_eq!(block_map_of(&latents(vec![64], vec![0, 0])).expect("map"), (None, None));
+        let (map, voxels) = block_map_of(&latents(vec![32, 64], vec![1, 0])).expect("map");
+        let map = map.expect("a pyramid has a map");
+        assert_eq!(voxels, Some(32));
+        assert_eq!(map.blocks(), 2);
+        let mut want = vec![BlockMap::INACTIVE; 8];
+        want[4] = 1; // block (1, 0, 0)
+        want[3] = 0; // block (0, 1, 1)
+        assert_eq!(map.as_slice(), want);
+    }
 }

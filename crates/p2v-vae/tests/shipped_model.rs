@@ -145,6 +145,7 @@ fn latents_do_not_depend_on_threads_or_batch_size_and_survive_the_file() {
         signs: pick(&all.signs, &keep),
         levels: pick(&all.levels, &keep),
         meta: all.meta.clone(),
+        block_map: all.block_map.clone(),
     };
     assert!(!tokens.is_empty());
     let (a, runs) = encode_tokens(&mut one, "vae-small", &tokens, bpa, 64).expect("encode");
@@ -168,6 +169,10 @@ fn latents_do_not_depend_on_threads_or_batch_size_and_survive_the_file() {
     assert_eq!(t1, t2);
     assert_eq!(t1.meta.levels, tokens.meta.levels);
     assert_eq!(t1.meta.normalization, tokens.meta.normalization);
+    // The test tokens are a pyramid: the decoded set carries the latents' block map.
+    let map = t1.block_map.as_ref().expect("a pyramid's decode has a block map");
+    assert_eq!(map.blocks(), 16);
+    assert_eq!(t1.meta.block_voxels, Some(t1.meta.r_max / 16));
     // Every decoded token lies in a block of its own level.
     let blocks: std::collections::HashSet<([u32; 3], u8)> =
         a.blocks.iter().zip(&a.block_levels).map(|(b, &l)| (b.to_array(), l)).collect();

@@ -3,11 +3,17 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use p2v_core::closest::MeshBvh;
 use p2v_core::io::{self, MeshFormat};
-use p2v_core::pipeline::{decode, encode};
+use p2v_core::metrics::{P2s, p2s_to_mesh, sample_surface};
+use p2v_core::pipeline::{DecodeOptions, encode};
 use p2v_core::token::SourceInfo;
+use p2v_core::{TokenSet, TriMesh};
 
-use super::{DecodeArgs, EncodeArgs, check_mesh_output, load_mesh, report_mesh};
+use super::{
+    DecodeArgs, EncodeArgs, check_decodable, check_mesh_output, load_mesh, open_decoder,
+    report_mesh,
+};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -36,8 +42,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     if let Some(out) = &args.output {
         check_mesh_output(out)?;
     }
-    let opts = args.encode.options()?;
-    let dopts = args.decode.options();
+    let mut opts = args.encode.options()?;
+    opts.memory_limit = global.memory_limit();
+    let dopts = DecodeOptions { memory_limit: global.memory_limit(), ..args.decode.options() };
     let progress = Progress::new(global, "roundtrip");
     let mut stages = progress.stages();
     let (mesh, clean, source) = match &args.input {
@@ -52,16 +59,24 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         }
     };
     let name = source.name.clone();
+    if let Some(note) = args.encode.choose_sign(&mesh, &mut opts) {
+        progress.note(global, &format!("{name}: {note}"));
+    }
     let encoded = encode(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {name}"))?;
     let encode_times = std::mem::take(&mut stages.times);
+    check_decodable(&encoded.tokens, &dopts).context("cannot decode the tokens")?;
+    let decoder = open_decoder(&args.decode, global, &mut stages)?;
     let decoded =
-        decode(&encoded.tokens, &dopts, &mut stages).context("cannot decode the tokens")?;
+        decoder.decode(&encoded.tokens, &dopts, &mut stages).context("cannot decode the tokens")?;
     if let Some(out) = &args.output {
         stages
             .run("write", || io::write_mesh(&decoded.mesh, out))
             .with_context(|| format!("cannot write {}", out.display()))?;
     }
+    let mut checks = progress.stages();
+    let quality = checks
+        .run("p2s", || point_to_surface(&mesh, &decoded.mesh, &encoded.tokens, dopts.normalized))?;
     progress.finish();
 
     let mut report = Report::default();
@@ -72,13 +87,41 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("tokens", encoded.tokens.len());
     report.set("token_bytes", encoded.tokens.to_bytes()?.len());
     report.set("pivots_moved", encoded.pivot_stats);
+    report.set("device", decoder.device());
     report.set("field", decoded.field);
     report_mesh(&mut report, "decoded_mesh", &decoded.mesh);
+    report.set("p2s_x1e3", quality);
     if let Some(out) = &args.output {
         report.set("output", out.display().to_string());
     }
     report.timings("encode_timings", &encode_times);
     report.timings("decode_timings", &stages.times);
+    report.timings("check_timings", &checks.times);
     report.print(global);
     Ok(())
+}
+
+/// Exact point-to-surface distances between the input and the decoded mesh in the normalized
+/// frame, ×10³ (SPEC §6), both directions, 20k samples per side.
+fn point_to_surface(
+    input: &TriMesh,
+    decoded: &TriMesh,
+    tokens: &TokenSet,
+    decoded_is_normalized: bool,
+) -> anyhow::Result<serde_json::Value> {
+    const SAMPLES: usize = 20_000;
+    let norm = tokens.meta.normalization;
+    let unit_in = norm.apply(input);
+    let unit_out = if decoded_is_normalized { decoded.clone() } else { norm.apply(decoded) };
+    let one_way = |from: &TriMesh, to: &TriMesh| -> anyhow::Result<P2s> {
+        let samples = sample_surface(from, SAMPLES, 1)?;
+        Ok(p2s_to_mesh(&samples, &MeshBvh::build(to))?)
+    };
+    let (a, b) = (one_way(&unit_in, &unit_out)?, one_way(&unit_out, &unit_in)?);
+    Ok(serde_json::json!({
+        "input_to_decoded_mean": a.mean * 1e3,
+        "input_to_decoded_max": a.max * 1e3,
+        "decoded_to_input_mean": b.mean * 1e3,
+        "decoded_to_input_max": b.max * 1e3,
+    }))
 }

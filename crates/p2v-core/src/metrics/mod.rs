@@ -31,9 +31,9 @@ use crate::closest::MeshBvh;
 use crate::error::{Error, Result};
 use crate::mesh::{Topology, TriMesh};
 
-/// Flipped into [`MetricOptions::seed`] for the candidate's samples, so that a mesh compared
-/// with itself is sampled independently twice (which is what [`sampling_floor`] measures).
-const CANDIDATE_STREAM: u64 = 0xCA1D_0000_0000_0001;
+/// Flipped into [`MetricOptions::seed`] for the second sample of [`sampling_floor`], so that
+/// the mesh is sampled independently twice.
+const FLOOR_STREAM: u64 = 0xCA1D_0000_0000_0001;
 
 /// Flipped into [`MetricOptions::seed`] to pick the EMD subsets, the same indices on both
 /// sides: identical sample sets then give identical subsets and an EMD of 0.
@@ -175,8 +175,14 @@ pub fn compare_point_sets(
     })
 }
 
-/// Samples `opts.samples` points on each mesh (independent streams of `opts.seed`) and
-/// computes [`compare_point_sets`], with the candidate's topology.
+/// Samples `opts.samples` points on each mesh and computes [`compare_point_sets`], the exact
+/// point-to-surface distances both ways and the candidate's topology.
+///
+/// Both meshes are sampled from the same seed (common random numbers), so a mesh compared with
+/// itself scores exactly 0 (CD, EMD) and 1 (F-scores): a metric of a mesh and itself must
+/// vanish. Two different triangulations (a decoded mesh and its input) pick different
+/// triangles from the same random numbers, so their samples are as independent as two seeds
+/// would make them and the point-sampled metrics carry the [`sampling_floor`].
 ///
 /// Both meshes must already be in the normalized frame. Cost: the sampling plus
 /// [`compare_point_sets`] plus a BVH and exact point-to-surface query per side
@@ -186,10 +192,20 @@ pub fn compare_meshes(
     candidate: &TriMesh,
     opts: &MetricOptions,
 ) -> Result<Comparison> {
+    compare_sampled(reference, candidate, opts, opts.seed)
+}
+
+/// [`compare_meshes`] with the candidate sampled from `candidate_seed`.
+fn compare_sampled(
+    reference: &TriMesh,
+    candidate: &TriMesh,
+    opts: &MetricOptions,
+    candidate_seed: u64,
+) -> Result<Comparison> {
     opts.validate()?;
     let (r, c) = rayon::join(
         || sample_surface(reference, opts.samples, opts.seed),
-        || sample_surface(candidate, opts.samples, opts.seed ^ CANDIDATE_STREAM),
+        || sample_surface(candidate, opts.samples, candidate_seed),
     );
     let (r, c) = (r?, c?);
     let mut comparison = compare_point_sets(&r, &c, opts)?;
@@ -203,14 +219,50 @@ pub fn compare_meshes(
     Ok(comparison)
 }
 
+/// Reach of the first pass of [`p2s_to_mesh`], normalized units: a quarter voxel at 256, farther
+/// than most samples of a decoded mesh lie from its input (mean p2s 2–12×10⁻⁵ at 128–256).
+const P2S_FIRST_REACH: f32 = 1.0 / 1024.0;
+
+/// Each further pass of [`p2s_to_mesh`] reaches this many times farther.
+const P2S_REACH_GROWTH: f32 = 4.0;
+
+/// Past this reach (normalized units: beyond the unit cube's diagonal) the last pass is
+/// unbounded.
+const P2S_LAST_REACH: f32 = 4.0;
+
 /// Exact distances from `samples` to the nearest point of the triangles behind `bvh`
 /// (normalized units). Cost `O(n log T)`, parallel.
+///
+/// The queries go in passes of growing reach ([`P2S_FIRST_REACH`], ×[`P2S_REACH_GROWTH`], …,
+/// then unbounded), each pass asking only the samples the previous one found nothing for. A
+/// capped query returns exactly what an unbounded one would whenever the nearest point lies
+/// within the cap, so the distances are the same; but where the query lies in the plane of
+/// many triangles (a CAD face on a grid plane, decoded by grid-SDF), an unbounded search meets
+/// many boxes at distance 0 and visits far leaves first. Measured on ADIS16480.STL against its
+/// grid-SDF decode at 256, 100,000 samples: 34.6 s unbounded, 0.59 s in passes.
 pub fn p2s_to_mesh(samples: &[Vec3], bvh: &MeshBvh) -> Result<P2s> {
-    let d: Vec<f32> = bvh
-        .closest_many(samples, f32::INFINITY)
-        .iter()
-        .map(|h| h.as_ref().map_or(f32::INFINITY, |h| h.dist_sq.sqrt()))
-        .collect();
+    let mut d = vec![f32::INFINITY; samples.len()];
+    let mut pending: Vec<usize> = (0..samples.len()).collect();
+    let mut reach = P2S_FIRST_REACH;
+    while !pending.is_empty() {
+        let cap = if reach > P2S_LAST_REACH { f32::INFINITY } else { reach * reach };
+        let queries: Vec<Vec3> = pending.iter().map(|&i| samples[i]).collect();
+        let hits = bvh.closest_many(&queries, cap);
+        let mut missed = Vec::new();
+        for (&i, hit) in pending.iter().zip(&hits) {
+            match hit {
+                Some(h) => d[i] = h.dist_sq.sqrt(),
+                None => missed.push(i),
+            }
+        }
+        if cap == f32::INFINITY {
+            // An unbounded query finds nothing only on an empty mesh: the infinite distances
+            // left make `from_distances` fail.
+            break;
+        }
+        pending = missed;
+        reach *= P2S_REACH_GROWTH;
+    }
     P2s::from_distances(&d)
 }
 
@@ -218,9 +270,10 @@ pub fn p2s_to_mesh(samples: &[Vec3], bvh: &MeshBvh) -> Result<P2s> {
 /// candidate can score on the point-sampled metrics at `opts.samples` points (SPEC §6: at 100k
 /// points CD-L1 ≈ 2×10⁻³ and F@0.002 ≈ 0.5 on a normalized mesh, whatever the decoder).
 ///
-/// Equal to [`compare_meshes`]`(mesh, mesh, opts)`; same cost.
+/// [`compare_meshes`]`(mesh, mesh, opts)` with the second sample drawn from an independent
+/// stream of `opts.seed`; same cost.
 pub fn sampling_floor(mesh: &TriMesh, opts: &MetricOptions) -> Result<Comparison> {
-    compare_meshes(mesh, mesh, opts)
+    compare_sampled(mesh, mesh, opts, opts.seed ^ FLOOR_STREAM)
 }
 
 #[cfg(test)]
@@ -274,7 +327,9 @@ mod tests {
         }
         assert!(floor.emd > floor.chamfer.l1, "one-to-one matching cannot beat nearest neighbours");
         assert_eq!(floor.topology, Some(mesh.topology()));
-        assert_eq!(floor, compare_meshes(&mesh, &mesh, &opts).expect("compare"));
+        let same = compare_meshes(&mesh, &mesh, &opts).expect("compare");
+        assert_eq!((same.chamfer, same.emd), (Chamfer { l1: 0.0, l2: 0.0 }, 0.0));
+        assert!(same.fscores.iter().all(|f| f.f == 1.0), "{:?}", same.fscores);
     }
 
     #[test]
@@ -314,8 +369,7 @@ mod tests {
         let candidate = reference.map_positions(|p| p * 1.005);
         let t = Instant::now();
         let r = sample_surface(&reference, opts.samples, opts.seed).expect("samples");
-        let c = sample_surface(&candidate, opts.samples, opts.seed ^ CANDIDATE_STREAM)
-            .expect("samples");
+        let c = sample_surface(&candidate, opts.samples, opts.seed).expect("samples");
         let sampling = t.elapsed();
         let t = Instant::now();
         let nn = NnDistances::compute(&r, &c).expect("distances");
@@ -342,6 +396,33 @@ mod tests {
         );
         println!("CD-L1 {:.4e} CD-L2 {:.4e} EMD {e:.4e} {fs:?}", ch.l1, ch.l2);
         println!("{}", serde_json::to_string(&all).expect("json"));
+    }
+
+    #[test]
+    fn p2s_passes_equal_a_brute_force_scan_at_every_distance() {
+        // Samples from on the surface to far outside the cube, so that every pass of growing
+        // reach (and the unbounded last one) answers some of them.
+        let mesh = cube();
+        let on = sample_surface(&mesh, 200, 3).expect("samples");
+        let samples: Vec<Vec3> = on
+            .iter()
+            .enumerate()
+            .map(|(i, p)| *p * (1.0 + [0.0, 1e-4, 2e-3, 3e-2, 0.4, 5.0, 30.0][i % 7]))
+            .collect();
+        let brute: Vec<f32> = samples
+            .iter()
+            .map(|&q| {
+                (0..mesh.triangles.len())
+                    .map(|t| {
+                        let (p, _) = crate::closest::closest_on_triangle(q, mesh.corners(t));
+                        (q - p).length()
+                    })
+                    .fold(f32::INFINITY, f32::min)
+            })
+            .collect();
+        let got = p2s_to_mesh(&samples, &MeshBvh::build(&mesh)).expect("p2s");
+        assert_eq!(got, P2s::from_distances(&brute).expect("brute"));
+        assert!(got.max > 4.0, "far samples took part: {got:?}");
     }
 
     #[test]
