@@ -30,7 +30,7 @@ pub fn vertex_mean_curvature(mesh: &TriMesh) -> Vec<f32> {
         let x = idx.map(|i| mesh.positions[i].as_dvec3());
         let cross = (x[1] - x[0]).cross(x[2] - x[0]).length();
         let longest = (0..3).map(|k| (x[(k + 1) % 3] - x[k]).length_squared()).fold(0.0, f64::max);
-        if !(cross > DEGENERATE * longest) {
+        if cross.partial_cmp(&(DEGENERATE * longest)) != Some(std::cmp::Ordering::Greater) {
             continue;
         }
         let cot: [f64; 3] = std::array::from_fn(|k| {
@@ -74,7 +74,7 @@ pub fn sample_curvature(mesh: &TriMesh, curvature: &[f32], t: u32, p: Vec3) -> f
     let (d20, d21) = (v2.dot(v0), v2.dot(v1));
     let denom = d00 * d11 - d01 * d01;
     let k = tri.map(|i| f64::from(curvature[i as usize]));
-    if !(denom > 0.0) {
+    if denom.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         return ((k[0] + k[1] + k[2]) / 3.0) as f32;
     }
     let v = ((d11 * d20 - d01 * d21) / denom).clamp(0.0, 1.0);

@@ -296,7 +296,7 @@ pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(D
             normal += w * n;
         }
     }
-    if !(area > 0.0) {
+    if area.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         return None;
     }
     let mean = normal / area;

@@ -28,7 +28,7 @@ pub struct Args {
 enum Command {
     Encode(EncodeCmd),
     Decode(DecodeCmd),
-    Roundtrip(RoundtripCmd),
+    Roundtrip(Box<RoundtripCmd>),
 }
 
 /// Which model and how to batch.
@@ -123,7 +123,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     match args.command {
         Command::Encode(a) => run_encode(a, global),
         Command::Decode(a) => run_decode(a, global),
-        Command::Roundtrip(a) => run_roundtrip(a, global),
+        Command::Roundtrip(a) => run_roundtrip(*a, global),
     }
 }
 
