@@ -30,7 +30,8 @@ Examples:
   p2v report meshes/ --presets pivot-128,pivot-256,grid-sdf-256 -o report/
   p2v watertight teapot.obj -o teapot.closed.glb --res 512
   p2v batch meshes/ -o tokens/ --preset pivot-256 --jobs 2
-  p2v info bunny.p2v";
+  p2v info bunny.p2v
+  p2v vae roundtrip spot.obj -o spot.vae.obj    tokens through the shipped Pyramid VAE";
 
 /// Options every command takes.
 #[derive(Debug, clap::Args)]
@@ -84,6 +85,7 @@ enum Command {
     Watertight(cmd::watertight::Args),
     Batch(cmd::batch::Args),
     Info(cmd::info::Args),
+    Vae(cmd::vae::Args),
     Eval(cmd::eval::Args),
     Analyze(cmd::analyze::Args),
     Report(cmd::report::Args),
@@ -112,6 +114,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Watertight(a) => cmd::watertight::run(a, &cli.global),
         Command::Batch(a) => cmd::batch::run(a, &cli.global),
         Command::Info(a) => cmd::info::run(a, &cli.global),
+        Command::Vae(a) => cmd::vae::run(a, &cli.global),
         Command::Eval(a) => cmd::eval::run(a, &cli.global),
         Command::Analyze(a) => cmd::analyze::run(a, &cli.global),
         Command::Report(a) => cmd::report::run(a, &cli.global),

@@ -8,6 +8,7 @@ pub mod eval;
 pub mod info;
 pub mod report;
 pub mod roundtrip;
+pub mod vae;
 pub mod watertight;
 
 use std::path::Path;
