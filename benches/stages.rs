@@ -1,7 +1,8 @@
 //! Criterion benchmarks of each pipeline stage on real meshes, ids sized by resolution.
 //!
 //! `cargo bench -p p2v-benches` (set `P2V_BENCH_MESH=name` to bench another shared mesh; the
-//! default is igea.ply, 268k triangles).
+//! default is igea.ply, 268k triangles); `cargo bench -p p2v-benches -- pyramid` for the
+//! pyramid-512 stages alone.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use p2v_benches::mesh_name;
@@ -15,7 +16,10 @@ use p2v_core::mc::sparse_mc;
 use p2v_core::metrics::{MetricOptions, compare_meshes};
 use p2v_core::normalize::{DEFAULT_MARGIN, Normalization};
 use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
-use p2v_core::pivot::{PivotOptions, compute_pivots};
+use p2v_core::pivot::{MeshQueries, PivotOptions, PlaneRule, compute_pivots};
+use p2v_core::pyramid::{
+    PyramidOptions, active_blocks, error_scores, paper_scores, pivots_in_blocks, score_samples,
+};
 use p2v_core::sign::Pseudonormals;
 use p2v_tests::load;
 
@@ -67,6 +71,71 @@ fn stages(c: &mut Criterion) {
     g.finish();
 }
 
+/// The pyramid-512 encode stages (coarse pivots, scores, pivots of the finer levels in their own
+/// blocks) and the decode stages of its tokens on the 512 grid.
+fn pyramid(c: &mut Criterion) {
+    let name = mesh_name();
+    let mesh = load(&name);
+    let unit = Normalization::fit(&mesh, DEFAULT_MARGIN).expect("fit").apply(&mesh);
+    let normals = Pseudonormals::new(&unit);
+    let opts = EncodeOptions {
+        preset: "pyramid-512".parse().expect("preset"),
+        ..EncodeOptions::default()
+    };
+    let encoded = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode");
+    let map = encoded.tokens.block_map.clone().expect("a pyramid has a block map");
+    let mut g = c.benchmark_group(format!("pyramid-512/{name}"));
+    g.sample_size(10);
+    let coarse_grid = Grid::new(128).expect("grid");
+    let coarse_opts = PivotOptions { plane: PlaneRule::PatchFit, ..PivotOptions::default() };
+    let active = ActiveVoxels::find(&unit, coarse_grid);
+    g.bench_function("coarse_pivots", |b| {
+        b.iter(|| compute_pivots(&unit, &active, &normals, &coarse_opts))
+    });
+    let coarse = compute_pivots(&unit, &active, &normals, &coarse_opts);
+    let samples = score_samples(&unit, &PyramidOptions::default()).expect("samples");
+    let blocks = active_blocks(&coarse.keys, 128, 16);
+    g.bench_function("error_scores", |b| b.iter(|| error_scores(&samples, &coarse, 16, &blocks)));
+    g.bench_function("paper_scores", |b| {
+        b.iter(|| {
+            paper_scores(&unit, &samples, coarse_grid, 16, &blocks, &PyramidOptions::default())
+        })
+    });
+    for (level, res) in [(1u8, 256u32), (2, 512)] {
+        let grid = Grid::new(res).expect("grid");
+        let level_opts = if res < 512 { coarse_opts } else { PivotOptions::default() };
+        g.bench_with_input(BenchmarkId::new("pivots_in_blocks", res), &grid, |b, &grid| {
+            b.iter(|| {
+                let mut m = map.clone();
+                pivots_in_blocks(
+                    &MeshQueries::new(&unit),
+                    &normals,
+                    grid,
+                    &mut m,
+                    level,
+                    &level_opts,
+                )
+            })
+        });
+    }
+    g.bench_function("encode_total", |b| {
+        b.iter(|| encode(&mesh, &opts, None, &mut Stages::default()).expect("encode"))
+    });
+    let tokens = encoded.tokens;
+    let grid = Grid::new(512).expect("grid");
+    g.bench_function("lift", |b| b.iter(|| lift(&tokens, grid).expect("lift")));
+    let lifted = lift(&tokens, grid).expect("lift");
+    g.bench_function("field", |b| b.iter(|| vertex_field(&lifted, grid, &FieldOptions::default())));
+    let field = vertex_field(&lifted, grid, &FieldOptions::default());
+    g.bench_function("marching_cubes", |b| b.iter(|| sparse_mc(&field)));
+    g.bench_function("decode_total", |b| {
+        b.iter(|| {
+            decode(&tokens, &DecodeOptions::default(), &mut Stages::default()).expect("decode")
+        })
+    });
+    g.finish();
+}
+
 /// The evaluation at SPEC §6 sizes: metrics between the input and its pivot-256 decode (100k
 /// samples per side), and the ambiguity diagnostics at 256.
 fn evaluation(c: &mut Criterion) {
@@ -94,5 +163,5 @@ fn evaluation(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, stages, evaluation);
+criterion_group!(benches, stages, pyramid, evaluation);
 criterion_main!(benches);

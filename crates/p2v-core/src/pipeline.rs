@@ -22,7 +22,9 @@ use crate::limits::{MemoryLimit, decode_bytes, encode_bytes};
 use crate::mc::{drop_unsupported, sparse_mc};
 use crate::mesh::TriMesh;
 use crate::normalize::{DEFAULT_MARGIN, Normalization};
-use crate::pivot::{PivotOptions, PivotStats, Pivots, compute_pivots};
+use crate::pivot::{
+    MeshQueries, PivotOptions, PivotStats, Pivots, compute_pivots, compute_pivots_with,
+};
 use crate::pyramid::{
     BLOCK_VOXELS, BlockMap, PyramidOptions, Score, active_blocks, allocate, error_scores,
     paper_scores, pivots_in_blocks, score_samples,
@@ -361,7 +363,9 @@ fn encode_pyramid(
     let coarse_grid = Grid::new(levels[0])?;
     let active = stages.run("active voxels", || ActiveVoxels::find(unit, coarse_grid));
     let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
-    let mut coarse = stages.run("pivots", || compute_pivots(unit, &active, normals, &coarse_opts));
+    let queries = MeshQueries::new(unit);
+    let mut coarse =
+        stages.run("pivots", || compute_pivots_with(&queries, &active, normals, &coarse_opts));
     let active_blocks = active_blocks(&coarse.keys, coarse_grid.res(), blocks);
     // One level with every block needs no ranking (and gives the pivot-r_max tokens).
     let ranked = ratios.iter().filter(|&&r| r > 0.0).count() > 1;
@@ -383,11 +387,9 @@ fn encode_pyramid(
         let grid = Grid::new(r)?;
         let level = l as u8;
         let level_opts = if l + 1 < levels.len() { coarse_opts } else { opts.pivot };
-        pivots.push(
-            stages.run("pivots", || {
-                pivots_in_blocks(unit, normals, grid, &mut map, level, &level_opts)
-            }),
-        );
+        pivots.push(stages.run("pivots", || {
+            pivots_in_blocks(&queries, normals, grid, &mut map, level, &level_opts)
+        }));
     }
     Ok((pivots, map))
 }

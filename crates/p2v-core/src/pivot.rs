@@ -176,15 +176,55 @@ pub fn compute_pivots(
     normals: &Pseudonormals,
     opts: &PivotOptions,
 ) -> Pivots {
+    compute_pivots_with(&MeshQueries::new(mesh), active, normals, opts)
+}
+
+/// What [`compute_pivots`] builds from the mesh, kept so that several grids of one mesh (the
+/// levels of a pyramid) build it once: the prepared triangles, and the winding-number tree,
+/// built on first use.
+pub struct MeshQueries<'a> {
+    mesh: &'a TriMesh,
+    tris: PreparedTriangles,
+    winding: std::sync::OnceLock<WindingTree>,
+}
+
+impl<'a> MeshQueries<'a> {
+    /// The queries of `mesh` (normalized frame); the winding tree waits for its first use.
+    pub fn new(mesh: &'a TriMesh) -> Self {
+        MeshQueries {
+            mesh,
+            tris: PreparedTriangles::new(mesh),
+            winding: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// The mesh.
+    pub fn mesh(&self) -> &'a TriMesh {
+        self.mesh
+    }
+
+    fn winding(&self) -> &WindingTree {
+        self.winding.get_or_init(|| WindingTree::build(self.mesh))
+    }
+}
+
+/// [`compute_pivots`] with the mesh's queries built by the caller.
+pub fn compute_pivots_with(
+    queries: &MeshQueries<'_>,
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    opts: &PivotOptions,
+) -> Pivots {
+    let mesh = queries.mesh;
     let grid = active.grid;
-    let tris = PreparedTriangles::new(mesh);
-    let winding = (opts.sign == SignMode::Winding).then(|| WindingTree::build(mesh));
+    let tris = &queries.tris;
+    let winding = (opts.sign == SignMode::Winding).then(|| queries.winding());
     let results: Vec<(Vec3, i8, u8)> = (0..active.len())
         .into_par_iter()
         .map(|v| {
-            let hit = active.closest_hit(&tris, v);
+            let hit = active.closest_hit(tris, v);
             let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
-            let s = match &winding {
+            let s = match winding {
                 Some(tree) => {
                     if tree.is_inside(c) {
                         -1.0
@@ -210,7 +250,7 @@ pub fn compute_pivots(
     };
     let mut moved: Vec<u8> = results.iter().map(|r| r.2).collect();
     if winding.is_none() {
-        repair_signs(mesh, &tris, active, normals, opts, &mut pivots, &mut moved);
+        repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
     }
     for &m in &moved {
         pivots.stats.moved_outside += usize::from(m & MOVED_OUTSIDE != 0);
@@ -343,8 +383,7 @@ const SIGN_DISAGREEMENT: f64 = 0.5;
 /// every voxel whose sign flips has its 26 neighbours checked too, until nothing flips. The
 /// tree is only built when some pair disagrees. Counts go to [`PivotStats`].
 fn repair_signs(
-    mesh: &TriMesh,
-    tris: &PreparedTriangles,
+    queries: &MeshQueries<'_>,
     active: &ActiveVoxels,
     normals: &Pseudonormals,
     opts: &PivotOptions,
@@ -382,7 +421,7 @@ fn repair_signs(
     if suspects.is_empty() {
         return;
     }
-    let tree = WindingTree::build(mesh);
+    let (tree, tris) = (queries.winding(), &queries.tris);
     let mut checked = vec![false; active.len()];
     while !suspects.is_empty() {
         suspects.sort_unstable();

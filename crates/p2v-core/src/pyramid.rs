@@ -36,7 +36,7 @@ use crate::error::{Error, Result};
 use crate::grid::{Grid, unpack};
 use crate::mesh::TriMesh;
 use crate::metrics::{SurfaceSamples, sample_surface_with_triangles};
-use crate::pivot::{PivotOptions, Pivots, PlaneRule, compute_pivots};
+use crate::pivot::{MeshQueries, PivotOptions, Pivots, PlaneRule, compute_pivots_with};
 use crate::sign::Pseudonormals;
 
 /// `R_max`: voxels per block edge at the finest level (SPEC §4).
@@ -387,7 +387,8 @@ pub fn allocate(blocks: u32, active: &[u32], scores: &[f64], ratios: &[f64]) -> 
     BlockMap::new(blocks, levels)
 }
 
-/// The pivots of the active voxels of `grid` that lie in the blocks `map` gives level `level`,
+/// The pivots of the active voxels of `grid` (the mesh of `queries`, normalized frame) that lie
+/// in the blocks `map` gives level `level`,
 /// and in the empty blocks next to them, which then take the level.
 ///
 /// Only the voxels in those blocks and a one-voxel halo around them are found and solved: the
@@ -398,7 +399,7 @@ pub fn allocate(blocks: u32, active: &[u32], scores: &[f64], ratios: &[f64]) -> 
 /// but the coarse voxels on one side only: without the voxels of the other side, the fine
 /// surface there would have a crack along the wall.
 pub fn pivots_in_blocks(
-    mesh: &TriMesh,
+    queries: &MeshQueries<'_>,
     normals: &Pseudonormals,
     grid: Grid,
     map: &mut BlockMap,
@@ -406,8 +407,8 @@ pub fn pivots_in_blocks(
     opts: &PivotOptions,
 ) -> Pivots {
     let res = grid.res();
-    let active = ActiveVoxels::find_where(mesh, grid, |v| map.near_level(v, res, level));
-    let mut pivots = compute_pivots(mesh, &active, normals, opts);
+    let active = ActiveVoxels::find_where(queries.mesh(), grid, |v| map.near_level(v, res, level));
+    let mut pivots = compute_pivots_with(queries, &active, normals, opts);
     let adopted: Vec<UVec3> = pivots
         .keys
         .iter()
