@@ -150,6 +150,51 @@ fn bundled_roundtrip_and_info_work() {
     assert_eq!(info["cleaned"]["watertight"], true);
 }
 
+#[test]
+fn pyramid_encode_reports_its_levels_and_draws_its_map() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (spot, tokens, map) =
+        (meshes().join("spot.obj"), dir.path().join("spot.p2v"), dir.path().join("map.glb"));
+    let res = p2v(&[
+        "encode",
+        s(&spot),
+        "-o",
+        s(&tokens),
+        "--levels",
+        "32,64,128",
+        "--ratios",
+        "0.6,0.3,0.1",
+        "--map-out",
+        s(&map),
+        "--json",
+    ]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let info: serde_json::Value =
+        serde_json::from_slice(&p2v(&["info", s(&tokens), "--json"]).stdout).expect("token info");
+    assert_eq!(info["metadata"]["preset"], "pyramid-custom");
+    assert_eq!(info["blocks_per_axis"], 4);
+    let blocks: Vec<u64> = info["blocks_per_level"]
+        .as_array()
+        .expect("blocks per level")
+        .iter()
+        .filter_map(|b| b.as_u64())
+        .collect();
+    let tokens_per_level = info["tokens_per_level"].as_array().expect("tokens per level");
+    assert_eq!(blocks.len(), 3);
+    assert!(blocks.iter().all(|&b| b > 0), "{blocks:?}");
+    assert!(tokens_per_level.iter().all(|t| t.as_u64().is_some_and(|n| n > 0)), "{info}");
+
+    // The map: the input's faces, unwelded, each with a colour per vertex.
+    let bytes = std::fs::read(&map).expect("map file");
+    assert!(bytes.starts_with(b"glTF") && bytes.windows(7).any(|w| w == b"COLOR_0"));
+    let drawn = p2v_core::io::read_mesh(&map).expect("the map reads as a mesh");
+    assert_eq!(drawn.triangles.len(), 5856);
+
+    let no_map = p2v(&["encode", s(&spot), "-o", s(&tokens), "--res", "64", "--map-out", s(&map)]);
+    assert!(!no_map.status.success());
+    assert!(String::from_utf8_lossy(&no_map.stderr).contains("pyramid"));
+}
+
 /// `p2v` with extra environment variables.
 fn p2v_env(args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_p2v"));
