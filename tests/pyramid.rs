@@ -19,7 +19,7 @@ const TOKEN_SHARE: f64 = 0.2;
 /// gap from growing while it stays open.
 const P2S_VS_PIVOT_256: f64 = 1.12;
 /// The error score must do at least this well against the paper's score (p2s ratio per mesh):
-/// it is the default because it is the better of the two (measured 0.83–0.99).
+/// it is the default because it is the better of the two (measured 0.85–0.99).
 const ERROR_VS_PAPER: f64 = 1.02;
 /// Lifted corner values against the plane's own distances: `f32` sums of small numbers.
 const LIFT_TOL: f64 = 1e-6;

@@ -174,6 +174,14 @@ impl BlockMap {
         voxel / (res / self.blocks)
     }
 
+    /// The block that point `p` (normalized frame) lies in, clamped into the block grid.
+    #[inline]
+    pub fn block_at(&self, p: glam::Vec3) -> UVec3 {
+        let b = f64::from(self.blocks);
+        let axis = |x: f32| ((f64::from(x) + 0.5) * b).floor().clamp(0.0, b - 1.0) as u32;
+        UVec3::new(axis(p.x), axis(p.y), axis(p.z))
+    }
+
     /// The level of the block of voxel `voxel` (grid of resolution `res`).
     #[inline]
     pub fn level_of_voxel(&self, voxel: UVec3, res: u32) -> Option<u8> {
@@ -446,15 +454,13 @@ pub fn level_map_mesh(
     map: &BlockMap,
     levels: usize,
 ) -> Result<(TriMesh, Vec<[u8; 4]>)> {
-    let blocks = Grid::new(map.blocks().max(2))?;
     let mut positions = Vec::with_capacity(3 * mesh.triangles.len());
     let mut colors = Vec::with_capacity(3 * mesh.triangles.len());
     for t in 0..mesh.triangles.len() {
         let [a, b, c] = unit.corners(t);
         let centroid = (a + b + c) / 3.0;
-        let block = if map.blocks() == 1 { UVec3::ZERO } else { blocks.cell_of(centroid) };
         let color = map
-            .level(block)
+            .level(map.block_at(centroid))
             .and_then(|l| levels.checked_sub(1 + usize::from(l)))
             .and_then(|rank| LEVEL_COLORS.get(rank).copied())
             .unwrap_or(NO_LEVEL_COLOR);
