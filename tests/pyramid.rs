@@ -14,10 +14,11 @@ use rayon::prelude::*;
 const P2S_SAMPLES: usize = 20_000;
 /// The issue's budget: a pyramid-512 has at most this share of the tokens of pivot-512.
 const TOKEN_SHARE: f64 = 0.2;
-/// The default pyramid's p2s may be at most this multiple of pivot-256's (its own resolution).
-/// The issue asks for below 1; measured 0.92 (Duck) to 1.09 (rocker-arm), so this guards the
-/// gap from growing while it stays open.
-const P2S_VS_PIVOT_256: f64 = 1.12;
+/// The default pyramid's p2s must be below pivot-256's (its own resolution) on every mesh but
+/// these, whose measured ratio the test guards instead while the gap stays open: rocker-arm,
+/// curved almost everywhere, keeps 78 % of its area at level 128 (measured 1.035; the other
+/// meshes 0.74–0.98).
+const P2S_ABOVE_PIVOT_256: [(&str, f64); 1] = [("rocker-arm.obj", 1.05)];
 /// The error score must do at least this well against the paper's score (p2s ratio per mesh):
 /// it is the default because it is the better of the two (measured 0.85–0.99).
 const ERROR_VS_PAPER: f64 = 1.02;
@@ -106,7 +107,8 @@ fn pyramid_512_beats_uniform_resolution_at_the_same_budget() {
                 failures.push(format!("{}: {score} pyramid decode has {open} open edges", r.name));
             }
         }
-        if e.0 >= r.pivot_256 || e.2 > P2S_VS_PIVOT_256 * r.p2s_256 {
+        let allowed = P2S_ABOVE_PIVOT_256.iter().find(|x| x.0 == r.name).map_or(1.0, |x| x.1);
+        if e.0 >= r.pivot_256 || e.2 >= allowed * r.p2s_256 {
             failures.push(format!(
                 "{}: default pyramid ({} tokens, p2s {:.4e}) against pivot-256 ({}, {:.4e})",
                 r.name, e.0, e.2, r.pivot_256, r.p2s_256

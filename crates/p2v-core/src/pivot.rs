@@ -74,7 +74,8 @@ pub enum PlaneRule {
     #[default]
     Closest,
     /// The plane that fits the surface patch inside the voxel ([`patch_plane`]): through the
-    /// patch's area centroid, normal to its area-weighted mean normal. The token is the foot of
+    /// patch's area centroid, normal to its area-weighted mean normal, the voxel's core
+    /// weighing most. The token is the foot of
     /// the voxel centre on it. Where the patch is not nearly flat (normals spread more than
     /// [`PATCH_COHERENCE`] allows), or the foot would not be a feasible pivot of the right
     /// side, the token falls back to [`PlaneRule::Closest`]. Meant for tokens decoded on a
@@ -282,6 +283,21 @@ fn pivot_of(
 /// the closest point's plane is kept.
 pub const PATCH_COHERENCE: f64 = 0.5;
 
+/// [`patch_plane`] leaves out the part of the patch within this fraction of `h` of the voxel's
+/// walls. A face lying on a wall, or within rounding of one (common on CAD meshes, whose faces
+/// meet the grid planes), belongs to the patches of both voxels and pulls the plane of the one
+/// it only touches. Measured on ADIS16480's pyramid-512: p2s 0.0220 without, 0.0157 with it (1/16 did as
+/// well there but worse on igea, 1/64 and less did worse on ADIS16480).
+pub const PATCH_INSET: f64 = 1.0 / 32.0;
+
+/// [`patch_plane`] weighs the patch outside the voxel's core (its inner half, `[h/4, 3h/4]³`)
+/// by this much against the core. Lifted to `r_max`, a coarse voxel's own plane is the field
+/// alone in its core, while nearer the walls the field averages it with its neighbours', so
+/// its plane should fit the core first. Measured on pyramid-512, against the unweighted fit
+/// inset by 1/16: p2s spot 0.0273 → 0.0267, rocker-arm 0.0442 → 0.0428, igea 0.0349 → 0.0340
+/// (weight 0.5: 0.0269, 0.0432, 0.0350).
+pub const PATCH_RIM_WEIGHT: f64 = 0.3;
+
 /// The token of active voxel `v` (sign `s`) for the plane that fits its surface patch
 /// ([`PlaneRule::PatchFit`]), or `None` where the rule falls back to the closest point.
 fn fitted_pivot(
@@ -314,12 +330,30 @@ fn fitted_pivot(
     (inside && !looks_moved).then(|| (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, 0))
 }
 
-/// The plane fitted to the part of the triangles `tris` of `mesh` inside the box
-/// `[lo, lo + h]³`: its area centroid and its area-weighted mean unit normal, normalized;
-/// `None` when the patch has no area or its normals spread (mean normal shorter than
-/// [`PATCH_COHERENCE`]). Each triangle is clipped to the box (Sutherland–Hodgman).
+/// The plane fitted to the part of the triangles `tris` of `mesh` inside the voxel
+/// `[lo, lo + h]³`, [`PATCH_INSET`] away from its walls: its weighted area centroid and its
+/// weighted mean unit normal, normalized, the part outside the voxel's core weighing
+/// [`PATCH_RIM_WEIGHT`]; `None` when the patch has no area or its normals spread (mean normal
+/// shorter than [`PATCH_COHERENCE`]). Each triangle is clipped to the boxes
+/// (Sutherland–Hodgman).
 pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(DVec3, DVec3)> {
-    let hi = lo + h;
+    let inset = PATCH_INSET * h;
+    let whole = patch_moments(mesh, tris, lo + inset, lo + (h - inset));
+    let core = patch_moments(mesh, tris, lo + 0.25 * h, lo + 0.75 * h);
+    let w = PATCH_RIM_WEIGHT;
+    let area = w * whole.0 + (1.0 - w) * core.0;
+    let centroid = w * whole.1 + (1.0 - w) * core.1;
+    let normal = w * whole.2 + (1.0 - w) * core.2;
+    if area.is_nan() || area <= 0.0 {
+        return None;
+    }
+    let mean = normal / area;
+    (mean.length() >= PATCH_COHERENCE).then(|| (centroid / area, mean.normalize()))
+}
+
+/// The area, area-weighted centroid sum and area-weighted unit-normal sum of the part of the
+/// triangles `tris` of `mesh` inside the box `[lo, hi]`.
+fn patch_moments(mesh: &TriMesh, tris: &[u32], lo: DVec3, hi: DVec3) -> (f64, DVec3, DVec3) {
     let (mut area, mut centroid, mut normal) = (0.0f64, DVec3::ZERO, DVec3::ZERO);
     for &t in tris {
         let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
@@ -336,11 +370,7 @@ pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(D
             normal += w * n;
         }
     }
-    if area.is_nan() || area <= 0.0 {
-        return None;
-    }
-    let mean = normal / area;
-    (mean.length() >= PATCH_COHERENCE).then(|| (centroid / area, mean.normalize()))
+    (area, centroid, normal)
 }
 
 /// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
