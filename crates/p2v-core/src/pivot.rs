@@ -338,12 +338,31 @@ fn fitted_pivot(
 /// (Sutherland–Hodgman).
 pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(DVec3, DVec3)> {
     let inset = PATCH_INSET * h;
-    let whole = patch_moments(mesh, tris, lo + inset, lo + (h - inset));
-    let core = patch_moments(mesh, tris, lo + 0.25 * h, lo + 0.75 * h);
+    let (core_lo, core_hi) = (lo + 0.25 * h, lo + 0.75 * h);
+    let mut whole = Moments::default();
+    let mut core = Moments::default();
+    for &t in tris {
+        let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
+        let n = (corners[1] - corners[0]).cross(corners[2] - corners[0]).normalize_or_zero();
+        if n == DVec3::ZERO {
+            continue;
+        }
+        let poly = clip_to_box(&corners, lo + inset, lo + (h - inset));
+        let Some(first) = poly.first() else {
+            continue;
+        };
+        whole.add(&poly, n);
+        let (min, max) = poly.iter().fold((*first, *first), |(a, b), &p| (a.min(p), b.max(p)));
+        if min.cmpge(core_lo).all() && max.cmple(core_hi).all() {
+            core.add(&poly, n);
+        } else if min.cmple(core_hi).all() && max.cmpge(core_lo).all() {
+            core.add(&clip_to_box(&poly, core_lo, core_hi), n);
+        }
+    }
     let w = PATCH_RIM_WEIGHT;
-    let area = w * whole.0 + (1.0 - w) * core.0;
-    let centroid = w * whole.1 + (1.0 - w) * core.1;
-    let normal = w * whole.2 + (1.0 - w) * core.2;
+    let area = w * whole.area + (1.0 - w) * core.area;
+    let centroid = w * whole.centroid + (1.0 - w) * core.centroid;
+    let normal = w * whole.normal + (1.0 - w) * core.normal;
     if area.is_nan() || area <= 0.0 {
         return None;
     }
@@ -351,26 +370,25 @@ pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(D
     (mean.length() >= PATCH_COHERENCE).then(|| (centroid / area, mean.normalize()))
 }
 
-/// The area, area-weighted centroid sum and area-weighted unit-normal sum of the part of the
-/// triangles `tris` of `mesh` inside the box `[lo, hi]`.
-fn patch_moments(mesh: &TriMesh, tris: &[u32], lo: DVec3, hi: DVec3) -> (f64, DVec3, DVec3) {
-    let (mut area, mut centroid, mut normal) = (0.0f64, DVec3::ZERO, DVec3::ZERO);
-    for &t in tris {
-        let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
-        let n = (corners[1] - corners[0]).cross(corners[2] - corners[0]).normalize_or_zero();
-        if n == DVec3::ZERO {
-            continue;
-        }
-        let poly = clip_to_box(&corners, lo, hi);
+/// Area, area-weighted centroid sum and area-weighted unit-normal sum of polygons.
+#[derive(Default)]
+struct Moments {
+    area: f64,
+    centroid: DVec3,
+    normal: DVec3,
+}
+
+impl Moments {
+    /// Adds the convex polygon `poly` (fanned into triangles) of unit normal `n`.
+    fn add(&mut self, poly: &[DVec3], n: DVec3) {
         for k in 1..poly.len().saturating_sub(1) {
             let (a, b, c) = (poly[0], poly[k], poly[k + 1]);
             let w = 0.5 * (b - a).cross(c - a).length();
-            area += w;
-            centroid += w * (a + b + c) / 3.0;
-            normal += w * n;
+            self.area += w;
+            self.centroid += w * (a + b + c) / 3.0;
+            self.normal += w * n;
         }
     }
-    (area, centroid, normal)
 }
 
 /// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
