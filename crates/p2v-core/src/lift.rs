@@ -16,7 +16,7 @@
 //! voxel, plane and moved flag; `shaders/lift_tokens.wgsl`) and [`lift_cells`] (the decode
 //! cells of those planes, sorted; `shaders/lift_cells.wgsl`). [`lift`] runs both.
 //!
-//! Cost `O(N m³)` for `N` tokens, plus a sort of the cells.
+//! Cost `O(N m³)` for `N` tokens, plus a sort of each slab of cells (one `x` of the grid).
 
 use glam::{UVec3, Vec3};
 use rayon::prelude::*;
@@ -197,38 +197,61 @@ pub fn lift(tokens: &TokenSet, grid: Grid) -> Result<LiftedCells> {
 
 /// The decode cells that the token planes `planes` ([`lift_tokens`]) cover, sorted by key.
 /// Fails when two tokens cover the same cell. CPU twin of `shaders/lift_cells.wgsl`.
+///
+/// Cells are made one slab of the decode grid at a time (one `x`; keys are `x`-major), from the
+/// tokens of each factor whose voxel spans that slab, which the planes sorted by factor and key
+/// give as one range per factor; each slab is sorted on its own, so no sort of all cells.
 pub fn lift_cells(planes: &[Option<TokenPlane>], grid: Grid) -> Result<LiftedCells> {
     let degenerate_tokens = planes.iter().filter(|t| t.is_none()).count();
-    let mut cells: Vec<(u64, Vec3, f32, bool)> = if planes.iter().flatten().all(|t| t.factor == 1) {
-        planes.iter().flatten().map(|t| (pack(t.cell), t.normal, t.center_value, t.moved)).collect()
-    } else {
-        planes
-            .par_iter()
-            .flatten()
-            .flat_map_iter(|t| {
-                let m = t.factor;
-                let base = t.cell * m;
-                (0..m * m * m).map(move |q| {
-                    let fine = base + UVec3::new(q % m, (q / m) % m, q / (m * m));
-                    (pack(fine), t.normal, fine_cell_value(t, fine, grid), t.moved)
-                })
-            })
-            .collect()
-    };
-    if !cells.is_sorted_by_key(|c| c.0) {
-        cells.par_sort_unstable_by_key(|c| c.0);
+    let mut sorted: Vec<&TokenPlane> = planes.iter().flatten().collect();
+    sorted.par_sort_unstable_by_key(|t| (t.factor, pack(t.cell)));
+    // Index ranges of `sorted` with one factor each.
+    let mut groups: Vec<std::ops::Range<usize>> = Vec::new();
+    let mut start = 0;
+    while start < sorted.len() {
+        let m = sorted[start].factor;
+        let end = start + sorted[start..].partition_point(|t| t.factor == m);
+        groups.push(start..end);
+        start = end;
     }
-    if let Some(w) = cells.windows(2).find(|w| w[0].0 == w[1].0) {
+    let slabs: Vec<Vec<(u64, f32, u32)>> = (0..grid.res())
+        .into_par_iter()
+        .map(|x| {
+            let mut slab = Vec::new();
+            for group in &groups {
+                let tokens = &sorted[group.clone()];
+                let m = tokens[0].factor;
+                let coarse_x = x / m;
+                let first = tokens.partition_point(|t| t.cell.x < coarse_x);
+                let count = tokens[first..].partition_point(|t| t.cell.x == coarse_x);
+                for (i, t) in tokens[first..first + count].iter().enumerate() {
+                    let plane = (group.start + first + i) as u32;
+                    let base = t.cell * m;
+                    for q in 0..m * m {
+                        let fine = UVec3::new(x, base.y + q / m, base.z + q % m);
+                        slab.push((pack(fine), fine_cell_value(t, fine, grid), plane));
+                    }
+                }
+            }
+            slab.sort_unstable_by_key(|c| c.0);
+            slab
+        })
+        .collect();
+    let duplicate = slabs
+        .par_iter()
+        .find_map_any(|slab| slab.windows(2).find(|w| w[0].0 == w[1].0).map(|w| w[0].0));
+    if let Some(key) = duplicate {
         return Err(Error::token(format!(
             "two tokens cover the same decode cell {}",
-            crate::grid::unpack(w[0].0)
+            crate::grid::unpack(key)
         )));
     }
+    let cells = || slabs.par_iter().flat_map_iter(|slab| slab.iter());
     Ok(LiftedCells {
-        keys: cells.iter().map(|c| c.0).collect(),
-        normals: cells.iter().map(|c| c.1).collect(),
-        center_values: cells.iter().map(|c| c.2).collect(),
-        moved: cells.iter().map(|c| c.3).collect(),
+        keys: cells().map(|c| c.0).collect(),
+        normals: cells().map(|c| sorted[c.2 as usize].normal).collect(),
+        center_values: cells().map(|c| c.1).collect(),
+        moved: cells().map(|c| sorted[c.2 as usize].moved).collect(),
         degenerate_tokens,
     })
 }
