@@ -155,52 +155,130 @@ impl Field {
     /// A field on `cells` (sorted, unique keys, all covered) with the value of each vertex from
     /// `value`, snapped by [`snap_zero`].
     pub fn from_fn(grid: Grid, cells: Vec<u64>, value: impl Fn(UVec3) -> f32 + Sync) -> Field {
-        let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells, |_, _, _| {});
         let h = grid.h() as f32;
-        let values = vertices.par_iter().map(|&v| snap_zero(value(unpack(v)), h)).collect();
+        let (vertices, vertex_index, cell_vertices, values) = corner_table(
+            grid,
+            &cells,
+            |_: &mut (), _, _| {},
+            |v, _| snap_zero(value(unpack(v)), h),
+        );
         let covered = vec![true; cells.len()];
         let stats = FieldStats { covered_cells: cells.len(), ..FieldStats::default() };
         Field { grid, cells, covered, cell_vertices, vertices, values, stats, vertex_index }
     }
 }
 
-/// The sorted unique corner vertices of `cells` (sorted, unique), their index, and each cell's 8
-/// corner indices, by an 8-way merge: for each corner offset `δ` the keys `cell + pack(δ)` are
-/// sorted because `cells` is, so no sort is needed. `visit(vertex, cell, corner)` sees every
-/// cell corner once, in vertex order, and for one vertex in corner order (deterministic sums).
-fn corner_table(
+/// The sorted unique corner vertices of `cells` (sorted, unique), their index, each cell's 8
+/// corner indices and each vertex's value, by an 8-way merge: for each corner offset `δ` the
+/// keys `cell + pack(δ)` are sorted because `cells` is, so no sort is needed. A vertex's value
+/// is `value(key, acc)` after `add(acc, cell, corner)` has seen each of its cell corners in
+/// corner order (deterministic sums).
+///
+/// The merge runs in parallel over chunks of whole `x` slabs. A chunk owns the vertices and
+/// cells of its slabs; it also merges the cells of the slab before it (their corners reach its
+/// first vertex slab) and the vertices of the slab after it, which the next chunk numbers
+/// first and in the same order, so that its cells' corner indices are known without waiting.
+fn corner_table<A: Default>(
     grid: Grid,
     cells: &[u64],
-    mut visit: impl FnMut(u32, usize, usize),
-) -> (Vec<u64>, CellIndex, Vec<[u32; 8]>) {
+    add: impl Fn(&mut A, usize, usize) + Sync,
+    value: impl Fn(u64, &A) -> f32 + Sync,
+) -> (Vec<u64>, CellIndex, Vec<[u32; 8]>, Vec<f32>) {
     let offsets: [u64; 8] = CORNER_OFFSETS.map(|o| pack(UVec3::from(o.map(u32::from))));
+    let slab = |x: u32| pack(UVec3::new(x, 0, 0));
     let n = cells.len();
-    let mut heads = [0usize; 8];
-    let mut vertices = Vec::with_capacity(n + n / 2);
+    // Chunks start at slabs, about `CHUNKS` of them with equal cell counts; the last one has
+    // no end.
+    const CHUNKS: usize = 64;
+    let mut starts: Vec<u32> =
+        (0..CHUNKS.min(n)).map(|i| unpack(cells[i * n / CHUNKS.min(n)]).x).collect();
+    starts.dedup();
+    if let Some(first) = starts.first_mut() {
+        *first = 0;
+    }
+    // Each chunk writes the corner indices of its own cells, counted from its first vertex.
     let mut cell_vertices = vec![[0u32; 8]; n];
-    loop {
-        let mut min = u64::MAX;
-        for d in 0..8 {
-            if heads[d] < n {
-                min = min.min(cells[heads[d]] + offsets[d]);
+    let mut own_cells: Vec<&mut [[u32; 8]]> = Vec::with_capacity(starts.len());
+    let mut rest = &mut cell_vertices[..];
+    let mut first_cell = 0;
+    for i in 0..starts.len() {
+        let last_cell = starts.get(i + 1).map_or(n, |&x1| cells.partition_point(|&c| c < slab(x1)));
+        let (head, tail) = rest.split_at_mut(last_cell - first_cell);
+        own_cells.push(head);
+        rest = tail;
+        first_cell = last_cell;
+    }
+    let chunks: Vec<(Vec<u64>, Vec<f32>)> = own_cells
+        .par_iter_mut()
+        .enumerate()
+        .map(|(i, own)| {
+            let own_lo = slab(starts[i]);
+            let (own_hi, next_hi) = match starts.get(i + 1) {
+                Some(&x1) => (slab(x1), slab(x1 + 1)),
+                None => (u64::MAX, u64::MAX),
+            };
+            let first_cell = cells.partition_point(|&c| c < own_lo);
+            let own_range = first_cell..first_cell + own.len();
+            let mut heads: [usize; 8] = offsets.map(|o| cells.partition_point(|&c| c + o < own_lo));
+            let mut vertices = Vec::with_capacity(own.len() * 3 / 2);
+            let mut values = Vec::with_capacity(own.len() * 3 / 2);
+            let mut next_slab = 0u32;
+            loop {
+                let mut min = u64::MAX;
+                for d in 0..8 {
+                    if heads[d] < n {
+                        min = min.min(cells[heads[d]] + offsets[d]);
+                    }
+                }
+                if min >= next_hi {
+                    break;
+                }
+                let own_vertex = min < own_hi;
+                let vi = vertices.len() as u32 + next_slab;
+                next_slab += u32::from(!own_vertex);
+                let mut acc = A::default();
+                for d in 0..8 {
+                    let h = heads[d];
+                    if h < n && cells[h] + offsets[d] == min {
+                        if own_range.contains(&h) {
+                            own[h - first_cell][d] = vi;
+                        }
+                        if own_vertex {
+                            add(&mut acc, h, d);
+                        }
+                        heads[d] += 1;
+                    }
+                }
+                if own_vertex {
+                    vertices.push(min);
+                    values.push(value(min, &acc));
+                }
             }
+            (vertices, values)
+        })
+        .collect();
+    let mut base = 0u32;
+    let bases: Vec<u32> = chunks
+        .iter()
+        .map(|c| {
+            base += c.0.len() as u32;
+            base - c.0.len() as u32
+        })
+        .collect();
+    own_cells.into_par_iter().zip(&bases).for_each(|(own, &base)| {
+        for cv in own.iter_mut() {
+            *cv = cv.map(|v| v + base);
         }
-        if min == u64::MAX {
-            break;
-        }
-        let vi = vertices.len() as u32;
-        vertices.push(min);
-        for d in 0..8 {
-            let h = heads[d];
-            if h < n && cells[h] + offsets[d] == min {
-                cell_vertices[h][d] = vi;
-                visit(vi, h, d);
-                heads[d] += 1;
-            }
-        }
+    });
+    let total = base as usize;
+    let mut vertices = Vec::with_capacity(total);
+    let mut values = Vec::with_capacity(total);
+    for (v, x) in &chunks {
+        vertices.extend_from_slice(v);
+        values.extend_from_slice(x);
     }
     let vertex_index = CellIndex::new(grid.res() + 1, &vertices);
-    (vertices, vertex_index, cell_vertices)
+    (vertices, vertex_index, cell_vertices, values)
 }
 
 /// Running sums for [`Averaging`].
@@ -290,20 +368,14 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
 /// [`snap_zero`]. CPU twin of `shaders/average_field.wgsl`; one vertex is [`vertex_value`].
 pub fn average_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
     let h = grid.h() as f32;
-    let mut values: Vec<f32> = Vec::with_capacity(lifted.len() + lifted.len() / 2);
-    let mut mean = Mean::default();
-    let finish = |mean: &Mean| snap_zero(mean.get(opts.averaging).unwrap_or(0.0), h);
-    let (vertices, vertex_index, cell_vertices) =
-        corner_table(grid, &lifted.keys, |v, cell, corner| {
-            if v as usize > values.len() {
-                values.push(finish(&mean));
-                mean = Mean::default();
-            }
+    let (vertices, vertex_index, cell_vertices, values) = corner_table(
+        grid,
+        &lifted.keys,
+        |mean: &mut Mean, cell, corner| {
             mean.add(lifted.plane(cell).corner_value(corner, h), lifted.moved[cell]);
-        });
-    if !vertices.is_empty() {
-        values.push(finish(&mean));
-    }
+        },
+        |_, mean| snap_zero(mean.get(opts.averaging).unwrap_or(0.0), h),
+    );
     Field {
         grid,
         cells: lifted.keys.clone(),
@@ -407,9 +479,11 @@ pub fn fix_crack_signs(field: &mut Field) -> Vec<usize> {
     let grid = field.grid;
     let indexed =
         IndexedField { field: &*field, cell_index: CellIndex::new(grid.res(), &field.cells) };
+    // Only a cell whose corners change sign can have a sign-changing face.
     let frontier: Vec<(u64, [f32; 8])> = (0..field.cells.len())
         .into_par_iter()
         .map(|c| (field.cells[c], field.cell_vertices[c].map(|v| field.values[v as usize])))
+        .filter(|(_, vals)| !matches!(crate::mc::cell_case(*vals), 0 | 255))
         .collect();
     let cracked = crack_candidates(&frontier, grid, |n| indexed.is_meshed(n));
     let fixes = crack_sign_fixes(&cracked, &indexed, grid);
@@ -538,14 +612,15 @@ pub fn close_cracks(
     cells.par_sort_unstable();
     let covered =
         cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
-    let (vertices, vertex_index, cell_vertices) = corner_table(grid, &cells, |_, _, _| {});
-    let values = vertices
-        .par_iter()
-        .map(|&v| match field.vertex(unpack(v)) {
+    let (vertices, vertex_index, cell_vertices, values) = corner_table(
+        grid,
+        &cells,
+        |_: &mut (), _, _| {},
+        |v, _| match field.vertex(unpack(v)) {
             Some(i) => field.values[i],
             None => growth_value(&growth, v),
-        })
-        .collect();
+        },
+    );
     *field = Field {
         grid,
         cells,
@@ -734,6 +809,33 @@ mod tests {
             }
         }
         lifted
+    }
+
+    #[test]
+    fn the_corner_table_lists_every_corner_once_and_points_each_cell_at_its_corners() {
+        // 16 slabs in up to 64 chunks: every slab starts a chunk, so every chunk border is
+        // crossed by cells.
+        for res in [16, 64] {
+            let grid = Grid::new(res).expect("grid");
+            let lifted = sphere_cells(grid);
+            let field = average_field(&lifted, grid, &FieldOptions::default());
+            let mut expected: Vec<u64> = lifted
+                .keys
+                .iter()
+                .flat_map(|&k| {
+                    CORNER_OFFSETS.map(|o| pack(unpack(k) + UVec3::from(o.map(u32::from))))
+                })
+                .collect();
+            expected.sort_unstable();
+            expected.dedup();
+            assert_eq!(field.vertices, expected);
+            for (c, corners) in field.cell_vertices.iter().enumerate() {
+                for (d, &v) in corners.iter().enumerate() {
+                    let o = UVec3::from(CORNER_OFFSETS[d].map(u32::from));
+                    assert_eq!(field.vertices[v as usize], pack(unpack(lifted.keys[c]) + o));
+                }
+            }
+        }
     }
 
     #[test]
