@@ -223,11 +223,11 @@ fn vae_roundtrip_of_a_watertight_mesh_is_decoded_and_scored() {
     let res = p2v(&[&args[..], &["--json", "--threads", "2"]].concat());
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
     let report: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
-    // The shipped CPU-trained model's tokens leave cracks that crack closing does not close
-    // (models/vae-small/README.md), so only the direct decode is required to be closed; the
-    // VAE decode's topology is reported.
+    // The shipped model decodes the six watertight meshes closed at pivot-128
+    // (models/vae-small/README.md); at pivot-512 some VAE decodes still have holes.
     assert_eq!(report["direct_mesh"]["watertight"], true, "{report}");
-    assert!(report["vae_mesh"]["boundary_edges"].is_u64(), "{report}");
+    assert_eq!(report["vae_mesh"]["boundary_edges"], 0, "{report}");
+    assert_eq!(report["vae_mesh"]["non_manifold_edges"], 0, "{report}");
     for key in ["metrics_direct", "metrics_vae"] {
         let f = report[key]["fscore"]["0.002"].as_f64().expect("F-score at 0.002");
         assert!((0.0..=1.0).contains(&f), "{key}: {f}");
