@@ -97,8 +97,13 @@ struct DecodeCmd {
 }
 
 /// Mesh → tokens → latents → tokens → mesh, with the metrics of the direct and the VAE decode.
+///
+/// The preset defaults to pivot-128: the shipped model (models/vae-small) learnt from 8³-voxel
+/// blocks of pivot-128 tokens, and its decodes at 128 are watertight on the shared meshes;
+/// blocks of finer grids look flatter than any it has seen (see its README).
 #[derive(Debug, clap::Args)]
 #[command(after_help = "Example:\n  p2v vae roundtrip spot.obj -o spot.vae.obj --preset pivot-512")]
+#[command(mut_arg("preset", |a| a.default_value("pivot-128")))]
 struct RoundtripCmd {
     /// Input mesh.
     input: PathBuf,
