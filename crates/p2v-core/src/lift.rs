@@ -224,16 +224,26 @@ pub fn lift_cells(planes: &[Option<TokenPlane>], grid: Grid) -> Result<LiftedCel
                 let coarse_x = x / m;
                 let first = tokens.partition_point(|t| t.cell.x < coarse_x);
                 let count = tokens[first..].partition_point(|t| t.cell.x == coarse_x);
-                for (i, t) in tokens[first..first + count].iter().enumerate() {
-                    let plane = (group.start + first + i) as u32;
-                    let base = t.cell * m;
-                    for q in 0..m * m {
-                        let fine = UVec3::new(x, base.y + q / m, base.z + q % m);
-                        slab.push((pack(fine), fine_cell_value(t, fine, grid), plane));
+                // Rows of tokens with one voxel y, each row's cells in (y, z) order: the
+                // group's cells of the slab come out sorted.
+                let mut row = first;
+                while row < first + count {
+                    let y = tokens[row].cell.y;
+                    let end = row + tokens[row..first + count].partition_point(|t| t.cell.y == y);
+                    for j in 0..m {
+                        for (i, t) in tokens[row..end].iter().enumerate() {
+                            let plane = (group.start + row + i) as u32;
+                            for k in 0..m {
+                                let fine = UVec3::new(x, t.cell.y * m + j, t.cell.z * m + k);
+                                slab.push((pack(fine), fine_cell_value(t, fine, grid), plane));
+                            }
+                        }
                     }
+                    row = end;
                 }
             }
-            slab.sort_unstable_by_key(|c| c.0);
+            // A stable sort merges the groups' sorted runs in linear passes.
+            slab.sort_by_key(|c| c.0);
             slab
         })
         .collect();
@@ -246,12 +256,39 @@ pub fn lift_cells(planes: &[Option<TokenPlane>], grid: Grid) -> Result<LiftedCel
             crate::grid::unpack(key)
         )));
     }
-    let cells = || slabs.par_iter().flat_map_iter(|slab| slab.iter());
-    Ok(LiftedCells {
-        keys: cells().map(|c| c.0).collect(),
-        normals: cells().map(|c| sorted[c.2 as usize].normal).collect(),
-        center_values: cells().map(|c| c.1).collect(),
-        moved: cells().map(|c| sorted[c.2 as usize].moved).collect(),
+    let total = slabs.iter().map(Vec::len).sum();
+    let mut lifted = LiftedCells {
+        keys: vec![0; total],
+        normals: vec![Vec3::ZERO; total],
+        center_values: vec![0.0; total],
+        moved: vec![false; total],
         degenerate_tokens,
-    })
+    };
+    let lens: Vec<usize> = slabs.iter().map(Vec::len).collect();
+    split_by(&mut lifted.keys, &lens)
+        .into_par_iter()
+        .zip(split_by(&mut lifted.normals, &lens))
+        .zip(split_by(&mut lifted.center_values, &lens))
+        .zip(split_by(&mut lifted.moved, &lens))
+        .zip(&slabs)
+        .for_each(|((((keys, normals), values), moved), slab)| {
+            for (i, &(key, value, plane)) in slab.iter().enumerate() {
+                keys[i] = key;
+                normals[i] = sorted[plane as usize].normal;
+                values[i] = value;
+                moved[i] = sorted[plane as usize].moved;
+            }
+        });
+    Ok(lifted)
+}
+
+/// `data` cut into consecutive slices of the lengths `lens` (which sum to its length).
+fn split_by<'a, T>(mut data: &'a mut [T], lens: &[usize]) -> Vec<&'a mut [T]> {
+    lens.iter()
+        .map(|&n| {
+            let (head, tail) = std::mem::take(&mut data).split_at_mut(n);
+            data = tail;
+            head
+        })
+        .collect()
 }
