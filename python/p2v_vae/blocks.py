@@ -149,13 +149,24 @@ class Blocks:
         return out.reshape(len(which), 4, r, r, r)
 
 
-def cut_blocks(tokens: Tokens, blocks_per_axis: int | None = None) -> Blocks:
+def cut_blocks(tokens: Tokens, blocks_per_axis: int | None = None, block_size: int | None = None) -> Blocks:
     """Cuts ``tokens`` into macro-blocks of ``blocks_per_axis`` per axis (default r_max / 32).
+
+    ``block_size`` (voxels of the finest level, instead of ``blocks_per_axis``) gives
+    ``r_max / block_size`` blocks per axis, whatever the file's resolution: ``block_size = 8``
+    cuts a ``pivot-128`` file 16 per axis and a ``pivot-512`` file 64 per axis.
 
     Fails when a level is not a multiple of ``blocks_per_axis`` or gives a block resolution the
     model has no branch for, when one block holds tokens of two levels, or when two tokens share
     a voxel.
     """
+    if block_size is not None:
+        if blocks_per_axis is not None:
+            raise ValueError("give blocks_per_axis or block_size, not both")
+        r_max = int(tokens.meta["r_max"])
+        if block_size <= 0 or r_max % block_size:
+            raise TokenFileError(f"r_max {r_max} is not a multiple of the block size {block_size}")
+        blocks_per_axis = r_max // block_size
     b_axis = default_blocks_per_axis(tokens.meta) if blocks_per_axis is None else blocks_per_axis
     levels = [int(r) for r in tokens.meta["levels"]]
     for r in levels:

@@ -5,7 +5,8 @@ grouped as one (see :func:`find_token_files`): a pyramid file (levels {128, 256,
 of all three stages; for single-level ``pivot-R`` files, the paper's per-level token sets
 ``{T_r}`` of one mesh can be given as ``pivot-512``, ``pivot-256`` and ``pivot-128`` files cut
 with one block grid (``blocks_per_axis = 16``), which gives the same mesh blocks at stages
-32, 16 and 8.
+32, 16 and 8, or with one block size (``block_size = 8``: ``r / 8`` blocks per axis in each
+file), which gives stage-8 blocks of every file.
 
 A step draws the blocks of one stage from a mini-batch of shapes (paper: 2 shapes, 64 blocks);
 when those shapes have no block of that stage, the blocks come from other shapes that do.
@@ -43,17 +44,24 @@ def find_token_files(paths: list[str]) -> list[list[Path]]:
     return shapes
 
 
-def cut_shape(files: list[Path], blocks_per_axis: int | None) -> list[Blocks]:
+def cut_shape(files: list[Path], blocks_per_axis: int | None, block_size: int | None = None) -> list[Blocks]:
     """The blocks of one shape's files."""
-    return [cut_blocks(read_tokens(f), blocks_per_axis) for f in files]
+    return [cut_blocks(read_tokens(f), blocks_per_axis, block_size) for f in files]
 
 
 class BlockDataset:
     """Token files indexed by stage; draws dense block batches."""
 
-    def __init__(self, paths: list[str], blocks_per_axis: int | None = None, cache_shapes: int = 256):
+    def __init__(
+        self,
+        paths: list[str],
+        blocks_per_axis: int | None = None,
+        cache_shapes: int = 256,
+        block_size: int | None = None,
+    ):
         self.shapes = find_token_files(paths)
         self.blocks_per_axis = blocks_per_axis
+        self.block_size = block_size
         self.cache_shapes = cache_shapes
         self._cache: OrderedDict[int, list[Blocks]] = OrderedDict()
         # Blocks per stage of every shape: one pass over the files.
@@ -81,7 +89,7 @@ class BlockDataset:
             self._cache.move_to_end(shape)
             return self._cache[shape]
         try:
-            blocks = cut_shape(self.shapes[shape], self.blocks_per_axis)
+            blocks = cut_shape(self.shapes[shape], self.blocks_per_axis, self.block_size)
         except TokenFileError as e:
             raise TokenFileError(f"shape {[str(f) for f in self.shapes[shape]]}: {e}") from e
         if self.cache_shapes:

@@ -54,6 +54,8 @@ class TrainConfig:
     train: list[str] = field(default_factory=list)
     val: list[str] = field(default_factory=list)
     blocks_per_axis: int | None = None
+    block_size: int | None = None
+    init: str | None = None
     encoder_widths: tuple[int, ...] = PAPER_ENCODER_WIDTHS
     decoder_widths: tuple[int, ...] | None = None
     latent_channels: int = LATENT_CHANNELS
@@ -250,8 +252,8 @@ def train(cfg: TrainConfig, out: str | Path, max_steps: int | None = None, threa
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(cfg.seed)
-    data = BlockDataset(cfg.train, cfg.blocks_per_axis)
-    val_data = BlockDataset(cfg.val, cfg.blocks_per_axis) if cfg.val else None
+    data = BlockDataset(cfg.train, cfg.blocks_per_axis, block_size=cfg.block_size)
+    val_data = BlockDataset(cfg.val, cfg.blocks_per_axis, block_size=cfg.block_size) if cfg.val else None
     avail = [r for r in cfg.stages if r in data.stages()]
     if not avail:
         raise ValueError(f"the training files have no blocks of the stages {cfg.stages} (they have {data.stages()})")
@@ -276,6 +278,10 @@ def train(cfg: TrainConfig, out: str | Path, max_steps: int | None = None, threa
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         step = ck["step"]
+    elif cfg.init:
+        # Fine-tuning: the weights of another run, a new optimizer and schedule.
+        ck = torch.load(cfg.init, map_location=ddp.device, weights_only=False)
+        model.load_state_dict(ck["model"])
     net = model
     if ddp.enabled:
         # Each stage uses a different subset of the branches and heads.
@@ -366,6 +372,10 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--val", nargs="*", default=[], help="validation .p2v files or folders")
     p.add_argument("--out", required=True, help="run folder: config, logs, checkpoints, loss.png")
     p.add_argument("--blocks-per-axis", type=int, default=None, help="macro-blocks per axis (default r_max/32 per file)")
+    p.add_argument(
+        "--block-size", type=int, default=None, help="instead of --blocks-per-axis: r_max/N blocks per axis in each file"
+    )
+    p.add_argument("--init", default=None, help="checkpoint whose weights start the run (fine-tuning; new optimizer)")
     p.add_argument("--widths", type=parse_ints, default=d.encoder_widths, help="encoder widths (paper 32,64,128,256)")
     p.add_argument(
         "--decoder-widths", type=parse_ints, default=None, help="decoder widths (default 2*w4,w4,w3,w2: 512,256,128,64)"
@@ -397,6 +407,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         train=list(a.train),
         val=list(a.val),
         blocks_per_axis=a.blocks_per_axis,
+        block_size=a.block_size,
+        init=a.init,
         encoder_widths=a.widths,
         decoder_widths=a.decoder_widths,
         latent_channels=a.latent_channels,

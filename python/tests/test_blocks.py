@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from p2v_vae.blocks import TokenFileError, cut_blocks, read_tokens
+from p2v_vae.dataset import BlockDataset
 from p2v_vae.synthetic import sphere_tokens, write_tokens
 
 #: A real token file made by `p2v encode spot.obj --preset pivot-64` (see tests/data/README.md).
@@ -79,6 +80,28 @@ def test_single_level_files_cut_on_one_block_grid(pivot_files):
         shared = cut_blocks(tokens, blocks_per_axis=16)
         assert set(shared.res.tolist()) == {res}
         check_blocks_reproduce_tokens(tokens, shared)
+
+
+def test_block_size_cuts_every_resolution_into_blocks_of_that_size(tmp_path, pivot_files):
+    """--block-size 8: pivot-512/256/128 cut 64/32/16 per axis, all stage 8, in one data set."""
+    for path in pivot_files:
+        tokens = read_tokens(path)
+        blocks = cut_blocks(tokens, block_size=8)
+        r = int(tokens.meta["r_max"])
+        assert blocks.blocks_per_axis == r // 8 and set(blocks.res.tolist()) == {8}
+        check_blocks_reproduce_tokens(tokens, blocks)
+    data = BlockDataset([str(p) for p in pivot_files], block_size=8)
+    assert len(data) == 3 and data.stages() == {8}
+    assert all(set(c) == {8} for c in data.counts)
+    # Finer grids have more blocks of the same sphere.
+    assert data.counts[0][8] > data.counts[1][8] > data.counts[2][8]
+    assert data.batch([0, 1, 2], 8, 5, np.random.default_rng(0)).shape == (5, 4, 8, 8, 8)
+    grouped = BlockDataset([str(pivot_files[0].parent)], block_size=8)
+    assert len(grouped) == 1 and grouped.counts[0][8] == sum(c[8] for c in data.counts)
+    with pytest.raises(ValueError, match="not both"):
+        cut_blocks(read_tokens(pivot_files[0]), blocks_per_axis=16, block_size=8)
+    with pytest.raises(TokenFileError, match="multiple of the block size"):
+        cut_blocks(read_tokens(pivot_files[0]), block_size=24)
 
 
 def test_real_pivot_file():

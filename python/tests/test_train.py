@@ -84,6 +84,21 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, pivot_files, pyramid_fil
     assert (tmp_path / "a" / "loss.png").stat().st_size > 0
 
 
+def test_init_starts_from_another_runs_weights_on_8_voxel_blocks(tmp_path, pivot_files):
+    """--init loads only the weights (step 0, new schedule); --block-size 8 cuts all three files."""
+    first = tiny_config(pivot_files, blocks_per_axis=None, block_size=8, stages=(8,), stage_weights=(1.0,))
+    train(first, tmp_path / "a", max_steps=2)
+    init = checkpoints(tmp_path / "a")[-1]
+    # lr 0: the fine-tuned weights stay those of the checkpoint.
+    tuned = TrainConfig(**{**first.__dict__, "init": str(init), "lr": 0.0})
+    train(tuned, tmp_path / "b", max_steps=1)
+    log = [json.loads(l) for l in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1] and log[0]["stage"] == 8
+    a, b = load_model(init)[0], load_model(checkpoints(tmp_path / "b")[-1])[0]
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(pa, pb), name
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
