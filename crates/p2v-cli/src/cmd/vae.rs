@@ -98,9 +98,9 @@ struct DecodeCmd {
 
 /// Mesh → tokens → latents → tokens → mesh, with the metrics of the direct and the VAE decode.
 ///
-/// The preset defaults to pivot-128: the shipped model (models/vae-small) learnt from 8³-voxel
-/// blocks of pivot-128 tokens, and its decodes at 128 are watertight on the shared meshes;
-/// blocks of finer grids look flatter than any it has seen (see its README).
+/// The preset defaults to pivot-128, where the shipped model's (models/vae-small) decodes of
+/// the shared watertight meshes are all closed; at pivot-512 three of six still have open
+/// edges (see its README).
 #[derive(Debug, clap::Args)]
 #[command(after_help = "Example:\n  p2v vae roundtrip spot.obj -o spot.vae.obj --preset pivot-512")]
 #[command(mut_arg("preset", |a| a.default_value("pivot-128")))]
