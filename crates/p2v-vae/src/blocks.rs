@@ -276,29 +276,12 @@ pub fn tokens_of_prediction(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use p2v_core::Normalization;
-    use p2v_core::pivot::PivotOptions;
-    use p2v_core::token::{FORMAT_VERSION, TokenSet};
+    use p2v_core::token::TokenSet;
 
     fn tokens(levels: Vec<u32>, pivots: Vec<Vec3>, token_levels: Vec<u8>) -> TokenSet {
         let n = pivots.len();
         TokenSet {
-            meta: TokenMeta {
-                format: "p2v".into(),
-                version: FORMAT_VERSION,
-                preset: "test".into(),
-                r_max: *levels.last().expect("a level"),
-                levels,
-                ratios: vec![],
-                margin: 1.0 / 64.0,
-                normalization: Normalization::identity(),
-                pivot: PivotOptions::default(),
-                watertight: None,
-                block_voxels: None,
-                allocation: None,
-                source: None,
-                tool_version: "test".into(),
-            },
+            meta: crate::test_token_meta(levels),
             pivots,
             signs: (0..n).map(|i| if i % 2 == 0 { 1 } else { -1 }).collect(),
             levels: token_levels,

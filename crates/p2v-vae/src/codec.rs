@@ -226,10 +226,7 @@ pub fn decode_latents(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use p2v_core::Normalization;
     use p2v_core::glam::UVec3;
-    use p2v_core::pivot::PivotOptions;
-    use p2v_core::token::TokenMeta;
 
     fn latents(levels: Vec<u32>, block_levels: Vec<u8>) -> Latents {
         let blocks = vec![UVec3::new(1, 0, 0), UVec3::new(0, 1, 1)];
@@ -241,22 +238,7 @@ mod tests {
                 latent_channels: 1,
                 latent_res: 1,
                 model: "test".into(),
-                tokens: TokenMeta {
-                    format: "p2v".into(),
-                    version: FORMAT_VERSION,
-                    preset: "test".into(),
-                    r_max: *levels.last().expect("a level"),
-                    ratios: if levels.len() > 1 { vec![0.5; levels.len()] } else { vec![] },
-                    levels,
-                    margin: 1.0 / 64.0,
-                    normalization: Normalization::identity(),
-                    pivot: PivotOptions::default(),
-                    watertight: None,
-                    block_voxels: None,
-                    allocation: None,
-                    source: None,
-                    tool_version: "test".into(),
-                },
+                tokens: crate::test_token_meta(levels),
             },
             mean: vec![0.0; 2],
             logvar: vec![0.0; 2],

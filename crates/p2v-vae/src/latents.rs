@@ -216,8 +216,6 @@ impl Latents {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use p2v_core::Normalization;
-    use p2v_core::pivot::PivotOptions;
 
     fn sample() -> Latents {
         Latents {
@@ -228,22 +226,7 @@ mod tests {
                 latent_channels: 2,
                 latent_res: 4,
                 model: "test".into(),
-                tokens: TokenMeta {
-                    format: "p2v".into(),
-                    version: p2v_core::token::FORMAT_VERSION,
-                    preset: "pivot-512".into(),
-                    levels: vec![512],
-                    ratios: vec![],
-                    r_max: 512,
-                    margin: 1.0 / 64.0,
-                    normalization: Normalization::identity(),
-                    pivot: PivotOptions::default(),
-                    watertight: None,
-                    block_voxels: None,
-                    allocation: None,
-                    source: None,
-                    tool_version: "test".into(),
-                },
+                tokens: crate::test_token_meta(vec![512]),
             },
             mean: (0..256).map(|i| i as f32 * 0.5).collect(),
             logvar: vec![-1.0; 256],

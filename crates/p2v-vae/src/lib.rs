@@ -37,3 +37,26 @@ pub mod runtime;
 
 /// The model shipped in the repository, trained on this project's test meshes (see its README).
 pub const SHIPPED_MODEL_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/vae-small");
+
+/// Token metadata for unit tests: the given levels (ratios split evenly when there are
+/// several), identity normalization, default pivot options.
+#[cfg(test)]
+pub(crate) fn test_token_meta(levels: Vec<u32>) -> p2v_core::token::TokenMeta {
+    let n = levels.len();
+    p2v_core::token::TokenMeta {
+        format: "p2v".into(),
+        version: p2v_core::token::FORMAT_VERSION,
+        preset: "test".into(),
+        r_max: *levels.last().expect("a level"),
+        ratios: if n > 1 { vec![1.0 / n as f64; n] } else { vec![] },
+        levels,
+        margin: 1.0 / 64.0,
+        normalization: p2v_core::Normalization::identity(),
+        pivot: p2v_core::pivot::PivotOptions::default(),
+        watertight: None,
+        block_voxels: None,
+        allocation: None,
+        source: None,
+        tool_version: "test".into(),
+    }
+}
