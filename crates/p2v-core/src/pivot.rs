@@ -295,7 +295,7 @@ pub const PATCH_INSET: f64 = 1.0 / 32.0;
 /// alone in its core, while nearer the walls the field averages it with its neighbours', so
 /// its plane should fit the core first. Measured on pyramid-512, against the unweighted fit
 /// inset by 1/16: p2s spot 0.0273 → 0.0267, rocker-arm 0.0442 → 0.0428, igea 0.0349 → 0.0340
-/// (weight 0.5: 0.0269, 0.0432, 0.0350).
+/// (weight 0.5, with the 1/16 inset: 0.0269, 0.0432, 0.0350).
 pub const PATCH_RIM_WEIGHT: f64 = 0.3;
 
 /// The token of active voxel `v` (sign `s`) for the plane that fits its surface patch
