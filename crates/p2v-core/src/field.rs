@@ -198,26 +198,26 @@ fn corner_table<A: Default>(
     }
     // Each chunk writes the corner indices of its own cells, counted from its first vertex.
     let mut cell_vertices = vec![[0u32; 8]; n];
-    let mut own_cells: Vec<&mut [[u32; 8]]> = Vec::with_capacity(starts.len());
+    let mut own_cells: Vec<(usize, &mut [[u32; 8]])> = Vec::with_capacity(starts.len());
     let mut rest = &mut cell_vertices[..];
     let mut first_cell = 0;
     for i in 0..starts.len() {
         let last_cell = starts.get(i + 1).map_or(n, |&x1| cells.partition_point(|&c| c < slab(x1)));
         let (head, tail) = rest.split_at_mut(last_cell - first_cell);
-        own_cells.push(head);
+        own_cells.push((first_cell, head));
         rest = tail;
         first_cell = last_cell;
     }
     let chunks: Vec<(Vec<u64>, Vec<f32>)> = own_cells
         .par_iter_mut()
         .enumerate()
-        .map(|(i, own)| {
+        .map(|(i, (first_cell, own))| {
             let own_lo = slab(starts[i]);
             let (own_hi, next_hi) = match starts.get(i + 1) {
                 Some(&x1) => (slab(x1), slab(x1 + 1)),
                 None => (u64::MAX, u64::MAX),
             };
-            let first_cell = cells.partition_point(|&c| c < own_lo);
+            let first_cell = *first_cell;
             let own_range = first_cell..first_cell + own.len();
             let mut heads: [usize; 8] = offsets.map(|o| cells.partition_point(|&c| c + o < own_lo));
             let mut vertices = Vec::with_capacity(own.len() * 3 / 2);
@@ -265,7 +265,7 @@ fn corner_table<A: Default>(
             base - c.0.len() as u32
         })
         .collect();
-    own_cells.into_par_iter().zip(&bases).for_each(|(own, &base)| {
+    own_cells.into_par_iter().zip(&bases).for_each(|((_, own), &base)| {
         for cv in own.iter_mut() {
             *cv = cv.map(|v| v + base);
         }
