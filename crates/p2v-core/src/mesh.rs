@@ -5,8 +5,7 @@
 //! [`crate::normalize`]). All functions here are `O(T log T)` in the triangle count `T`.
 
 use glam::{DVec3, Vec3};
-use rayon::slice::ParallelSliceMut;
-use rustc_hash::FxHashMap;
+use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 
@@ -100,42 +99,58 @@ impl TriMesh {
     /// Fails when nothing is left. Cost `O(V + T)` expected.
     pub fn clean(self) -> Result<(TriMesh, CleanReport)> {
         let mut report = CleanReport::default();
+        // First occurrences by sorting (key, index) pairs: the same result as a hash map
+        // filled in order, in parallel.
         let key = |p: Vec3| (p + Vec3::ZERO).to_array().map(f32::to_bits);
-        let mut first: FxHashMap<[u32; 3], u32> = FxHashMap::default();
-        first.reserve(self.positions.len());
-        let remap: Vec<u32> = (0..self.positions.len() as u32)
-            .map(|i| *first.entry(key(self.positions[i as usize])).or_insert(i))
-            .collect();
-        report.welded_vertices = self.positions.len() - first.len();
-
-        let mut seen: FxHashMap<[u32; 3], ()> = FxHashMap::default();
-        seen.reserve(self.triangles.len());
-        let mut triangles = Vec::with_capacity(self.triangles.len());
-        for t in &self.triangles {
-            let t = t.map(|i| remap[i as usize]);
-            if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
-                report.degenerate_triangles += 1;
-                continue;
+        let mut by_position: Vec<([u32; 3], u32)> =
+            self.positions.par_iter().enumerate().map(|(i, &p)| (key(p), i as u32)).collect();
+        by_position.par_sort_unstable();
+        let mut remap = vec![0u32; self.positions.len()];
+        let mut unique = 0;
+        for group in by_position.chunk_by(|a, b| a.0 == b.0) {
+            unique += 1;
+            for &(_, i) in group {
+                remap[i as usize] = group[0].1;
             }
-            let [a, b, c] = t.map(|i| self.positions[i as usize].as_dvec3());
-            if (b - a).cross(c - a).length_squared() == 0.0 {
-                report.degenerate_triangles += 1;
-                continue;
-            }
-            let mut sorted = t;
-            sorted.sort_unstable();
-            if seen.insert(sorted, ()).is_some() {
-                report.duplicate_triangles += 1;
-                continue;
-            }
-            triangles.push(t);
         }
+        report.welded_vertices = self.positions.len() - unique;
+
+        let kept: Vec<Option<[u32; 3]>> = self
+            .triangles
+            .par_iter()
+            .map(|t| {
+                let t = t.map(|i| remap[i as usize]);
+                let [a, b, c] = t.map(|i| self.positions[i as usize].as_dvec3());
+                let repeats = t[0] == t[1] || t[1] == t[2] || t[0] == t[2];
+                (!repeats && (b - a).cross(c - a).length_squared() != 0.0).then_some(t)
+            })
+            .collect();
+        report.degenerate_triangles = kept.iter().filter(|t| t.is_none()).count();
+        let mut by_corners: Vec<([u32; 3], u32)> = kept
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, t)| {
+                let mut sorted = (*t)?;
+                sorted.sort_unstable();
+                Some((sorted, i as u32))
+            })
+            .collect();
+        by_corners.par_sort_unstable();
+        let mut duplicate = vec![false; kept.len()];
+        for group in by_corners.chunk_by(|a, b| a.0 == b.0) {
+            for &(_, i) in &group[1..] {
+                duplicate[i as usize] = true;
+            }
+        }
+        report.duplicate_triangles = duplicate.iter().filter(|&&d| d).count();
+        let mut triangles: Vec<[u32; 3]> =
+            kept.iter().zip(&duplicate).filter_map(|(t, &d)| t.filter(|_| !d)).collect();
         if triangles.is_empty() {
             return Err(Error::mesh("the mesh has no non-degenerate triangles"));
         }
 
         let mut new_index = vec![u32::MAX; self.positions.len()];
-        let mut positions = Vec::with_capacity(first.len());
+        let mut positions = Vec::with_capacity(unique);
         for t in &mut triangles {
             for i in t.iter_mut() {
                 if new_index[*i as usize] == u32::MAX {
@@ -145,7 +160,7 @@ impl TriMesh {
                 *i = new_index[*i as usize];
             }
         }
-        report.unused_vertices = first.len() - positions.len();
+        report.unused_vertices = unique - positions.len();
         let mut mesh = TriMesh { positions, triangles };
         let topo = mesh.topology();
         if topo.is_watertight() && topo.misoriented_edges == 0 && mesh.signed_volume() < 0.0 {
