@@ -200,6 +200,39 @@ impl BlockMap {
         })
     }
 
+    /// [`near_level`](Self::near_level) as a test of voxels of the grid of resolution `res`,
+    /// one block lookup per voxel: a block of `level`, or one with no block of `level` around
+    /// it, decides for all its voxels, and only in blocks beside one are voxels checked alone.
+    pub fn near_level_test(&self, res: u32, level: u8) -> impl Fn(UVec3) -> bool + Sync + '_ {
+        const NEAR: u8 = 2;
+        let n = self.blocks as i32;
+        let class: Vec<u8> = (0..self.levels.len())
+            .map(|i| {
+                if self.levels[i] == level {
+                    return 1;
+                }
+                let b = glam::IVec3::new(i as i32 / (n * n), (i as i32 / n) % n, i as i32 % n);
+                let beside = (-1..=1).any(|x| {
+                    (-1..=1).any(|y| {
+                        (-1..=1).any(|z| {
+                            let c = b + glam::IVec3::new(x, y, z);
+                            c.cmpge(glam::IVec3::ZERO).all()
+                                && c.cmplt(glam::IVec3::splat(n)).all()
+                                && self.levels[self.index(c.as_uvec3())] == level
+                        })
+                    })
+                });
+                if beside { NEAR } else { 0 }
+            })
+            .collect();
+        let per = res / self.blocks;
+        move |v| match class[self.index(v / per)] {
+            0 => false,
+            NEAR => self.near_level(v, res, level),
+            _ => true,
+        }
+    }
+
     /// Active blocks per level, for `levels` levels.
     pub fn blocks_per_level(&self, levels: usize) -> Vec<usize> {
         let mut counts = vec![0; levels];
@@ -415,7 +448,7 @@ pub fn pivots_in_blocks(
     opts: &PivotOptions,
 ) -> Pivots {
     let res = grid.res();
-    let active = ActiveVoxels::find_where(queries.mesh(), grid, |v| map.near_level(v, res, level));
+    let active = ActiveVoxels::find_where(queries.mesh(), grid, map.near_level_test(res, level));
     let mut pivots = compute_pivots_with(queries, &active, normals, opts);
     let adopted: Vec<UVec3> = pivots
         .keys
@@ -506,5 +539,25 @@ mod tests {
         assert!(!map.near_level(UVec3::new(0, 0, 2), 8, 1));
         assert!(!map.near_level(UVec3::new(5, 0, 5), 8, 1));
         assert!(map.near_level(UVec3::new(4, 3, 5), 8, 1));
+    }
+
+    #[test]
+    fn the_block_wise_near_level_test_agrees_with_near_level() {
+        // 4³ blocks: blocks far from, beside and of level 1, on grids of 1 and 4 voxels per block.
+        let mut levels = vec![0u8; 64];
+        levels[(4 + 2) * 4 + 1] = 1; // block (1, 2, 1)
+        levels[3] = BlockMap::INACTIVE;
+        let map = BlockMap::new(4, levels).expect("map");
+        for res in [4, 16] {
+            let test = map.near_level_test(res, 1);
+            for x in 0..res {
+                for y in 0..res {
+                    for z in 0..res {
+                        let v = UVec3::new(x, y, z);
+                        assert_eq!(test(v), map.near_level(v, res, 1), "{v} at {res}");
+                    }
+                }
+            }
+        }
     }
 }
