@@ -96,7 +96,7 @@ impl TriMesh {
     /// (repeated-index or zero-area) and duplicate triangles and unused vertices, and flips a
     /// closed mesh whose signed volume is negative. Order is kept: first occurrences win.
     ///
-    /// Fails when nothing is left. Cost `O(V + T)` expected.
+    /// Fails when nothing is left. Cost `O(V log V + T log T)`, parallel.
     pub fn clean(self) -> Result<(TriMesh, CleanReport)> {
         let mut report = CleanReport::default();
         // First occurrences by sorting (key, index) pairs: the same result as a hash map
