@@ -19,6 +19,7 @@
 //! the winding-number sign is the one to trust on such meshes.
 
 use glam::{DVec3, Vec3};
+use rayon::prelude::*;
 
 use crate::closest::{Feature, Hit};
 use crate::mesh::TriMesh;
@@ -56,36 +57,50 @@ impl Pseudonormals {
     /// When a triangle has a vertex index out of range (see [`TriMesh::validate`]).
     pub fn new(mesh: &TriMesh) -> Pseudonormals {
         let faces: Vec<DVec3> = (0..mesh.triangles.len())
+            .into_par_iter()
             .map(|t| {
                 let [a, b, c] = mesh.corners(t).map(Vec3::as_dvec3);
                 (b - a).cross(c - a).normalize_or_zero()
             })
             .collect();
 
+        // Corner terms in parallel, summed per vertex in triangle order (deterministic sums).
+        let terms: Vec<[DVec3; 3]> = (0..mesh.triangles.len())
+            .into_par_iter()
+            .map(|t| {
+                let p = mesh.corners(t).map(Vec3::as_dvec3);
+                std::array::from_fn(|k| {
+                    let u = p[(k + 1) % 3] - p[k];
+                    let v = p[(k + 2) % 3] - p[k];
+                    u.cross(v).length().atan2(u.dot(v)) * faces[t]
+                })
+            })
+            .collect();
         let mut at_vertex = vec![DVec3::ZERO; mesh.positions.len()];
-        for (t, tri) in mesh.triangles.iter().enumerate() {
-            let p = mesh.corners(t).map(Vec3::as_dvec3);
+        for (tri, term) in mesh.triangles.iter().zip(&terms) {
             for k in 0..3 {
-                let u = p[(k + 1) % 3] - p[k];
-                let v = p[(k + 2) % 3] - p[k];
-                let angle = u.cross(v).length().atan2(u.dot(v));
-                at_vertex[tri[k] as usize] += angle * faces[t];
+                at_vertex[tri[k] as usize] += term[k];
             }
         }
 
         // Half-edges as (undirected key, triangle, edge slot); sorting groups each edge's faces
         // in triangle order, so the sums (and the result) do not depend on anything else.
-        let mut half: Vec<(u64, u32, u8)> = Vec::with_capacity(3 * mesh.triangles.len());
-        for (t, tri) in mesh.triangles.iter().enumerate() {
-            for e in 0..3u8 {
-                let (a, b) = (tri[e as usize], tri[(e as usize + 1) % 3]);
-                let (lo, hi) = (a.min(b), a.max(b));
-                half.push(((u64::from(lo) << 32) | u64::from(hi), t as u32, e));
-            }
-        }
-        half.sort_unstable();
+        let mut half: Vec<(u64, u32, u8)> = mesh
+            .triangles
+            .par_iter()
+            .enumerate()
+            .flat_map_iter(|(t, tri)| {
+                (0..3u8).map(move |e| {
+                    let (a, b) = (tri[e as usize], tri[(e as usize + 1) % 3]);
+                    let (lo, hi) = (a.min(b), a.max(b));
+                    ((u64::from(lo) << 32) | u64::from(hi), t as u32, e)
+                })
+            })
+            .collect();
+        half.par_sort_unstable();
 
         let mut tris: Vec<TriangleNormals> = (0..mesh.triangles.len())
+            .into_par_iter()
             .map(|t| TriangleNormals {
                 face: faces[t].as_vec3(),
                 edges: [Vec3::ZERO; 3],
