@@ -13,6 +13,7 @@
 //!   mesh ◀── mc (sparse marching cubes) ◀── field ◀── lift
 //! ```
 //!
+//! A pyramid's coarse tokens are refined for the decoder's lifting by [`refine`].
 //! [`pipeline`] runs the steps in order with timings; `closest` (BVH closest point) serves
 //! queries away from the voxels, [`grid_sdf`] is the exact-distance baseline decoder,
 //! `metrics` compares meshes and [`diagnostics`] flags the voxels where one plane is not enough
@@ -50,6 +51,7 @@ pub mod normalize;
 pub mod pipeline;
 pub mod pivot;
 pub mod pyramid;
+pub mod refine;
 pub mod sign;
 pub mod token;
 pub mod watertight;
