@@ -3,8 +3,8 @@
 //!
 //! ```text
 //! encode: (watertight) → normalize → pseudonormals → active voxels → pivots → tokens
-//! pyramid: (watertight) → normalize → pseudonormals → coarse pivots → samples → block scores
-//!          → allocation map → pivots per level in its blocks → tokens
+//! pyramid: (watertight) → normalize → pseudonormals → coarse pivots → coarse plane refinement
+//!          → block scores → allocation map → pivots per level in its blocks → tokens
 //! decode: lift → field (+ crack closing) → marching cubes → prune → input frame
 //! ```
 
@@ -27,8 +27,9 @@ use crate::pivot::{
 };
 use crate::pyramid::{
     BLOCK_VOXELS, BlockMap, PyramidOptions, Score, active_blocks, allocate, error_scores,
-    paper_scores, pivots_in_blocks, score_samples,
+    paper_scores, pivots_in_blocks, residual_scores, score_samples,
 };
+use crate::refine::{REFINE_POINTS, even_points, refine_planes};
 use crate::sign::Pseudonormals;
 use crate::token::{FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet};
 use crate::watertight::{WatertightOptions, make_watertight};
@@ -348,8 +349,9 @@ pub fn encode(
 }
 
 /// The pyramid stages of [`encode`]: pivots of the coarsest level everywhere (they score the
-/// blocks and are the tokens of the coarse blocks), block scores, the allocation map, then the
-/// pivots of each finer level in its own blocks only ([`pivots_in_blocks`]).
+/// blocks and are the tokens of the coarse blocks), their planes refined for the decoder's
+/// lifting ([`refine_planes`]), block scores, the allocation map, then the pivots of each finer
+/// level in its own blocks only ([`pivots_in_blocks`]).
 fn encode_pyramid(
     unit: &TriMesh,
     normals: &Pseudonormals,
@@ -367,16 +369,36 @@ fn encode_pyramid(
     let mut coarse =
         stages.run("pivots", || compute_pivots_with(&queries, &active, normals, &coarse_opts));
     let active_blocks = active_blocks(&coarse.keys, coarse_grid.res(), blocks);
+    // The coarsest tokens are lifted onto a finer grid wherever they are kept; the points and
+    // the field's residual at them also give the error score.
+    let refined = (levels.len() > 1 && ratios[0] > 0.0).then(|| {
+        let points = stages.run("refine points", || even_points(unit, REFINE_POINTS));
+        let residual =
+            stages.run("refine", || refine_planes(&mut coarse, &points, r_max, &coarse_opts));
+        (points, residual)
+    });
     // One level with every block needs no ranking (and gives the pivot-r_max tokens).
     let ranked = ratios.iter().filter(|&&r| r > 0.0).count() > 1;
     let scores = if ranked {
-        let samples = stages.run("score samples", || score_samples(unit, &opts.pyramid))?;
-        stages.run("block scores", || match opts.pyramid.score {
-            Score::Paper => {
-                paper_scores(unit, &samples, coarse_grid, blocks, &active_blocks, &opts.pyramid)
+        match (opts.pyramid.score, &refined) {
+            (Score::Error, Some((points, residual))) => stages.run("block scores", || {
+                residual_scores(points, residual, coarse_grid, blocks, &active_blocks)
+            }),
+            (score, _) => {
+                let samples = stages.run("score samples", || score_samples(unit, &opts.pyramid))?;
+                stages.run("block scores", || match score {
+                    Score::Paper => paper_scores(
+                        unit,
+                        &samples,
+                        coarse_grid,
+                        blocks,
+                        &active_blocks,
+                        &opts.pyramid,
+                    ),
+                    Score::Error => error_scores(&samples, &coarse, blocks, &active_blocks),
+                })
             }
-            Score::Error => error_scores(&samples, &coarse, blocks, &active_blocks),
-        })
+        }
     } else {
         vec![0.0; active_blocks.len()]
     };

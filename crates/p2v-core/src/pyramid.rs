@@ -14,11 +14,15 @@
 //!   the central-difference gradient of `c̄` over the face-neighbouring active blocks (one-sided
 //!   where a neighbour is missing, 0 where both are), and `η̄` the mean of `1 − n·n̄` between the
 //!   samples' face normals and their normalized mean.
-//! - [`Score::Error`] ([`error_scores`]): the surface's distance from the planes of the coarsest
-//!   level's own tokens, summed over the block's samples (area-weighted, since samples are
-//!   area-uniform). It is the error the coarse tokens leave in the block, which the encoder can
-//!   measure: blocks where coarse planes miss the surface (sharp edges, thin parts, detail) go
-//!   to fine levels, flat and gently curved blocks stay coarse.
+//! - [`Score::Error`]: the error the coarsest level's tokens leave in the block, which the
+//!   encoder can measure: blocks where coarse planes miss the surface (sharp edges, thin parts,
+//!   detail) go to fine levels, flat and gently curved blocks stay coarse. Where the coarse
+//!   tokens are kept and lifted, it is the decoded field's residual after
+//!   [`crate::refine::refine_planes`], summed over the block's evenly spread points
+//!   ([`residual_scores`]): the error of the field the decoder will make, with the averaging of
+//!   neighbouring planes. Otherwise (no block keeps the coarsest level) it is each sample's
+//!   distance from the plane of its own coarse token, summed over the block's samples
+//!   ([`error_scores`]; area-weighted, since samples are area-uniform).
 //!
 //! Blocks that no sample falls in score 0 and so get the coarsest level.
 //!
@@ -74,7 +78,8 @@ pub struct PyramidOptions {
     pub lambda_grad: f64,
     /// `λ_n`: weight of the normal deviation.
     pub lambda_n: f64,
-    /// Surface samples the scores are measured on.
+    /// Surface samples the paper's score is measured on (and the error score when no block
+    /// keeps the coarsest level; otherwise it reads [`crate::refine::even_points`]).
     pub samples: usize,
     /// Seed of the samples.
     pub seed: u64,
@@ -354,6 +359,33 @@ pub fn error_scores(
     let mut scores = vec![0.0f64; active.len()];
     for (b, e) in errors.into_iter().flatten() {
         scores[b] += e;
+    }
+    scores
+}
+
+/// The decoded-error score of each active block (`active`, ascending flat indices of a
+/// `blocks³` grid; `grid` the coarsest level's): the sum of `|residual|` over the `points` that
+/// lie in the block, each point standing for the same area.
+pub fn residual_scores(
+    points: &[glam::Vec3],
+    residual: &[f64],
+    grid: Grid,
+    blocks: u32,
+    active: &[u32],
+) -> Vec<f64> {
+    let per = grid.res() / blocks;
+    let owner: Vec<Option<usize>> = points
+        .par_iter()
+        .map(|&p| {
+            let b = grid.cell_of(p) / per;
+            active.binary_search(&((b.x * blocks + b.y) * blocks + b.z)).ok()
+        })
+        .collect();
+    let mut scores = vec![0.0f64; active.len()];
+    for (b, r) in owner.iter().zip(residual) {
+        if let Some(b) = *b {
+            scores[b] += r.abs();
+        }
     }
     scores
 }
