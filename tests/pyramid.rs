@@ -15,10 +15,11 @@ const P2S_SAMPLES: usize = 20_000;
 /// The budget: a pyramid-512 has at most this share of the tokens of pivot-512.
 const TOKEN_SHARE: f64 = 0.2;
 /// The default pyramid's p2s must be below pivot-256's (its own resolution) on every mesh but
-/// these, whose measured ratio the test guards instead while the gap stays open: rocker-arm,
-/// curved almost everywhere, keeps 78 % of its area at level 128 (measured 1.035; the other
-/// meshes 0.74–0.98).
-const P2S_ABOVE_PIVOT_256: [(&str, f64); 1] = [("rocker-arm.obj", 1.05)];
+/// these, whose measured ratio the test guards instead while a gap is open. None since the
+/// coarse planes are refined for the decoder's lifting (`p2v_core::refine`): rocker-arm,
+/// curved almost everywhere with 78 % of its area at level 128, went from 1.035 to 0.98 (100k
+/// samples: 1.044 to 0.977; the other meshes 0.76–0.98).
+const P2S_ABOVE_PIVOT_256: [(&str, f64); 0] = [];
 /// The error score must do at least this well against the paper's score (p2s ratio per mesh):
 /// it is the default because it is the better of the two (measured 0.85–0.99).
 const ERROR_VS_PAPER: f64 = 1.02;
