@@ -37,8 +37,8 @@
 //! residuals whatever the thread count; residuals are then updated in token order.
 //!
 //! Cost: `O(P + V)` per sweep for `P` points and `V` coarse tokens, [`REFINE_SWEEPS`] sweeps
-//! (on igea, about 60 ms of a 0.7 s pyramid-512 encode on 2 cores; the error score reads the
-//! same points, which saves the score samples' 25 ms).
+//! (on igea's pyramid-512, one thread: 85 ms plus 9 ms for the points, of a 1.2 s encode; the
+//! error score reads the same points, which saves the 45 ms of the score samples).
 
 use glam::{DVec3, IVec3, UVec3, Vec3};
 use rayon::prelude::*;
@@ -172,11 +172,11 @@ fn feasible(n: DVec3, d: f64, sign: f64, h: f64, opts: &PivotOptions) -> bool {
 /// Most tokens one point's field depends on: the coarse voxels of a 2×2×2 block.
 const MAX_TERMS: usize = 8;
 
-/// One point's decoded field, `constant + Σ coefs[k] · u[tokens[k]]`, its terms by the
-/// colour ([`colour`]) of their voxel, a token [`NONE`] where no voxel of that colour counts.
+/// How one point's decoded field changes with the unknowns: `Σ coefs[k] · Δu[tokens[k]]`, at
+/// most one term per colour ([`colour`]) of voxel, stored at that colour; token [`NONE`] where
+/// no voxel of the colour counts.
 #[derive(Clone, Copy)]
 struct Row {
-    constant: f32,
     tokens: [u32; MAX_TERMS],
     coefs: [[f32; 3]; MAX_TERMS],
 }
@@ -190,7 +190,7 @@ fn colour(v: UVec3) -> usize {
 }
 
 /// The field at `x` that the tokens `planes` (keys `keys`, found through `index`, of grid
-/// `grid`) make when lifted onto `fine`, as a [`Row`] of the unknowns.
+/// `grid`) make when lifted onto `fine`: its [`Row`] of the unknowns and its value.
 fn row_at(
     x: Vec3,
     planes: &[Plane],
@@ -198,7 +198,7 @@ fn row_at(
     index: &CellIndex,
     grid: Grid,
     fine: Grid,
-) -> Row {
+) -> (Row, f64) {
     let (res, m, h) = (grid.res(), fine.res() / grid.res(), grid.h());
     let f = fine.cell_of(x);
     let (voxel, local) = (f / m, f % m);
@@ -292,8 +292,8 @@ fn row_at(
             }
         }
     }
-    let mut row = Row { constant: 0.0, tokens: [NONE; MAX_TERMS], coefs: [[0.0; 3]; MAX_TERMS] };
-    let mut constant = 0.0;
+    let mut row = Row { tokens: [NONE; MAX_TERMS], coefs: [[0.0; 3]; MAX_TERMS] };
+    let mut value = 0.0;
     for s in 0..8 {
         if alpha[s] == 0.0 {
             continue;
@@ -301,7 +301,7 @@ fn row_at(
         let plane = &planes[tokens[s] as usize];
         // Σ share (v − c) over the corners that read this plane.
         let r = beta[s] + alpha[s] * (origin - plane.c);
-        constant += plane.n.dot(r);
+        value += plane.n.dot(r) + alpha[s] * plane.d;
         // The voxel is one step from `voxel` along the axes of the set bits of `s`, either way:
         // the same parity.
         let k = colour(voxel + UVec3::new(s as u32 >> 2, (s as u32 >> 1) & 1, s as u32 & 1));
@@ -309,8 +309,7 @@ fn row_at(
         row.coefs[k] =
             [alpha[s] as f32, (plane.e1.dot(r) / h) as f32, (plane.e2.dot(r) / h) as f32];
     }
-    row.constant = constant as f32;
-    row
+    (row, value)
 }
 
 /// The inverse of a symmetric positive definite 3×3 matrix (adjugate over determinant).
@@ -338,8 +337,8 @@ pub fn refine_planes(
     let n = coarse.len();
     let index = CellIndex::new(grid.res(), &coarse.keys);
     let planes: Vec<Plane> = (0..n).into_par_iter().map(|t| Plane::of(coarse, t, opts)).collect();
-    let rows: Vec<Row> =
-        points.par_iter().map(|&x| row_at(x, &planes, &coarse.keys, &index, grid, fine)).collect();
+    let (rows, mut residual): (Vec<Row>, Vec<f64>) =
+        points.par_iter().map(|&x| row_at(x, &planes, &coarse.keys, &index, grid, fine)).unzip();
     // Each token's points, in point order.
     let mut start = vec![0usize; n + 1];
     for r in &rows {
@@ -362,14 +361,6 @@ pub fn refine_planes(
     }
     let initial: Vec<[f64; 3]> = planes.iter().map(|p| [p.d, 0.0, 0.0]).collect();
     let mut u = initial.clone();
-    let mut residual: Vec<f64> = rows
-        .par_iter()
-        .map(|r| {
-            let terms = r.tokens.iter().zip(&r.coefs).filter(|(t, _)| **t != NONE);
-            f64::from(r.constant)
-                + terms.map(|(&t, a)| f64::from(a[0]) * u[t as usize][0]).sum::<f64>()
-        })
-        .collect();
     drop(rows);
     let free: Vec<bool> =
         planes.iter().map(|p| !p.moved && feasible(p.n, p.d, p.d.signum(), h, opts)).collect();
