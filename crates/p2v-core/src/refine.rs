@@ -54,8 +54,8 @@ use crate::pivot::{PivotOptions, Pivots};
 /// grows in proportion.
 pub const REFINE_POINTS: usize = 175_000;
 
-/// Gauss–Seidel sweeps of [`refine_planes`]: on rocker-arm, one sweep reached p2s 0.977 of
-/// pivot-256's, two 0.969 and four 0.969.
+/// Gauss–Seidel sweeps of [`refine_planes`]: on rocker-arm's pyramid-512 with 200k points,
+/// one sweep reached p2s 0.977 of pivot-256's, two 0.969 and four 0.969.
 pub const REFINE_SWEEPS: usize = 2;
 
 /// Weight `μ` of the pull towards the initial planes, against a point's weight of 1 (a point in
