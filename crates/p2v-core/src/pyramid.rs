@@ -52,7 +52,7 @@ pub const BLOCK_VOXELS: u32 = 32;
 pub enum Score {
     /// The paper's curvature and normal score.
     Paper,
-    /// The coarse tokens' plane-fit error against the surface.
+    /// The error the coarse tokens leave on the surface (module docs).
     #[default]
     Error,
 }

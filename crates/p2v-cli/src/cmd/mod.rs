@@ -45,8 +45,9 @@ pub struct EncodeArgs {
     /// Pyramid ratios: share of the macro-blocks per level, coarsest first, summing to 1.
     #[arg(long, value_name = "F,F,...", value_delimiter = ',')]
     ratios: Option<Vec<f64>>,
-    /// How a pyramid ranks its blocks: error (how far the coarsest tokens' planes are from the
-    /// surface in each block) or paper (the paper's curvature and normal score).
+    /// How a pyramid ranks its blocks: error (how far from zero the field that the decoder lifts
+    /// from the coarsest tokens is on the surface in each block) or paper (the paper's curvature
+    /// and normal score).
     #[arg(long, value_enum, default_value_t = ScoreArg::Error, value_name = "SCORE")]
     score: ScoreArg,
     /// Weight of the curvature's spread in the paper's score.
@@ -85,7 +86,7 @@ pub enum SignArg {
 /// The pyramid scores on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ScoreArg {
-    /// The coarsest tokens' plane-fit error against the surface, per block.
+    /// The error of the coarsest tokens' lifted field on the surface, per block.
     Error,
     /// The paper's curvature and normal score.
     Paper,
