@@ -104,25 +104,28 @@ fn bad_token_files_and_options_fail_cleanly() {
 fn encoding_is_byte_identical_across_runs_and_thread_counts() {
     let dir = tempfile::tempdir().expect("tempdir");
     let input = meshes().join("fandisk.obj");
-    let mut files = Vec::new();
-    for threads in ["1", "2", "2"] {
-        let out = dir.path().join(format!("t{threads}-{}.p2v", files.len()));
-        let res = p2v(&[
-            "encode",
-            s(&input),
-            "-o",
-            s(&out),
-            "--res",
-            "128",
-            "--threads",
-            threads,
-            "--quiet",
-        ]);
-        assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
-        files.push(std::fs::read(&out).expect("read tokens"));
+    // A pyramid runs the parallel refinement of its coarse planes too (`p2v_core::refine`).
+    for preset in ["pivot-128", "pyramid-512"] {
+        let mut files = Vec::new();
+        for threads in ["1", "2", "2"] {
+            let out = dir.path().join(format!("{preset}-t{threads}-{}.p2v", files.len()));
+            let res = p2v(&[
+                "encode",
+                s(&input),
+                "-o",
+                s(&out),
+                "--preset",
+                preset,
+                "--threads",
+                threads,
+                "--quiet",
+            ]);
+            assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+            files.push(std::fs::read(&out).expect("read tokens"));
+        }
+        assert_eq!(files[0], files[1], "{preset}");
+        assert_eq!(files[1], files[2], "{preset}");
     }
-    assert_eq!(files[0], files[1]);
-    assert_eq!(files[1], files[2]);
 }
 
 #[test]

@@ -441,3 +441,24 @@ pub fn refine_planes(
     }
     residual
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn even_points_cover_each_triangle_in_proportion_to_its_area() {
+        // A unit cube: 12 triangles of area 1/2 each.
+        let cube = crate::io::tests::cube();
+        let points = even_points(&cube, 1200);
+        assert_eq!(points.len(), 1200);
+        assert_eq!(points, even_points(&cube, 1200));
+        for face in 0..3 {
+            for side in [0.0, 1.0] {
+                let on = points.iter().filter(|p| (p[face] - side).abs() < 1e-6).count();
+                assert!((198..=202).contains(&on), "{on} points on face {face}={side}");
+            }
+        }
+        assert!(points.iter().all(|p| p.cmpge(Vec3::ZERO).all() && p.cmple(Vec3::ONE).all()));
+    }
+}
