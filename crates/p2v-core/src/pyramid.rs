@@ -267,16 +267,15 @@ pub fn active_blocks(keys: &[u64], res: u32, blocks: u32) -> Vec<u32> {
     out
 }
 
-/// Per sample: the position of its block in `active` (ascending flat block indices), if any.
-fn sample_blocks(
-    samples: &SurfaceSamples,
+/// Per point: the position of its block in `active` (ascending flat block indices), if any.
+fn point_blocks(
+    points: &[glam::Vec3],
     grid: Grid,
     blocks: u32,
     active: &[u32],
 ) -> Vec<Option<usize>> {
     let per = grid.res() / blocks;
-    samples
-        .points
+    points
         .par_iter()
         .map(|&p| {
             let b = grid.cell_of(p) / per;
@@ -302,7 +301,7 @@ pub fn paper_scores(
     opts: &PyramidOptions,
 ) -> Vec<f64> {
     let curvature = vertex_mean_curvature(mesh);
-    let owner = sample_blocks(samples, grid, blocks, active);
+    let owner = point_blocks(&samples.points, grid, blocks, active);
     let n = active.len();
     let (mut count, mut sum, mut sum_sq) = (vec![0.0f64; n], vec![0.0f64; n], vec![0.0f64; n]);
     let mut normal_sum = vec![DVec3::ZERO; n];
@@ -374,7 +373,7 @@ pub fn error_scores(
     active: &[u32],
 ) -> Vec<f64> {
     let grid = coarse.grid;
-    let owner = sample_blocks(samples, grid, blocks, active);
+    let owner = point_blocks(&samples.points, grid, blocks, active);
     let errors: Vec<Option<(usize, f64)>> = samples
         .points
         .par_iter()
@@ -406,14 +405,7 @@ pub fn residual_scores(
     blocks: u32,
     active: &[u32],
 ) -> Vec<f64> {
-    let per = grid.res() / blocks;
-    let owner: Vec<Option<usize>> = points
-        .par_iter()
-        .map(|&p| {
-            let b = grid.cell_of(p) / per;
-            active.binary_search(&((b.x * blocks + b.y) * blocks + b.z)).ok()
-        })
-        .collect();
+    let owner = point_blocks(points, grid, blocks, active);
     let mut scores = vec![0.0f64; active.len()];
     for (b, r) in owner.iter().zip(residual) {
         if let Some(b) = *b {
