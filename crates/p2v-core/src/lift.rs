@@ -18,12 +18,13 @@
 //!
 //! Cost `O(N m³)` for `N` tokens, plus a sort of each slab of cells (one `x` of the grid).
 
-use glam::{UVec3, Vec3};
+use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::grid::{Grid, pack};
 use crate::mc::tables::CORNER_OFFSETS;
+use crate::pivot::PivotOptions;
 use crate::token::TokenSet;
 
 /// The cells of a decode grid that tokens cover, sorted by key, with one plane each.
@@ -139,7 +140,6 @@ pub fn check_levels(tokens: &TokenSet, grid: Grid) -> Result<()> {
 /// [`check_levels`] accepted), or `None` when its pivot sits on its voxel centre (no normal).
 /// CPU twin of `shaders/lift_tokens.wgsl`.
 pub fn lift_token(tokens: &TokenSet, t: usize, grid: Grid) -> Option<TokenPlane> {
-    let wall_eps = tokens.meta.pivot.wall_eps;
     let r = tokens.meta.levels[usize::from(tokens.levels[t])];
     let level = Grid::new(r).ok()?;
     let p = tokens.pivots[t];
@@ -152,17 +152,7 @@ pub fn lift_token(tokens: &TokenSet, t: usize, grid: Grid) -> Option<TokenPlane>
     }
     let s = f64::from(tokens.signs[t]);
     let n = s * (c - pd) / dist;
-    let lo = level.vertex_pos(idx);
-    let tol = 0.25 * wall_eps * level.h();
-    let on_wall = |a: usize| {
-        let (x, l) = (pd[a], lo[a]);
-        (x - (l + wall_eps * level.h())).abs() <= tol
-            || (x - (l + (1.0 - wall_eps) * level.h())).abs() <= tol
-    };
-    // Pushed off the centre by exactly `center_eps · h` (within f32 rounding).
-    let off_center = (dist - tokens.meta.pivot.center_eps * level.h()).abs()
-        <= 0.05 * tokens.meta.pivot.center_eps * level.h();
-    let moved = (0..3).any(on_wall) || off_center;
+    let moved = is_moved(pd, level.vertex_pos(idx), dist, level.h(), &tokens.meta.pivot);
     Some(TokenPlane {
         cell: idx,
         factor: grid.res() / r,
@@ -170,6 +160,20 @@ pub fn lift_token(tokens: &TokenSet, t: usize, grid: Grid) -> Option<TokenPlane>
         center_value: (s * dist) as f32,
         moved,
     })
+}
+
+/// Whether pivot `p`, at distance `dist` from the centre of its voxel (lower corner `lo`, edge
+/// `h`), is one the encoder's feasibility step moved (module docs): on a wall of the voxel
+/// shrunk by `wall_eps · h`, or pushed off the centre by exactly `center_eps · h`, both within
+/// `f32` rounding.
+pub fn is_moved(p: DVec3, lo: DVec3, dist: f64, h: f64, opts: &PivotOptions) -> bool {
+    let tol = 0.25 * opts.wall_eps * h;
+    let on_wall = |a: usize| {
+        (p[a] - (lo[a] + opts.wall_eps * h)).abs() <= tol
+            || (p[a] - (lo[a] + (1.0 - opts.wall_eps) * h)).abs() <= tol
+    };
+    let off_center = (dist - opts.center_eps * h).abs() <= 0.05 * opts.center_eps * h;
+    (0..3).any(on_wall) || off_center
 }
 
 /// The plane of every token of `tokens` on the decode grid `grid` ([`lift_token`]), in token

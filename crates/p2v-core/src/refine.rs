@@ -45,6 +45,7 @@ use rayon::prelude::*;
 
 use crate::active::CellIndex;
 use crate::grid::{Grid, unpack};
+use crate::lift::is_moved;
 use crate::mesh::TriMesh;
 use crate::pivot::{PivotOptions, Pivots};
 
@@ -141,15 +142,9 @@ impl Plane {
         let dist = (c - p).length();
         let s = f64::from(pivots.signs[t]);
         let n = if dist > 0.0 { s * (c - p) / dist } else { DVec3::Z };
-        let lo = grid.vertex_pos(idx);
-        let tol = 0.25 * opts.wall_eps * h;
-        let on_wall = (0..3).any(|a| {
-            (p[a] - (lo[a] + opts.wall_eps * h)).abs() <= tol
-                || (p[a] - (lo[a] + (1.0 - opts.wall_eps) * h)).abs() <= tol
-        });
-        let off_center = (dist - opts.center_eps * h).abs() <= 0.05 * opts.center_eps * h;
+        let moved = dist == 0.0 || is_moved(p, grid.vertex_pos(idx), dist, h, opts);
         let (e1, e2) = n.any_orthonormal_pair();
-        Plane { c, n, e1, e2, d: s * dist, moved: on_wall || off_center || dist == 0.0 }
+        Plane { c, n, e1, e2, d: s * dist, moved }
     }
 
     /// The unit normal and centre value of the plane with unknowns `u` (grid spacing `h`).
