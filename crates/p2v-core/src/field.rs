@@ -283,7 +283,7 @@ fn corner_table<A: Default>(
 
 /// Running sums for [`Averaging`].
 #[derive(Default, Clone, Copy)]
-struct Mean {
+pub(crate) struct Mean {
     all: f64,
     all_n: u32,
     unmoved: f64,
@@ -291,7 +291,7 @@ struct Mean {
 }
 
 impl Mean {
-    fn add(&mut self, value: f32, moved: bool) {
+    pub(crate) fn add(&mut self, value: f32, moved: bool) {
         self.all += f64::from(value);
         self.all_n += 1;
         if !moved {
@@ -300,7 +300,7 @@ impl Mean {
         }
     }
 
-    fn get(&self, averaging: Averaging) -> Option<f32> {
+    pub(crate) fn get(&self, averaging: Averaging) -> Option<f32> {
         match averaging {
             Averaging::PreferUnmoved if self.unmoved_n > 0 => {
                 Some((self.unmoved / f64::from(self.unmoved_n)) as f32)
@@ -325,6 +325,11 @@ const FACES: [([usize; 4], [i32; 3]); 6] = [
 pub trait Planes: Sync {
     /// The plane of decode cell `cell` if a token covers it.
     fn plane(&self, cell: UVec3) -> Option<CellPlane>;
+
+    /// Whether a token covers decode cell `cell`.
+    fn covers(&self, cell: UVec3) -> bool {
+        self.plane(cell).is_some()
+    }
 }
 
 /// The planes of [`LiftedCells`], found through a [`CellIndex`].
@@ -598,7 +603,6 @@ pub fn close_cracks(
     };
     let first = crack_candidates(&frontier, grid, |n| indexed.is_meshed(n));
     let growth = grow_cracks(&indexed, grid, field.cells.len(), first, opts, new_value);
-    let cell_index = indexed.cell_index;
     field.stats.rounds = growth.rounds;
     field.stats.cracks_left = growth.capped;
     field.stats.grown_cells = growth.cells.len();
@@ -607,30 +611,201 @@ pub fn close_cracks(
         return;
     }
 
-    let mut cells = field.cells.clone();
-    cells.extend(growth.cells.iter().copied());
-    cells.par_sort_unstable();
-    let covered =
-        cells.par_iter().map(|&c| cell_index.find(&field.cells, unpack(c)).is_some()).collect();
-    let (vertices, vertex_index, cell_vertices, values) = corner_table(
-        grid,
-        &cells,
-        |_: &mut (), _, _| {},
-        |v, _| match field.vertex(unpack(v)) {
-            Some(i) => field.values[i],
-            None => growth_value(&growth, v),
-        },
-    );
-    *field = Field {
+    *field = insert_cells(field, &growth.cells, |_| false, |v| growth_value(&growth, v));
+}
+
+/// `field` with the cells `extra` (ascending keys, none of them in `field`) added, covered
+/// where `covered` says so; the vertices it brings are valued by `value`, the others keep
+/// theirs. Linear merges of the sorted cells and vertices, `O(C + V)`, without the corner
+/// table's 8-way merge.
+fn insert_cells(
+    field: &Field,
+    extra: &[u64],
+    covered: impl Fn(u64) -> bool,
+    value: impl Fn(u64) -> f32,
+) -> Field {
+    let grid = field.grid;
+    let corner_keys =
+        |k: u64| CORNER_OFFSETS.map(|o| pack(unpack(k) + UVec3::from(o.map(u32::from))));
+    let mut added: Vec<u64> = extra
+        .iter()
+        .flat_map(|&k| corner_keys(k))
+        .filter(|&v| field.vertex(unpack(v)).is_none())
+        .collect();
+    added.sort_unstable();
+    added.dedup();
+    let total = field.vertices.len() + added.len();
+    let mut vertices = Vec::with_capacity(total);
+    let mut values = Vec::with_capacity(total);
+    let mut new_index = Vec::with_capacity(field.vertices.len());
+    let mut next = added.iter().peekable();
+    for (&key, &x) in field.vertices.iter().zip(&field.values) {
+        while let Some(&a) = next.next_if(|&&a| a < key) {
+            vertices.push(a);
+            values.push(value(a));
+        }
+        new_index.push(vertices.len() as u32);
+        vertices.push(key);
+        values.push(x);
+    }
+    for &a in next {
+        vertices.push(a);
+        values.push(value(a));
+    }
+    let vertex_index = CellIndex::new(grid.res() + 1, &vertices);
+    let corners_of = |k: u64| {
+        corner_keys(k).map(|v| vertex_index.find(&vertices, unpack(v)).map_or(0, |i| i as u32))
+    };
+    let n = field.cells.len() + extra.len();
+    let mut cells = Vec::with_capacity(n);
+    let mut cell_covered = Vec::with_capacity(n);
+    let mut cell_vertices = Vec::with_capacity(n);
+    let mut next = extra.iter().peekable();
+    for (c, &key) in field.cells.iter().enumerate() {
+        while let Some(&k) = next.next_if(|&&k| k < key) {
+            cells.push(k);
+            cell_covered.push(covered(k));
+            cell_vertices.push(corners_of(k));
+        }
+        cells.push(key);
+        cell_covered.push(field.covered[c]);
+        cell_vertices.push(field.cell_vertices[c].map(|v| new_index[v as usize]));
+    }
+    for &k in next {
+        cells.push(k);
+        cell_covered.push(covered(k));
+        cell_vertices.push(corners_of(k));
+    }
+    Field {
         grid,
         cells,
-        covered,
+        covered: cell_covered,
         cell_vertices,
         vertices,
         values,
         stats: field.stats,
         vertex_index,
-    };
+    }
+}
+
+/// The field that [`vertex_field`] gives over every lifted cell, made from only the covered
+/// cells whose corners change sign: `crossing` (ascending keys with their corner values,
+/// [`crate::crossing::crossing_cells`]), while `rest` finds the plane of every covered cell, of
+/// `covered_cells` in all. Crack closing runs before the field is made, reading every covered
+/// cell through `rest`; the field then holds the crossing cells, the covered cells that the
+/// sign fixes make change sign and the grown cells. The covered cells it leaves out have
+/// corners of one sign, where marching cubes makes nothing, so the mesh is the same.
+pub fn crossing_field(
+    mut crossing: Vec<(u64, [f32; 8])>,
+    rest: &impl Planes,
+    covered_cells: usize,
+    grid: Grid,
+    opts: &FieldOptions,
+) -> Field {
+    let mut stats = FieldStats { covered_cells, ..FieldStats::default() };
+    let mut grown = Vec::new();
+    if opts.cracks != CrackRule::Off {
+        let mut covered = CoveredCells { rest, grid, averaging: opts.averaging, fixed: None };
+        let mut fixes = Vec::new();
+        let from = match opts.cracks {
+            CrackRule::FixSigns => {
+                let cracked = crack_candidates(&crossing, grid, |n| covered.is_meshed(n));
+                fixes = crack_sign_fixes(&cracked, &covered, grid);
+                let touched = fixed_cells(&fixes, &covered);
+                covered.fixed = Some(fixes.iter().copied().collect());
+                touched.iter().map(|&c| (c, corner_values(&covered, c))).collect()
+            }
+            _ => crossing.clone(),
+        };
+        let first = crack_candidates(&from, grid, |n| covered.is_meshed(n));
+        let ring = |v| ring_value(rest, grid, v, opts);
+        let growth = grow_cracks(&covered, grid, covered_cells, first, opts, ring);
+        stats = FieldStats {
+            fixed_vertices: fixes.len(),
+            rounds: growth.rounds,
+            cracks_left: growth.capped,
+            grown_cells: growth.cells.len(),
+            unvalued_cells: growth.unvalued,
+            ..stats
+        };
+        // The fixes in the crossing cells' corners, then the cells they make change sign.
+        for &(v, value) in &fixes {
+            let v = unpack(v);
+            for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
+                let o = UVec3::from(o.map(u32::from));
+                if v.cmplt(o).any() {
+                    continue;
+                }
+                if let Ok(i) = crossing.binary_search_by_key(&pack(v - o), |c| c.0) {
+                    crossing[i].1[corner] = value;
+                }
+            }
+        }
+        let mut added: Vec<(u64, [f32; 8])> = from
+            .into_iter()
+            .filter(|(c, values)| {
+                !matches!(crate::mc::cell_case(*values), 0 | 255)
+                    && crossing.binary_search_by_key(c, |x| x.0).is_err()
+            })
+            .collect();
+        grown = growth
+            .cells
+            .iter()
+            .map(|&c| {
+                let idx = unpack(c);
+                let values = CORNER_OFFSETS.map(|o| {
+                    let v = idx + UVec3::from(o.map(u32::from));
+                    covered.vertex_value(v).unwrap_or_else(|| growth_value(&growth, pack(v)))
+                });
+                (c, values)
+            })
+            .collect();
+        if !(added.is_empty() && grown.is_empty()) {
+            crossing.append(&mut added);
+            crossing.extend_from_slice(&grown);
+            crossing.par_sort_unstable_by_key(|c| c.0);
+        }
+    }
+    let keys: Vec<u64> = crossing.iter().map(|c| c.0).collect();
+    let (vertices, vertex_index, cell_vertices, values) = corner_table(
+        grid,
+        &keys,
+        |value: &mut Option<f32>, cell, corner| {
+            value.get_or_insert(crossing[cell].1[corner]);
+        },
+        |_, value| value.unwrap_or(0.0),
+    );
+    let covered = keys.iter().map(|c| grown.binary_search_by_key(c, |g| g.0).is_err()).collect();
+    Field { grid, cells: keys, covered, cell_vertices, vertices, values, stats, vertex_index }
+}
+
+/// The values of the 8 corners of cell `cell` in `field` (0 where it has none).
+fn corner_values(field: &impl CrackField, cell: u64) -> [f32; 8] {
+    let idx = unpack(cell);
+    CORNER_OFFSETS.map(|o| field.vertex_value(idx + UVec3::from(o.map(u32::from))).unwrap_or(0.0))
+}
+
+/// Every covered cell, as crack closing reads it when the field holds only some of them:
+/// planes through `rest`, vertex values as [`vertex_value`] gives them, or the sign fixes once
+/// made (`fixed`, by vertex key).
+struct CoveredCells<'a, P: Planes> {
+    rest: &'a P,
+    grid: Grid,
+    averaging: Averaging,
+    fixed: Option<FxHashMap<u64, f32>>,
+}
+
+impl<P: Planes> CrackField for CoveredCells<'_, P> {
+    fn is_meshed(&self, cell: UVec3) -> bool {
+        self.rest.covers(cell)
+    }
+
+    fn vertex_value(&self, v: UVec3) -> Option<f32> {
+        match self.fixed.as_ref().and_then(|f| f.get(&pack(v))) {
+            Some(&x) => Some(x),
+            None => vertex_value(self.rest, self.grid, v, self.averaging),
+        }
+    }
 }
 
 /// The value `growth` gives vertex key `v` (0 where it gives none: every corner of an added

@@ -35,6 +35,7 @@
 
 pub mod active;
 pub mod closest;
+pub mod crossing;
 pub mod curvature;
 pub mod diagnostics;
 pub mod error;

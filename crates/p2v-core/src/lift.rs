@@ -96,9 +96,7 @@ impl CellPlane {
     /// cell size `h`: a sum of small numbers, accurate in `f32`.
     #[inline]
     pub fn corner_value(&self, corner: usize, h: f32) -> f32 {
-        let o = CORNER_OFFSETS[corner];
-        let off = Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5;
-        self.center_value + h * off.dot(self.normal)
+        self.center_value + corner_offset(self.normal, corner, h)
     }
 
     /// The plane value at grid vertex `v`, anywhere in space, for the plane of cell `cell`.
@@ -108,6 +106,15 @@ impl CellPlane {
         let x = grid.vertex_pos(v);
         ((x - c).dot(self.normal.as_dvec3()) + f64::from(self.center_value)) as f32
     }
+}
+
+/// What a plane of unit normal `normal` adds to its value at a cell's centre at the cell's
+/// corner `corner` ([`CORNER_OFFSETS`] order), on a grid of cell size `h`: `h (o - ½)·n`.
+#[inline]
+pub fn corner_offset(normal: Vec3, corner: usize, h: f32) -> f32 {
+    let o = CORNER_OFFSETS[corner];
+    let off = Vec3::new(f32::from(o[0]), f32::from(o[1]), f32::from(o[2])) - 0.5;
+    h * off.dot(normal)
 }
 
 /// The plane of one token, on its own level's grid: what [`lift_tokens`] computes per token.

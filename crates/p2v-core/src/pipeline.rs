@@ -14,10 +14,11 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::active::ActiveVoxels;
+use crate::crossing::{TokenGrid, crossing_cells};
 use crate::error::{Error, Result};
-use crate::field::{FieldOptions, FieldStats, vertex_field};
+use crate::field::{FieldOptions, FieldStats, crossing_field, vertex_field};
 use crate::grid::{Grid, MAX_RESOLUTION};
-use crate::lift::lift;
+use crate::lift::{lift_cells, lift_tokens};
 use crate::limits::{MemoryLimit, decode_bytes, encode_bytes};
 use crate::mc::{drop_unsupported, sparse_mc};
 use crate::mesh::TriMesh;
@@ -226,14 +227,20 @@ impl<'a> Stages<'a> {
         Stages { times: Vec::new(), observer: Some(Box::new(observer)) }
     }
 
-    /// Runs `f` as stage `stage`.
+    /// Runs `f` as stage `stage`; a stage run again right after itself (in steps) is timed
+    /// as one.
     pub fn run<T>(&mut self, stage: &'static str, f: impl FnOnce() -> T) -> T {
-        if let Some(o) = self.observer.as_mut() {
+        let again = self.times.last().is_some_and(|last| last.stage == stage);
+        if let (Some(o), false) = (self.observer.as_mut(), again) {
             o(stage);
         }
         let t = Instant::now();
         let out = f();
-        self.times.push(StageTime { stage, seconds: t.elapsed().as_secs_f64() });
+        let seconds = t.elapsed().as_secs_f64();
+        match self.times.last_mut() {
+            Some(last) if again => last.seconds += seconds,
+            _ => self.times.push(StageTime { stage, seconds }),
+        }
         out
     }
 
@@ -440,11 +447,25 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
         decode_bytes(&tokens.tokens_per_level(), &tokens.meta.levels, res),
         &format!("decoding {} tokens at resolution {res}", tokens.len()),
     )?;
-    let lifted = stages.run("lift", || lift(tokens, grid))?;
-    if lifted.is_empty() {
+    let planes = stages.run("lift", || lift_tokens(tokens, grid))?;
+    if planes.iter().all(Option::is_none) {
         return Err(Error::token("the token file has no usable tokens"));
     }
-    let field = stages.run("field", || vertex_field(&lifted, grid, &opts.field));
+    let degenerate_tokens = planes.iter().filter(|p| p.is_none()).count();
+    // Tokens that span several decode cells: only the cells the surface crosses are made.
+    let spans = planes.iter().flatten().any(|p| p.factor > 1);
+    let token_grid =
+        if spans { stages.run("lift", || TokenGrid::new(tokens, &planes, grid))? } else { None };
+    let field = match token_grid {
+        Some(cells) => stages.run("field", || {
+            let crossing = crossing_cells(&cells, opts.field.averaging);
+            crossing_field(crossing, &cells, cells.covered_cells(), grid, &opts.field)
+        }),
+        None => {
+            let lifted = stages.run("lift", || lift_cells(&planes, grid))?;
+            stages.run("field", || vertex_field(&lifted, grid, &opts.field))
+        }
+    };
     let mc = stages.run("marching cubes", || sparse_mc(&field));
     let (unit, dropped_components) = stages.run("prune", || drop_unsupported(&mc, &field));
     if unit.triangles.is_empty() {
@@ -455,11 +476,5 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
     } else {
         stages.run("input frame", || tokens.meta.normalization.unapply(&unit))
     };
-    Ok(Decoded {
-        mesh,
-        res,
-        field: field.stats,
-        dropped_components,
-        degenerate_tokens: lifted.degenerate_tokens,
-    })
+    Ok(Decoded { mesh, res, field: field.stats, dropped_components, degenerate_tokens })
 }

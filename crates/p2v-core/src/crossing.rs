@@ -1,0 +1,390 @@
+//! Crossing cells (SPEC §4): the decode cells whose corners change sign in the averaged field,
+//! with their exact corner values, found token by token instead of lifting every covered cell.
+//!
+//! Lifting a token of factor `m` (decode cells per voxel edge) covers `m³` decode cells, but
+//! the surface crosses about `m²` of them, and marching cubes and crack closing only act where
+//! corner signs differ. [`TokenGrid`] finds the token that covers any decode cell in constant
+//! time, so [`crossing_cells`] can take each token's voxel on its own: the planes of its cells
+//! and of the one-cell shell around it, the averaged field at the `(m + 1)³` grid vertices of
+//! the voxel — the same planes in the same corner order as [`crate::field::vertex_value`], so
+//! the same values to the bit — and the cells whose corner signs differ.
+//! [`crate::field::crossing_field`] makes the field of those cells and closes cracks reading
+//! the cells left out through the [`TokenGrid`]; the decoded mesh is the one
+//! [`crate::field::vertex_field`] gives over every lifted cell (tests hold them equal).
+//!
+//! Cost: `O(N (m + 2)³)` plane evaluations for `N` tokens of factor `m`, one table lookup per
+//! shell cell, then a sort of the crossing cells. Memory: one token index per voxel of every
+//! macro-block with tokens, instead of a plane per covered decode cell.
+
+use glam::{IVec3, UVec3};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::field::{Averaging, Mean, Planes, snap_zero};
+use crate::grid::{Grid, pack};
+use crate::lift::{CellPlane, TokenPlane, corner_offset, fine_cell_value};
+use crate::mc::tables::CORNER_OFFSETS;
+use crate::pyramid::BlockMap;
+use crate::token::TokenSet;
+
+/// Voxels per tile edge for tokens of one level without a block map.
+const TILE_VOXELS: u32 = 8;
+
+/// No token, no tile.
+const NONE: u32 = u32::MAX;
+
+/// Which token covers each decode cell, in constant time: the decode grid is cut into tiles
+/// (a pyramid's macro-blocks, whose tokens share a level; cubes of [`TILE_VOXELS`] voxels for
+/// tokens of one level), and each tile with tokens has a dense table of its voxels.
+pub struct TokenGrid<'a> {
+    planes: &'a [Option<TokenPlane>],
+    grid: Grid,
+    /// Decode cells per tile edge.
+    tile: Divisor,
+    /// Tiles per axis.
+    tiles: u32,
+    /// Per tile: its first slot ([`NONE`] when empty), and its voxels' edge in decode cells.
+    tile_info: Vec<(u32, Divisor)>,
+    /// Per voxel of a tile with tokens: the index in `planes` of its token, or [`NONE`].
+    slots: Vec<u32>,
+    /// Per token: its plane's [`corner_offset`]s on the decode grid, and whether it moved.
+    corners: Vec<([f32; 8], bool)>,
+    /// Per token: where its cells' centre values start in `cell_values`.
+    first_cell: Vec<u32>,
+    /// The plane values at the centres of every token's decode cells ([`fine_cell_value`]),
+    /// token by token, each voxel's cells `x`-major.
+    cell_values: Vec<f32>,
+    covered: usize,
+}
+
+/// Division by a tile or voxel edge, millions of times per decode: a shift for powers of two
+/// (every preset's), else a division.
+#[derive(Debug, Clone, Copy)]
+struct Divisor {
+    d: u32,
+    shift: Option<u32>,
+}
+
+impl Divisor {
+    fn new(d: u32) -> Self {
+        Divisor { d, shift: d.is_power_of_two().then(|| d.trailing_zeros()) }
+    }
+
+    #[inline]
+    fn div(self, v: UVec3) -> UVec3 {
+        match self.shift {
+            Some(s) => v >> s,
+            None => v / self.d,
+        }
+    }
+}
+
+impl<'a> TokenGrid<'a> {
+    /// The lookup for `planes`, the planes of `tokens` on the decode grid `grid`
+    /// ([`crate::lift::lift_tokens`]). `None` for tokens of several levels without a block map,
+    /// whose cells do not say which level covers them. Fails when two tokens cover the same
+    /// cell, as [`crate::lift::lift_cells`] does.
+    pub fn new(
+        tokens: &TokenSet,
+        planes: &'a [Option<TokenPlane>],
+        grid: Grid,
+    ) -> Result<Option<TokenGrid<'a>>> {
+        let res = grid.res();
+        let factor_of = |level: u8| res / tokens.meta.levels[usize::from(level)];
+        let single = tokens.levels.first().copied().unwrap_or(0);
+        // Decode cells per tile edge, and each tile's factor (0 for a tile without tokens).
+        let (tile, factors): (u32, Vec<u32>) = match &tokens.block_map {
+            Some(map) => (
+                res / map.blocks(),
+                map.as_slice()
+                    .iter()
+                    .map(|&l| if l == BlockMap::INACTIVE { 0 } else { factor_of(l) })
+                    .collect(),
+            ),
+            None if tokens.levels.iter().all(|&l| l == single) => {
+                let m = factor_of(single);
+                let tile = (m * TILE_VOXELS).min(res);
+                let tiles = res.div_ceil(tile);
+                let mut factors = vec![0; (tiles as usize).pow(3)];
+                for plane in planes.iter().flatten() {
+                    factors[flat(plane.cell * m / tile, tiles)] = m;
+                }
+                (tile, factors)
+            }
+            None => return Ok(None),
+        };
+        let tiles = res.div_ceil(tile);
+        let mut next = 0u32;
+        let tile_info: Vec<(u32, Divisor)> = factors
+            .iter()
+            .map(|&m| {
+                if m == 0 {
+                    return (NONE, Divisor::new(1));
+                }
+                let first = next;
+                next += (tile / m).pow(3);
+                (first, Divisor::new(m))
+            })
+            .collect();
+        let mut slots = vec![NONE; next as usize];
+        let tile = Divisor::new(tile);
+        let mut covered = 0;
+        for (t, plane) in planes.iter().enumerate() {
+            let Some(plane) = plane else { continue };
+            let lo = plane.cell * plane.factor;
+            let (first, m) = tile_info[flat(tile.div(lo), tiles)];
+            if first == NONE || m.d != plane.factor {
+                // A token outside the tiles of its level: the block map does not describe the
+                // tokens (validation rules this out for files).
+                return Ok(None);
+            }
+            let slot = first as usize + slot_in_tile(lo, tile, m);
+            if slots[slot] != NONE {
+                return Err(Error::token(format!("two tokens cover the same decode cell {lo}")));
+            }
+            slots[slot] = t as u32;
+            covered += (plane.factor as usize).pow(3);
+        }
+        let mut first_cell = Vec::with_capacity(planes.len());
+        let mut total = 0u32;
+        for plane in planes {
+            first_cell.push(total);
+            total += plane.map_or(0, |p| p.factor.pow(3));
+        }
+        let mut cell_values = vec![0.0f32; total as usize];
+        let mut rest = &mut cell_values[..];
+        let mut own: Vec<(&TokenPlane, &mut [f32])> = Vec::with_capacity(planes.len());
+        for plane in planes.iter().flatten() {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(plane.factor.pow(3) as usize);
+            own.push((plane, head));
+            rest = tail;
+        }
+        own.into_par_iter().for_each(|(plane, values)| {
+            let m = plane.factor;
+            let lo = plane.cell * m;
+            for (i, value) in values.iter_mut().enumerate() {
+                let i = i as u32;
+                let local = UVec3::new(i / (m * m), i / m % m, i % m);
+                *value = fine_cell_value(plane, lo + local, grid);
+            }
+        });
+        let h = grid.h() as f32;
+        let corners = planes
+            .par_iter()
+            .map(|p| match p {
+                Some(p) => (std::array::from_fn(|c| corner_offset(p.normal, c, h)), p.moved),
+                None => ([0.0; 8], false),
+            })
+            .collect();
+        Ok(Some(TokenGrid {
+            planes,
+            grid,
+            tile,
+            tiles,
+            tile_info,
+            slots,
+            corners,
+            first_cell,
+            cell_values,
+            covered,
+        }))
+    }
+
+    /// The index of the token that covers decode cell `cell` (on the grid).
+    #[inline]
+    fn token_index(&self, cell: UVec3) -> Option<u32> {
+        let (first, m) = self.tile_info[flat(self.tile.div(cell), self.tiles)];
+        if first == NONE {
+            return None;
+        }
+        Some(self.slots[first as usize + slot_in_tile(cell, self.tile, m)]).filter(|&t| t != NONE)
+    }
+
+    /// The value at the centre of decode cell `cell` of the plane of token `t`, which covers it.
+    #[inline]
+    fn cell_value(&self, t: u32, cell: UVec3) -> f32 {
+        let Some(plane) = &self.planes[t as usize] else { return 0.0 };
+        let m = plane.factor;
+        let l = cell - plane.cell * m;
+        self.cell_values[(self.first_cell[t as usize] + (l.x * m + l.y) * m + l.z) as usize]
+    }
+
+    /// The token that covers decode cell `cell`.
+    #[inline]
+    pub fn token(&self, cell: UVec3) -> Option<&'a TokenPlane> {
+        if cell.max_element() >= self.grid.res() {
+            return None;
+        }
+        self.planes[self.token_index(cell)? as usize].as_ref()
+    }
+
+    /// Decode cells the tokens cover.
+    pub fn covered_cells(&self) -> usize {
+        self.covered
+    }
+}
+
+/// Flat index of tile `t` of a grid of `tiles³` tiles.
+#[inline]
+fn flat(t: UVec3, tiles: u32) -> usize {
+    let n = tiles as usize;
+    (t.x as usize * n + t.y as usize) * n + t.z as usize
+}
+
+/// The slot of decode cell `cell` within its tile (edge `tile`), whose voxels have edge `m`.
+#[inline]
+fn slot_in_tile(cell: UVec3, tile: Divisor, m: Divisor) -> usize {
+    let local = m.div(cell - tile.div(cell) * tile.d);
+    // Voxels per tile edge, without a division: the tile's edge over the voxel's.
+    let k = match (tile.shift, m.shift) {
+        (Some(a), Some(b)) => 1usize << (a - b),
+        _ => (tile.d / m.d) as usize,
+    };
+    (local.x as usize * k + local.y as usize) * k + local.z as usize
+}
+
+impl Planes for TokenGrid<'_> {
+    #[inline]
+    fn plane(&self, cell: UVec3) -> Option<CellPlane> {
+        if cell.max_element() >= self.grid.res() {
+            return None;
+        }
+        let t = self.token_index(cell)?;
+        let plane = self.planes[t as usize].as_ref()?;
+        Some(CellPlane {
+            normal: plane.normal,
+            center_value: self.cell_value(t, cell),
+            moved: plane.moved,
+        })
+    }
+
+    #[inline]
+    fn covers(&self, cell: UVec3) -> bool {
+        self.token(cell).is_some()
+    }
+}
+
+/// The covered decode cells whose corners change sign in the averaged field ([`crate::mc::cell_case`]
+/// neither 0 nor 255), ascending keys, each with its 8 corner values ([`CORNER_OFFSETS`]
+/// order): the values [`crate::field::average_field`] gives over every lifted cell.
+///
+/// Tokens are taken in slabs of the decode grid as wide as a voxel of every factor, in
+/// parallel; each slab's cells are sorted on their own, so the slabs give the order.
+pub fn crossing_cells(cells: &TokenGrid<'_>, averaging: Averaging) -> Vec<(u64, [f32; 8])> {
+    let planes = cells.planes;
+    let res = cells.grid.res();
+    let width = planes
+        .iter()
+        .flatten()
+        .map(|t| t.factor)
+        .try_fold(1u32, |w, m| {
+            let l = w / gcd(w, m) * m;
+            (l <= res).then_some(l)
+        })
+        .filter(|&w| res.is_multiple_of(w))
+        .unwrap_or(res);
+    let mut order: Vec<u32> =
+        (0..planes.len() as u32).filter(|&t| planes[t as usize].is_some()).collect();
+    let low_x = |t: u32| planes[t as usize].map_or(0, |p| p.cell.x * p.factor);
+    // Voxels in key order of their lowest cell: neighbours come close together.
+    order.par_sort_unstable_by_key(|&t| planes[t as usize].map_or(0, |p| pack(p.cell * p.factor)));
+    let slabs: Vec<Vec<(u64, [f32; 8])>> = (0..res / width)
+        .into_par_iter()
+        .map(|s| {
+            let first = order.partition_point(|&t| low_x(t) < s * width);
+            let last = order.partition_point(|&t| low_x(t) < (s + 1) * width);
+            let mut scratch = Scratch::default();
+            for &t in &order[first..last] {
+                token_crossing(t, cells, averaging, &mut scratch);
+            }
+            scratch.found.sort_unstable_by_key(|c| c.0);
+            scratch.found
+        })
+        .collect();
+    slabs.concat()
+}
+
+fn gcd(a: u32, b: u32) -> u32 {
+    if b == 0 { a } else { gcd(b, a % b) }
+}
+
+/// Buffers reused from token to token.
+#[derive(Default)]
+struct Scratch {
+    /// Per cell of the voxel and its one-cell shell, `(m + 2)³`: the value at the cell's centre
+    /// of the plane that covers it, and that plane's token ([`NONE`] where none does).
+    window: Vec<(f32, u32)>,
+    /// Field values at the voxel's grid vertices, `(m + 1)³`.
+    lattice: Vec<f32>,
+    found: Vec<(u64, [f32; 8])>,
+}
+
+/// Appends the crossing cells of token `t`'s voxel to `scratch.found`.
+fn token_crossing(t: u32, cells: &TokenGrid<'_>, averaging: Averaging, scratch: &mut Scratch) {
+    let Some(plane) = &cells.planes[t as usize] else { return };
+    let grid = cells.grid;
+    let h = grid.h() as f32;
+    let m = plane.factor as usize;
+    let lo = plane.cell * plane.factor;
+    let res = grid.res() as i32;
+    let w = m + 2;
+    let window = &mut scratch.window;
+    window.clear();
+    let base = lo.as_ivec3() - 1;
+    for i in 0..w as i32 {
+        for j in 0..w as i32 {
+            for k in 0..w as i32 {
+                let cell = base + IVec3::new(i, j, k);
+                let inside = [i, j, k].iter().all(|&a| (1..=m as i32).contains(&a));
+                window.push(if inside {
+                    (cells.cell_value(t, cell.as_uvec3()), t)
+                } else if cell.min_element() >= 0 && cell.max_element() < res {
+                    let cell = cell.as_uvec3();
+                    match cells.token_index(cell) {
+                        Some(q) => (cells.cell_value(q, cell), q),
+                        None => (0.0, NONE),
+                    }
+                } else {
+                    (0.0, NONE)
+                });
+            }
+        }
+    }
+    let n = m + 1;
+    let lattice = &mut scratch.lattice;
+    lattice.clear();
+    for a in 0..n {
+        for b in 0..n {
+            for c in 0..n {
+                let mut mean = Mean::default();
+                for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
+                    let x = a + 1 - usize::from(o[0]);
+                    let y = b + 1 - usize::from(o[1]);
+                    let z = c + 1 - usize::from(o[2]);
+                    let (value, q) = window[(x * w + y) * w + z];
+                    if q != NONE {
+                        let (offsets, moved) = &cells.corners[q as usize];
+                        mean.add(value + offsets[corner], *moved);
+                    }
+                }
+                lattice.push(snap_zero(mean.get(averaging).unwrap_or(0.0), h));
+            }
+        }
+    }
+    // Corner signs first (bit of `cell_case`): most cells have corners of one sign.
+    let negative: Vec<u8> = lattice.iter().map(|&x| u8::from(x < 0.0)).collect();
+    let corner_at =
+        CORNER_OFFSETS.map(|o| (usize::from(o[0]) * n + usize::from(o[1])) * n + usize::from(o[2]));
+    for a in 0..m {
+        for b in 0..m {
+            for c in 0..m {
+                let first = (a * n + b) * n + c;
+                let count: u8 = corner_at.iter().map(|&d| negative[first + d]).sum();
+                if count != 0 && count != 8 {
+                    let cell = lo + UVec3::new(a as u32, b as u32, c as u32);
+                    scratch.found.push((pack(cell), corner_at.map(|d| lattice[first + d])));
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,110 @@
+//! The crossing decode (`p2v_core::crossing`) against lifting every covered cell: the same
+//! field where marching cubes reads it, the same statistics and the same mesh, to the bit, on
+//! pyramids (factors 4, 2 and 1 in one decode, CAD seams included) and on uniform tokens
+//! lifted to a finer grid, under every crack rule and averaging.
+
+use p2v_core::crossing::{TokenGrid, crossing_cells};
+use p2v_core::field::{
+    Averaging, CrackRule, FieldOptions, LiftedPlanes, Planes, average_field, crossing_field,
+    vertex_field,
+};
+use p2v_core::grid::{Grid, unpack};
+use p2v_core::lift::{lift_cells, lift_tokens};
+use p2v_core::mc::{cell_case, drop_unsupported, sparse_mc};
+use p2v_core::pipeline::{EncodeOptions, Stages, encode};
+use p2v_core::token::TokenSet;
+use p2v_tests::load;
+
+fn tokens(name: &str, preset: &str) -> TokenSet {
+    let opts =
+        EncodeOptions { preset: preset.parse().expect("preset"), ..EncodeOptions::default() };
+    encode(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens
+}
+
+/// Every case: mesh, preset and decode resolution.
+const CASES: [(&str, &str, u32); 4] = [
+    ("spot.obj", "pyramid-512", 512),
+    ("fandisk.obj", "pyramid-512", 512),
+    ("ADIS16480.STL", "pyramid-512", 512),
+    ("rocker-arm.obj", "pivot-64", 256),
+];
+
+#[test]
+fn the_token_grid_finds_the_plane_lifting_gives_every_cell() {
+    let (name, preset, res) = CASES[1];
+    let t = tokens(name, preset);
+    let grid = Grid::new(res).expect("grid");
+    let planes = lift_tokens(&t, grid).expect("planes");
+    let cells = TokenGrid::new(&t, &planes, grid).expect("grid").expect("a block map");
+    let lifted = lift_cells(&planes, grid).expect("lift");
+    let index = LiftedPlanes::new(&lifted, grid);
+    assert_eq!(cells.covered_cells(), lifted.len());
+    for (i, &key) in lifted.keys.iter().enumerate() {
+        assert_eq!(cells.plane(unpack(key)), Some(lifted.plane(i)), "{name}: cell {i}");
+    }
+    // Cells around the covered ones: covered exactly where lifting covers them.
+    let field = average_field(&lifted, grid, &FieldOptions::default());
+    for &v in field.vertices.iter().step_by(7) {
+        let c = unpack(v);
+        if c.max_element() < res {
+            assert_eq!(cells.plane(c), index.plane(c), "{name}: cell {c}");
+        }
+    }
+}
+
+#[test]
+fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
+    for (name, preset, res) in CASES {
+        let t = tokens(name, preset);
+        let grid = Grid::new(res).expect("grid");
+        let planes = lift_tokens(&t, grid).expect("planes");
+        let cells = TokenGrid::new(&t, &planes, grid).expect("grid").expect("one level or a map");
+        let lifted = lift_cells(&planes, grid).expect("lift");
+        for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
+            let full =
+                average_field(&lifted, grid, &FieldOptions { averaging, ..Default::default() });
+            let expected: Vec<(u64, [f32; 8])> = full
+                .cells
+                .iter()
+                .zip(&full.cell_vertices)
+                .map(|(&c, cv)| (c, cv.map(|v| full.values[v as usize])))
+                .filter(|(_, values)| !matches!(cell_case(*values), 0 | 255))
+                .collect();
+            let crossing = crossing_cells(&cells, averaging);
+            assert!(
+                crossing.len() * 2 < full.cells.len() || res == 256,
+                "{name}: {} of {}",
+                crossing.len(),
+                full.cells.len()
+            );
+            assert!(crossing == expected, "{name} {averaging:?}: crossing cells differ");
+        }
+    }
+}
+
+#[test]
+fn the_crossing_decode_is_the_decode_of_every_lifted_cell() {
+    for (name, preset, res) in CASES {
+        let t = tokens(name, preset);
+        let grid = Grid::new(res).expect("grid");
+        let planes = lift_tokens(&t, grid).expect("planes");
+        let cells = TokenGrid::new(&t, &planes, grid).expect("grid").expect("one level or a map");
+        let lifted = lift_cells(&planes, grid).expect("lift");
+        for cracks in [CrackRule::FixSigns, CrackRule::Grow, CrackRule::Off] {
+            for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
+                let opts = FieldOptions { averaging, cracks, ..FieldOptions::default() };
+                let full = vertex_field(&lifted, grid, &opts);
+                let crossing = crossing_cells(&cells, averaging);
+                let sparse = crossing_field(crossing, &cells, cells.covered_cells(), grid, &opts);
+                let what = format!("{name} {preset} at {res}, {cracks:?}, {averaging:?}");
+                assert_eq!(sparse.stats, full.stats, "{what}: statistics");
+                let (a, dropped_a) = drop_unsupported(&sparse_mc(&sparse), &sparse);
+                let (b, dropped_b) = drop_unsupported(&sparse_mc(&full), &full);
+                assert_eq!(dropped_a, dropped_b, "{what}: dropped components");
+                assert!(a.triangles.len() > 10_000, "{what}: {} triangles", a.triangles.len());
+                assert!(a.triangles == b.triangles, "{what}: triangles differ");
+                assert!(a.positions == b.positions, "{what}: positions differ");
+            }
+        }
+    }
+}
