@@ -5,8 +5,8 @@
 
 use p2v_core::crossing::{TokenGrid, crossing_cells};
 use p2v_core::field::{
-    Averaging, CrackRule, FieldOptions, LiftedPlanes, Planes, average_field, crossing_field,
-    vertex_field,
+    Averaging, CrackRule, FieldOptions, LiftedPlanes, Planes, average_field, crack_candidates,
+    crossing_field, vertex_field,
 };
 use p2v_core::grid::{Grid, unpack};
 use p2v_core::lift::{lift_cells, lift_tokens};
@@ -60,6 +60,7 @@ fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
         let planes = lift_tokens(&t, grid).expect("planes");
         let cells = TokenGrid::new(&t, &planes, grid).expect("grid").expect("one level or a map");
         let lifted = lift_cells(&planes, grid).expect("lift");
+        let index = LiftedPlanes::new(&lifted, grid);
         for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
             let full =
                 average_field(&lifted, grid, &FieldOptions { averaging, ..Default::default() });
@@ -71,13 +72,17 @@ fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
                 .filter(|(_, values)| !matches!(cell_case(*values), 0 | 255))
                 .collect();
             let crossing = crossing_cells(&cells, averaging);
+            // A surface crosses about m² of a voxel's m³ cells.
             assert!(
-                crossing.len() * 2 < full.cells.len() || res == 256,
-                "{name}: {} of {}",
-                crossing.len(),
+                crossing.cells.len() * 2 < full.cells.len(),
+                "{name}: {} of {} cells cross",
+                crossing.cells.len(),
                 full.cells.len()
             );
-            assert!(crossing == expected, "{name} {averaging:?}: crossing cells differ");
+            assert!(crossing.cells == expected, "{name} {averaging:?}: crossing cells differ");
+            let cracked = crack_candidates(&expected, grid, |c| index.plane(c).is_some());
+            assert!(!cracked.is_empty(), "{name}: no cracks to close");
+            assert_eq!(crossing.cracked, cracked, "{name} {averaging:?}: cracked cells");
         }
     }
 }

@@ -20,7 +20,7 @@ use glam::{IVec3, UVec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::field::{Averaging, Mean, Planes, snap_zero};
+use crate::field::{Averaging, FACES, Mean, Planes, snap_zero};
 use crate::grid::{Grid, pack};
 use crate::lift::{CellPlane, TokenPlane, corner_offset, fine_cell_value};
 use crate::mc::tables::CORNER_OFFSETS;
@@ -193,20 +193,30 @@ impl<'a> TokenGrid<'a> {
     /// The index of the token that covers decode cell `cell` (on the grid).
     #[inline]
     fn token_index(&self, cell: UVec3) -> Option<u32> {
+        self.covering(cell).map(|(t, _)| t)
+    }
+
+    /// The token that covers decode cell `cell` (on the grid), and the value of its plane at
+    /// the cell's centre.
+    #[inline]
+    fn covering(&self, cell: UVec3) -> Option<(u32, f32)> {
+        let v = self.voxel(cell)?;
+        Some((v.token, self.cell_values[v.value_index(cell)]))
+    }
+
+    /// The voxel of the token that covers decode cell `cell` (on the grid).
+    #[inline]
+    fn voxel(&self, cell: UVec3) -> Option<Voxel> {
         let (first, m) = self.tile_info[flat(self.tile.div(cell), self.tiles)];
         if first == NONE {
             return None;
         }
-        Some(self.slots[first as usize + slot_in_tile(cell, self.tile, m)]).filter(|&t| t != NONE)
-    }
-
-    /// The value at the centre of decode cell `cell` of the plane of token `t`, which covers it.
-    #[inline]
-    fn cell_value(&self, t: u32, cell: UVec3) -> f32 {
-        let Some(plane) = &self.planes[t as usize] else { return 0.0 };
-        let m = plane.factor;
-        let l = cell - plane.cell * m;
-        self.cell_values[(self.first_cell[t as usize] + (l.x * m + l.y) * m + l.z) as usize]
+        let token = self.slots[first as usize + slot_in_tile(cell, self.tile, m)];
+        if token == NONE {
+            return None;
+        }
+        let lo = m.div(cell) * m.d;
+        Some(Voxel { lo, m: m.d, token, first_value: self.first_cell[token as usize] })
     }
 
     /// The token that covers decode cell `cell`.
@@ -221,6 +231,30 @@ impl<'a> TokenGrid<'a> {
     /// Decode cells the tokens cover.
     pub fn covered_cells(&self) -> usize {
         self.covered
+    }
+}
+
+/// A token's voxel on the decode grid: its lowest cell, its edge, and where its cells' values
+/// start in [`TokenGrid`]'s table.
+#[derive(Debug, Clone, Copy)]
+struct Voxel {
+    lo: UVec3,
+    m: u32,
+    token: u32,
+    first_value: u32,
+}
+
+impl Voxel {
+    #[inline]
+    fn contains(&self, cell: UVec3) -> bool {
+        cell.cmpge(self.lo).all() && cell.cmplt(self.lo + self.m).all()
+    }
+
+    /// Where the value of its cell `cell` is in [`TokenGrid`]'s table.
+    #[inline]
+    fn value_index(&self, cell: UVec3) -> usize {
+        let l = cell - self.lo;
+        (self.first_value + (l.x * self.m + l.y) * self.m + l.z) as usize
     }
 }
 
@@ -249,13 +283,9 @@ impl Planes for TokenGrid<'_> {
         if cell.max_element() >= self.grid.res() {
             return None;
         }
-        let t = self.token_index(cell)?;
+        let (t, center_value) = self.covering(cell)?;
         let plane = self.planes[t as usize].as_ref()?;
-        Some(CellPlane {
-            normal: plane.normal,
-            center_value: self.cell_value(t, cell),
-            moved: plane.moved,
-        })
+        Some(CellPlane { normal: plane.normal, center_value, moved: plane.moved })
     }
 
     #[inline]
@@ -264,13 +294,24 @@ impl Planes for TokenGrid<'_> {
     }
 }
 
-/// The covered decode cells whose corners change sign in the averaged field ([`crate::mc::cell_case`]
-/// neither 0 nor 255), ascending keys, each with its 8 corner values ([`CORNER_OFFSETS`]
-/// order): the values [`crate::field::average_field`] gives over every lifted cell.
+/// What [`crossing_cells`] finds.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Crossing {
+    /// The covered decode cells whose corners change sign in the averaged field
+    /// ([`crate::mc::cell_case`] neither 0 nor 255), ascending keys, each with its 8 corner
+    /// values ([`CORNER_OFFSETS`] order): the values [`crate::field::average_field`] gives over
+    /// every lifted cell.
+    pub cells: Vec<(u64, [f32; 8])>,
+    /// The uncovered cells across their sign-changing faces, ascending keys: where cracks can
+    /// open ([`crate::field::crack_candidates`] of `cells`).
+    pub cracked: Vec<u64>,
+}
+
+/// The crossing cells of the tokens of `cells` and the cracks beside them ([`Crossing`]).
 ///
 /// Tokens are taken in slabs of the decode grid as wide as a voxel of every factor, in
 /// parallel; each slab's cells are sorted on their own, so the slabs give the order.
-pub fn crossing_cells(cells: &TokenGrid<'_>, averaging: Averaging) -> Vec<(u64, [f32; 8])> {
+pub fn crossing_cells(cells: &TokenGrid<'_>, averaging: Averaging) -> Crossing {
     let planes = cells.planes;
     let res = cells.grid.res();
     let width = planes
@@ -288,20 +329,34 @@ pub fn crossing_cells(cells: &TokenGrid<'_>, averaging: Averaging) -> Vec<(u64, 
     let low_x = |t: u32| planes[t as usize].map_or(0, |p| p.cell.x * p.factor);
     // Voxels in key order of their lowest cell: neighbours come close together.
     order.par_sort_unstable_by_key(|&t| planes[t as usize].map_or(0, |p| pack(p.cell * p.factor)));
-    let slabs: Vec<Vec<(u64, [f32; 8])>> = (0..res / width)
+    let slabs: Vec<Scratch> = (0..res / width)
         .into_par_iter()
         .map(|s| {
             let first = order.partition_point(|&t| low_x(t) < s * width);
             let last = order.partition_point(|&t| low_x(t) < (s + 1) * width);
             let mut scratch = Scratch::default();
+            // About as many crossing cells as the voxels' cells across one face.
+            let cells_across: usize = order[first..last]
+                .iter()
+                .filter_map(|&t| planes[t as usize])
+                .map(|p| (p.factor as usize).pow(2))
+                .sum();
+            scratch.found.reserve(cells_across * 3 / 2);
             for &t in &order[first..last] {
                 token_crossing(t, cells, averaging, &mut scratch);
             }
             scratch.found.sort_unstable_by_key(|c| c.0);
-            scratch.found
+            scratch
         })
         .collect();
-    slabs.concat()
+    let mut cracked: Vec<u64> = slabs.iter().flat_map(|s| s.cracked.iter().copied()).collect();
+    cracked.par_sort_unstable();
+    cracked.dedup();
+    let mut found = Vec::with_capacity(slabs.iter().map(|s| s.found.len()).sum());
+    for s in &slabs {
+        found.extend_from_slice(&s.found);
+    }
+    Crossing { cells: found, cracked }
 }
 
 fn gcd(a: u32, b: u32) -> u32 {
@@ -316,7 +371,10 @@ struct Scratch {
     window: Vec<(f32, u32)>,
     /// Field values at the voxel's grid vertices, `(m + 1)³`.
     lattice: Vec<f32>,
+    /// Corner signs of the lattice, 1 for negative.
+    negative: Vec<u8>,
     found: Vec<(u64, [f32; 8])>,
+    cracked: Vec<u64>,
 }
 
 /// Appends the crossing cells of token `t`'s voxel to `scratch.found`.
@@ -330,38 +388,55 @@ fn token_crossing(t: u32, cells: &TokenGrid<'_>, averaging: Averaging, scratch: 
     let w = m + 2;
     let window = &mut scratch.window;
     window.clear();
+    window.resize(w * w * w, (0.0, NONE));
+    // The voxel's own cells, `x`-major in both.
+    let own = &cells.cell_values[cells.first_cell[t as usize] as usize..][..m * m * m];
+    for (i, row) in own.chunks_exact(m).enumerate() {
+        let at = ((i / m + 1) * w + i % m + 1) * w + 1;
+        for (slot, &value) in window[at..at + m].iter_mut().zip(row) {
+            *slot = (value, t);
+        }
+    }
+    // The shell: the cells beside the voxel, from their tokens. Runs of them lie in one
+    // neighbouring voxel, whose token is kept from the last lookup.
     let base = lo.as_ivec3() - 1;
-    for i in 0..w as i32 {
-        for j in 0..w as i32 {
-            for k in 0..w as i32 {
-                let cell = base + IVec3::new(i, j, k);
-                let inside = [i, j, k].iter().all(|&a| (1..=m as i32).contains(&a));
-                window.push(if inside {
-                    (cells.cell_value(t, cell.as_uvec3()), t)
-                } else if cell.min_element() >= 0 && cell.max_element() < res {
-                    let cell = cell.as_uvec3();
-                    match cells.token_index(cell) {
-                        Some(q) => (cells.cell_value(q, cell), q),
-                        None => (0.0, NONE),
-                    }
-                } else {
-                    (0.0, NONE)
-                });
+    let mut last: Option<Voxel> = None;
+    for i in 0..w {
+        for j in 0..w {
+            let side = i == 0 || i == w - 1 || j == 0 || j == w - 1;
+            let step = if side { 1 } else { w - 1 };
+            for k in (0..w).step_by(step) {
+                let cell = base + IVec3::new(i as i32, j as i32, k as i32);
+                if cell.min_element() < 0 || cell.max_element() >= res {
+                    continue;
+                }
+                let cell = cell.as_uvec3();
+                let voxel = match last {
+                    Some(v) if v.contains(cell) => Some(v),
+                    _ => cells.voxel(cell),
+                };
+                if let Some(v) = voxel {
+                    window[(i * w + j) * w + k] = (cells.cell_values[v.value_index(cell)], v.token);
+                    last = voxel;
+                }
             }
         }
     }
     let n = m + 1;
     let lattice = &mut scratch.lattice;
     lattice.clear();
+    // The cell that has vertex `(a, b, c)` as its corner `d` is window cell
+    // `(a, b, c) + 1 - o_d`.
+    let cell_at = CORNER_OFFSETS.map(|o| {
+        ((1 - usize::from(o[0])) * w + (1 - usize::from(o[1]))) * w + (1 - usize::from(o[2]))
+    });
     for a in 0..n {
         for b in 0..n {
+            let row = (a * w + b) * w;
             for c in 0..n {
                 let mut mean = Mean::default();
-                for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
-                    let x = a + 1 - usize::from(o[0]);
-                    let y = b + 1 - usize::from(o[1]);
-                    let z = c + 1 - usize::from(o[2]);
-                    let (value, q) = window[(x * w + y) * w + z];
+                for (corner, &at) in cell_at.iter().enumerate() {
+                    let (value, q) = window[row + c + at];
                     if q != NONE {
                         let (offsets, moved) = &cells.corners[q as usize];
                         mean.add(value + offsets[corner], *moved);
@@ -372,7 +447,9 @@ fn token_crossing(t: u32, cells: &TokenGrid<'_>, averaging: Averaging, scratch: 
         }
     }
     // Corner signs first (bit of `cell_case`): most cells have corners of one sign.
-    let negative: Vec<u8> = lattice.iter().map(|&x| u8::from(x < 0.0)).collect();
+    let negative = &mut scratch.negative;
+    negative.clear();
+    negative.extend(lattice.iter().map(|&x| u8::from(x < 0.0)));
     let corner_at =
         CORNER_OFFSETS.map(|o| (usize::from(o[0]) * n + usize::from(o[1])) * n + usize::from(o[2]));
     for a in 0..m {
@@ -380,9 +457,24 @@ fn token_crossing(t: u32, cells: &TokenGrid<'_>, averaging: Averaging, scratch: 
             for c in 0..m {
                 let first = (a * n + b) * n + c;
                 let count: u8 = corner_at.iter().map(|&d| negative[first + d]).sum();
-                if count != 0 && count != 8 {
-                    let cell = lo + UVec3::new(a as u32, b as u32, c as u32);
-                    scratch.found.push((pack(cell), corner_at.map(|d| lattice[first + d])));
+                if count == 0 || count == 8 {
+                    continue;
+                }
+                let local = UVec3::new(a as u32, b as u32, c as u32);
+                let values = corner_at.map(|d| lattice[first + d]);
+                scratch.found.push((pack(lo + local), values));
+                // Uncovered cells across sign-changing faces.
+                for (corners, off) in &FACES {
+                    let neg = corners.iter().filter(|&&d| values[d] < 0.0).count();
+                    let beside = local.as_ivec3() + 1 + IVec3::from(*off);
+                    let cell = base + beside;
+                    if neg == 0 || neg == 4 || cell.min_element() < 0 || cell.max_element() >= res {
+                        continue;
+                    }
+                    let [x, y, z] = beside.to_array().map(|a| a as usize);
+                    if window[(x * w + y) * w + z].1 == NONE {
+                        scratch.cracked.push(pack(cell.as_uvec3()));
+                    }
                 }
             }
         }

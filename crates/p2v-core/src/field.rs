@@ -37,6 +37,7 @@ use rustc_hash::{FxHashMap, FxHashSet};
 use serde::{Deserialize, Serialize};
 
 use crate::active::CellIndex;
+use crate::crossing::Crossing;
 use crate::grid::{Grid, pack, unpack};
 use crate::lift::{CellPlane, LiftedCells};
 use crate::mc::tables::CORNER_OFFSETS;
@@ -220,16 +221,14 @@ fn corner_table<A: Default>(
             let first_cell = *first_cell;
             let own_range = first_cell..first_cell + own.len();
             let mut heads: [usize; 8] = offsets.map(|o| cells.partition_point(|&c| c + o < own_lo));
+            // The key each head offers, `u64::MAX` once it has run out.
+            let offer = |d: usize, h: usize| cells.get(h).map_or(u64::MAX, |&c| c + offsets[d]);
+            let mut offers: [u64; 8] = std::array::from_fn(|d| offer(d, heads[d]));
             let mut vertices = Vec::with_capacity(own.len() * 3 / 2);
             let mut values = Vec::with_capacity(own.len() * 3 / 2);
             let mut next_slab = 0u32;
             loop {
-                let mut min = u64::MAX;
-                for d in 0..8 {
-                    if heads[d] < n {
-                        min = min.min(cells[heads[d]] + offsets[d]);
-                    }
-                }
+                let min = offers.iter().fold(u64::MAX, |m, &k| m.min(k));
                 if min >= next_hi {
                     break;
                 }
@@ -238,15 +237,16 @@ fn corner_table<A: Default>(
                 next_slab += u32::from(!own_vertex);
                 let mut acc = A::default();
                 for d in 0..8 {
-                    let h = heads[d];
-                    if h < n && cells[h] + offsets[d] == min {
+                    if offers[d] == min {
+                        let h = heads[d];
                         if own_range.contains(&h) {
                             own[h - first_cell][d] = vi;
                         }
                         if own_vertex {
                             add(&mut acc, h, d);
                         }
-                        heads[d] += 1;
+                        heads[d] = h + 1;
+                        offers[d] = offer(d, h + 1);
                     }
                 }
                 if own_vertex {
@@ -312,7 +312,7 @@ impl Mean {
 }
 
 /// Corner indices of the 6 faces of a cell, with the neighbour offset across each.
-const FACES: [([usize; 4], [i32; 3]); 6] = [
+pub(crate) const FACES: [([usize; 4], [i32; 3]); 6] = [
     ([0, 2, 4, 6], [-1, 0, 0]),
     ([1, 3, 5, 7], [1, 0, 0]),
     ([0, 1, 4, 5], [0, -1, 0]),
@@ -689,35 +689,37 @@ fn insert_cells(
 }
 
 /// The field that [`vertex_field`] gives over every lifted cell, made from only the covered
-/// cells whose corners change sign: `crossing` (ascending keys with their corner values,
-/// [`crate::crossing::crossing_cells`]), while `rest` finds the plane of every covered cell, of
+/// cells whose corners change sign and the uncovered cells across their sign-changing faces
+/// (`crossing`, [`crate::crossing::crossing_cells`]), while `rest` finds the plane of every covered cell, of
 /// `covered_cells` in all. Crack closing runs before the field is made, reading every covered
 /// cell through `rest`; the field then holds the crossing cells, the covered cells that the
 /// sign fixes make change sign and the grown cells. The covered cells it leaves out have
 /// corners of one sign, where marching cubes makes nothing, so the mesh is the same.
 pub fn crossing_field(
-    mut crossing: Vec<(u64, [f32; 8])>,
+    crossing: Crossing,
     rest: &impl Planes,
     covered_cells: usize,
     grid: Grid,
     opts: &FieldOptions,
 ) -> Field {
+    let Crossing { cells: mut crossing, cracked } = crossing;
     let mut stats = FieldStats { covered_cells, ..FieldStats::default() };
     let mut grown = Vec::new();
     if opts.cracks != CrackRule::Off {
         let mut covered = CoveredCells { rest, grid, averaging: opts.averaging, fixed: None };
         let mut fixes = Vec::new();
-        let from = match opts.cracks {
+        // The first candidates: `cracked` for growth, the cells the sign fixes touch after them.
+        let (first, from) = match opts.cracks {
             CrackRule::FixSigns => {
-                let cracked = crack_candidates(&crossing, grid, |n| covered.is_meshed(n));
                 fixes = crack_sign_fixes(&cracked, &covered, grid);
                 let touched = fixed_cells(&fixes, &covered);
                 covered.fixed = Some(fixes.iter().copied().collect());
-                touched.iter().map(|&c| (c, corner_values(&covered, c))).collect()
+                let from: Vec<(u64, [f32; 8])> =
+                    touched.iter().map(|&c| (c, corner_values(&covered, c))).collect();
+                (crack_candidates(&from, grid, |n| covered.is_meshed(n)), from)
             }
-            _ => crossing.clone(),
+            _ => (cracked, Vec::new()),
         };
-        let first = crack_candidates(&from, grid, |n| covered.is_meshed(n));
         let ring = |v| ring_value(rest, grid, v, opts);
         let growth = grow_cracks(&covered, grid, covered_cells, first, opts, ring);
         stats = FieldStats {
@@ -761,9 +763,9 @@ pub fn crossing_field(
             })
             .collect();
         if !(added.is_empty() && grown.is_empty()) {
-            crossing.append(&mut added);
-            crossing.extend_from_slice(&grown);
-            crossing.par_sort_unstable_by_key(|c| c.0);
+            added.extend_from_slice(&grown);
+            added.sort_unstable_by_key(|c| c.0);
+            merge_into(&mut crossing, &added);
         }
     }
     let keys: Vec<u64> = crossing.iter().map(|c| c.0).collect();
@@ -777,6 +779,25 @@ pub fn crossing_field(
     );
     let covered = keys.iter().map(|c| grown.binary_search_by_key(c, |g| g.0).is_err()).collect();
     Field { grid, cells: keys, covered, cell_vertices, vertices, values, stats, vertex_index }
+}
+
+/// Merges `b` into `a`, each ascending by key, in place: from the back, so that only the
+/// items after `b`'s first one move.
+fn merge_into<T: Copy + Default>(a: &mut Vec<(u64, T)>, b: &[(u64, T)]) {
+    let mut i = a.len();
+    a.resize(a.len() + b.len(), (0, T::default()));
+    let mut j = b.len();
+    let mut out = a.len();
+    while j > 0 {
+        out -= 1;
+        if i > 0 && a[i - 1].0 > b[j - 1].0 {
+            i -= 1;
+            a[out] = a[i];
+        } else {
+            j -= 1;
+            a[out] = b[j];
+        }
+    }
 }
 
 /// The values of the 8 corners of cell `cell` in `field` (0 where it has none).

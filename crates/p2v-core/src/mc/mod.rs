@@ -20,7 +20,7 @@ use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::field::Field;
-use crate::grid::unpack;
+use crate::grid::{pack, unpack};
 use crate::mesh::TriMesh;
 use tables::{EDGE_CORNERS, case_triangles};
 
@@ -110,18 +110,30 @@ pub fn mc_emit(field: &Field, cases: &[u8], offsets: &[usize]) -> Vec<[u32; 3]> 
 /// grid edge, in edge-id order, at the linear zero crossing of the field along it. CPU twin of
 /// `shaders/mc_vertices.wgsl`.
 pub fn mc_vertices(field: &Field, edge_tris: &[[u32; 3]]) -> TriMesh {
-    // Compact the used edges into vertex indices.
-    let mut vertex_of_edge = vec![u32::MAX; field.vertices.len() * 3];
+    // The used edges as a bit set (a few hundred kilobytes: it stays in cache), and each used
+    // edge's vertex index as its rank among them.
+    let mut used = vec![0u64; (field.vertices.len() * 3).div_ceil(64)];
     for t in edge_tris {
         for &e in t {
-            vertex_of_edge[e as usize] = 0;
+            used[e as usize / 64] |= 1 << (e % 64);
         }
     }
-    let mut used_edges = Vec::new();
-    for (e, slot) in vertex_of_edge.iter_mut().enumerate() {
-        if *slot == 0 {
-            *slot = used_edges.len() as u32;
-            used_edges.push(e as u32);
+    let mut rank = Vec::with_capacity(used.len());
+    let mut total = 0u32;
+    for &word in &used {
+        rank.push(total);
+        total += word.count_ones();
+    }
+    let rank_of = |e: u32| {
+        let (w, bit) = (e as usize / 64, e % 64);
+        rank[w] + (used[w] & ((1u64 << bit) - 1)).count_ones()
+    };
+    let mut used_edges = Vec::with_capacity(total as usize);
+    for (w, &word) in used.iter().enumerate() {
+        let mut bits = word;
+        while bits != 0 {
+            used_edges.push((w * 64) as u32 + bits.trailing_zeros());
+            bits &= bits - 1;
         }
     }
     let grid = field.grid;
@@ -132,13 +144,18 @@ pub fn mc_vertices(field: &Field, edge_tris: &[[u32; 3]]) -> TriMesh {
             let (a, axis) = ((e / 3) as usize, (e % 3) as usize);
             let va = unpack(field.vertices[a]);
             let vb = va + UVec3::AXES[axis];
+            // Vertices are sorted: the next one along z, when the field has it, is next.
+            let b = match field.vertices.get(a + 1) {
+                Some(&k) if axis == 2 && k == pack(vb) => Some(a + 1),
+                _ => field.vertex(vb),
+            };
             let fa = f64::from(field.values[a]);
-            let fb = field.vertex(vb).map_or(fa, |b| f64::from(field.values[b]));
+            let fb = b.map_or(fa, |b| f64::from(field.values[b]));
             let t = if fa == fb { 0.5 } else { (fa / (fa - fb)).clamp(0.0, 1.0) };
             (grid.vertex_pos(va) + DVec3::AXES[axis] * (t * h)).as_vec3()
         })
         .collect();
-    let triangles = edge_tris.par_iter().map(|t| t.map(|e| vertex_of_edge[e as usize])).collect();
+    let triangles = edge_tris.par_iter().map(|t| t.map(rank_of)).collect();
     TriMesh { positions, triangles }
 }
 
