@@ -8,10 +8,11 @@ use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use p2v_benches::mesh_name;
 use p2v_core::active::ActiveVoxels;
 use p2v_core::closest::MeshBvh;
+use p2v_core::crossing::{TokenGrid, crossing_cells};
 use p2v_core::diagnostics::{DiagnosticOptions, ambiguity};
-use p2v_core::field::{FieldOptions, vertex_field};
+use p2v_core::field::{FieldOptions, crossing_field, vertex_field};
 use p2v_core::grid::Grid;
-use p2v_core::lift::lift;
+use p2v_core::lift::{lift, lift_tokens};
 use p2v_core::mc::sparse_mc;
 use p2v_core::metrics::{MetricOptions, compare_meshes};
 use p2v_core::normalize::{DEFAULT_MARGIN, Normalization};
@@ -121,13 +122,32 @@ fn pyramid(c: &mut Criterion) {
     g.bench_function("encode_total", |b| {
         b.iter(|| encode(&mesh, &opts, None, &mut Stages::default()).expect("encode"))
     });
+    // The decoder's stages (the crossing decode), and lifting every covered cell beside them.
     let tokens = encoded.tokens;
     let grid = Grid::new(512).expect("grid");
-    g.bench_function("lift", |b| b.iter(|| lift(&tokens, grid).expect("lift")));
-    let lifted = lift(&tokens, grid).expect("lift");
-    g.bench_function("field", |b| b.iter(|| vertex_field(&lifted, grid, &FieldOptions::default())));
-    let field = vertex_field(&lifted, grid, &FieldOptions::default());
+    let field_opts = FieldOptions::default();
+    g.bench_function("lift", |b| {
+        b.iter(|| {
+            let planes = lift_tokens(&tokens, grid).expect("planes");
+            TokenGrid::new(&tokens, &planes, grid).expect("grid").is_some()
+        })
+    });
+    let planes = lift_tokens(&tokens, grid).expect("planes");
+    let cells = TokenGrid::new(&tokens, &planes, grid).expect("grid").expect("a block map");
+    g.bench_function("crossing_cells", |b| b.iter(|| crossing_cells(&cells, field_opts.averaging)));
+    let crossing = crossing_cells(&cells, field_opts.averaging);
+    g.bench_function("crossing_field", |b| {
+        b.iter(|| {
+            crossing_field(crossing.clone(), &cells, cells.covered_cells(), grid, &field_opts)
+        })
+    });
+    let field = crossing_field(crossing, &cells, cells.covered_cells(), grid, &field_opts);
     g.bench_function("marching_cubes", |b| b.iter(|| sparse_mc(&field)));
+    g.bench_function("lift_every_cell", |b| b.iter(|| lift(&tokens, grid).expect("lift")));
+    let lifted = lift(&tokens, grid).expect("lift");
+    g.bench_function("field_of_every_cell", |b| {
+        b.iter(|| vertex_field(&lifted, grid, &field_opts))
+    });
     g.bench_function("decode_total", |b| {
         b.iter(|| {
             decode(&tokens, &DecodeOptions::default(), &mut Stages::default()).expect("decode")

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::field::{Averaging, FACES, Mean, Planes, snap_zero};
-use crate::grid::{Grid, pack};
+use crate::grid::{Grid, pack, unpack};
 use crate::lift::{CellPlane, TokenPlane, corner_offset, fine_cell_value};
 use crate::mc::tables::CORNER_OFFSETS;
 use crate::pyramid::BlockMap;
@@ -345,7 +345,7 @@ pub fn crossing_cells(cells: &TokenGrid<'_>, averaging: Averaging) -> Crossing {
             for &t in &order[first..last] {
                 token_crossing(t, cells, averaging, &mut scratch);
             }
-            scratch.found.sort_unstable_by_key(|c| c.0);
+            scratch.found = sort_slab(&scratch.found, s * width, width, res);
             scratch
         })
         .collect();
@@ -357,6 +357,33 @@ pub fn crossing_cells(cells: &TokenGrid<'_>, averaging: Averaging) -> Crossing {
         found.extend_from_slice(&s.found);
     }
     Crossing { cells: found, cracked }
+}
+
+/// The cells `cells` of the slab of `width` decode slabs from `x0` sorted by key: counted
+/// into rows `(x, y)`, then each short row sorted by `z`.
+fn sort_slab(cells: &[(u64, [f32; 8])], x0: u32, width: u32, res: u32) -> Vec<(u64, [f32; 8])> {
+    let row = |key: u64| {
+        let c = unpack(key);
+        ((c.x - x0) * res + c.y) as usize
+    };
+    let mut starts = vec![0usize; (width * res) as usize + 1];
+    for c in cells {
+        starts[row(c.0) + 1] += 1;
+    }
+    for r in 0..starts.len() - 1 {
+        starts[r + 1] += starts[r];
+    }
+    let mut sorted = vec![(0, [0.0; 8]); cells.len()];
+    let mut next = starts.clone();
+    for &c in cells {
+        let r = row(c.0);
+        sorted[next[r]] = c;
+        next[r] += 1;
+    }
+    for r in starts.windows(2) {
+        sorted[r[0]..r[1]].sort_unstable_by_key(|c| c.0);
+    }
+    sorted
 }
 
 fn gcd(a: u32, b: u32) -> u32 {

@@ -45,9 +45,13 @@ pub fn sparse_mc(field: &Field) -> McMesh {
     let offsets = triangle_offsets(&cases);
     let edge_tris = mc_emit(field, &cases, &offsets);
     let mesh = mc_vertices(field, &edge_tris);
-    let triangle_cells = (0..cases.len())
-        .flat_map(|c| std::iter::repeat_n(c as u32, offsets[c + 1] - offsets[c]))
-        .collect();
+    let mut triangle_cells = vec![0u32; offsets[cases.len()]];
+    for_cell_chunks(&mut triangle_cells, &offsets, |cells, out| {
+        let first = offsets[cells.start];
+        for c in cells {
+            out[offsets[c] - first..offsets[c + 1] - first].fill(c as u32);
+        }
+    });
     McMesh { mesh, triangle_cells }
 }
 
@@ -87,23 +91,40 @@ pub fn exclusive_scan<T: Copy + Default + std::ops::AddAssign>(data: &mut [T]) {
 /// order, at the [`triangle_offsets`] of `cases`. CPU twin of `shaders/mc_emit.wgsl`.
 pub fn mc_emit(field: &Field, cases: &[u8], offsets: &[usize]) -> Vec<[u32; 3]> {
     let mut edge_tris = vec![[0u32; 3]; offsets[cases.len()]];
-    let mut slices: Vec<&mut [[u32; 3]]> = Vec::with_capacity(cases.len());
-    let mut rest = &mut edge_tris[..];
-    for c in 0..cases.len() {
-        let (head, tail) = rest.split_at_mut(offsets[c + 1] - offsets[c]);
-        slices.push(head);
-        rest = tail;
-    }
-    slices.into_par_iter().enumerate().for_each(|(c, out)| {
-        let cv = &field.cell_vertices[c];
-        for (slot, tri) in out.iter_mut().zip(case_triangles(cases[c])) {
-            *slot = tri.map(|e| {
-                let [start, _] = EDGE_CORNERS[e as usize];
-                cv[start as usize] * 3 + u32::from(e / 4)
-            });
+    for_cell_chunks(&mut edge_tris, offsets, |cells, out| {
+        let mut out = out.iter_mut();
+        for c in cells {
+            let cv = &field.cell_vertices[c];
+            // The triangles first: `zip` takes a slot only for a triangle.
+            for (tri, slot) in case_triangles(cases[c]).iter().zip(out.by_ref()) {
+                *slot = tri.map(|e| {
+                    let [start, _] = EDGE_CORNERS[e as usize];
+                    cv[start as usize] * 3 + u32::from(e / 4)
+                });
+            }
         }
     });
     edge_tris
+}
+
+/// Runs `f` in parallel over chunks of consecutive cells, each with its part of `out`, which
+/// holds `offsets[c + 1] - offsets[c]` items for cell `c`.
+fn for_cell_chunks<T: Send>(
+    out: &mut [T],
+    offsets: &[usize],
+    f: impl Fn(std::ops::Range<usize>, &mut [T]) + Sync,
+) {
+    const CELLS_PER_CHUNK: usize = 8192;
+    let cells = offsets.len() - 1;
+    let mut parts = Vec::with_capacity(cells.div_ceil(CELLS_PER_CHUNK));
+    let mut rest = out;
+    for start in (0..cells).step_by(CELLS_PER_CHUNK) {
+        let end = (start + CELLS_PER_CHUNK).min(cells);
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(offsets[end] - offsets[start]);
+        parts.push((start..end, head));
+        rest = tail;
+    }
+    parts.into_par_iter().for_each(|(cells, out)| f(cells, out));
 }
 
 /// The welded mesh of the grid-edge triangles `edge_tris` ([`mc_emit`]): one vertex per used
