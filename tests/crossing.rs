@@ -9,17 +9,11 @@ use p2v_core::field::{
     crossing_field, vertex_field,
 };
 use p2v_core::grid::{Grid, unpack};
-use p2v_core::lift::{lift_cells, lift_tokens};
+use p2v_core::lift::{LiftedCells, TokenPlane, lift_cells, lift_tokens};
 use p2v_core::mc::{cell_case, drop_unsupported, sparse_mc};
 use p2v_core::pipeline::{EncodeOptions, Stages, encode};
 use p2v_core::token::TokenSet;
 use p2v_tests::load;
-
-fn tokens(name: &str, preset: &str) -> TokenSet {
-    let opts =
-        EncodeOptions { preset: preset.parse().expect("preset"), ..EncodeOptions::default() };
-    encode(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens
-}
 
 /// Every case: mesh, preset and decode resolution.
 const CASES: [(&str, &str, u32); 4] = [
@@ -29,41 +23,61 @@ const CASES: [(&str, &str, u32); 4] = [
     ("rocker-arm.obj", "pivot-64", 256),
 ];
 
+/// A case's tokens, decode grid, token planes and every lifted cell.
+struct Case {
+    what: String,
+    tokens: TokenSet,
+    grid: Grid,
+    planes: Vec<Option<TokenPlane>>,
+    lifted: LiftedCells,
+}
+
+impl Case {
+    fn new((name, preset, res): (&str, &str, u32)) -> Case {
+        let opts =
+            EncodeOptions { preset: preset.parse().expect("preset"), ..EncodeOptions::default() };
+        let tokens =
+            encode(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens;
+        let grid = Grid::new(res).expect("grid");
+        let planes = lift_tokens(&tokens, grid).expect("planes");
+        let lifted = lift_cells(&planes, grid).expect("lift");
+        Case { what: format!("{name} {preset} at {res}"), tokens, grid, planes, lifted }
+    }
+
+    fn token_grid(&self) -> TokenGrid<'_> {
+        TokenGrid::new(&self.tokens, &self.planes, self.grid)
+            .expect("token grid")
+            .expect("one level or a block map")
+    }
+}
+
 #[test]
 fn the_token_grid_finds_the_plane_lifting_gives_every_cell() {
-    let (name, preset, res) = CASES[1];
-    let t = tokens(name, preset);
-    let grid = Grid::new(res).expect("grid");
-    let planes = lift_tokens(&t, grid).expect("planes");
-    let cells = TokenGrid::new(&t, &planes, grid).expect("grid").expect("a block map");
-    let lifted = lift_cells(&planes, grid).expect("lift");
-    let index = LiftedPlanes::new(&lifted, grid);
+    let case = Case::new(CASES[1]);
+    let (cells, lifted, grid) = (case.token_grid(), &case.lifted, case.grid);
+    let index = LiftedPlanes::new(lifted, grid);
     assert_eq!(cells.covered_cells(), lifted.len());
     for (i, &key) in lifted.keys.iter().enumerate() {
-        assert_eq!(cells.plane(unpack(key)), Some(lifted.plane(i)), "{name}: cell {i}");
+        assert_eq!(cells.plane(unpack(key)), Some(lifted.plane(i)), "{}: cell {i}", case.what);
     }
     // Cells around the covered ones: covered exactly where lifting covers them.
-    let field = average_field(&lifted, grid, &FieldOptions::default());
+    let field = average_field(lifted, grid, &FieldOptions::default());
     for &v in field.vertices.iter().step_by(7) {
         let c = unpack(v);
-        if c.max_element() < res {
-            assert_eq!(cells.plane(c), index.plane(c), "{name}: cell {c}");
+        if c.max_element() < grid.res() {
+            assert_eq!(cells.plane(c), index.plane(c), "{}: cell {c}", case.what);
         }
     }
 }
 
 #[test]
 fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
-    for (name, preset, res) in CASES {
-        let t = tokens(name, preset);
-        let grid = Grid::new(res).expect("grid");
-        let planes = lift_tokens(&t, grid).expect("planes");
-        let cells = TokenGrid::new(&t, &planes, grid).expect("grid").expect("one level or a map");
-        let lifted = lift_cells(&planes, grid).expect("lift");
-        let index = LiftedPlanes::new(&lifted, grid);
+    for case in CASES.map(Case::new) {
+        let (cells, grid, what) = (case.token_grid(), case.grid, &case.what);
+        let index = LiftedPlanes::new(&case.lifted, grid);
         for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
-            let full =
-                average_field(&lifted, grid, &FieldOptions { averaging, ..Default::default() });
+            let opts = FieldOptions { averaging, ..Default::default() };
+            let full = average_field(&case.lifted, grid, &opts);
             let expected: Vec<(u64, [f32; 8])> = full
                 .cells
                 .iter()
@@ -75,33 +89,29 @@ fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
             // A surface crosses about m² of a voxel's m³ cells.
             assert!(
                 crossing.cells.len() * 2 < full.cells.len(),
-                "{name}: {} of {} cells cross",
+                "{what}: {} of {} cells cross",
                 crossing.cells.len(),
                 full.cells.len()
             );
-            assert!(crossing.cells == expected, "{name} {averaging:?}: crossing cells differ");
+            assert!(crossing.cells == expected, "{what} {averaging:?}: crossing cells differ");
             let cracked = crack_candidates(&expected, grid, |c| index.plane(c).is_some());
-            assert!(!cracked.is_empty(), "{name}: no cracks to close");
-            assert_eq!(crossing.cracked, cracked, "{name} {averaging:?}: cracked cells");
+            assert!(!cracked.is_empty(), "{what}: no cracks to close");
+            assert_eq!(crossing.cracked, cracked, "{what} {averaging:?}: cracked cells");
         }
     }
 }
 
 #[test]
 fn the_crossing_decode_is_the_decode_of_every_lifted_cell() {
-    for (name, preset, res) in CASES {
-        let t = tokens(name, preset);
-        let grid = Grid::new(res).expect("grid");
-        let planes = lift_tokens(&t, grid).expect("planes");
-        let cells = TokenGrid::new(&t, &planes, grid).expect("grid").expect("one level or a map");
-        let lifted = lift_cells(&planes, grid).expect("lift");
+    for case in CASES.map(Case::new) {
+        let (cells, grid) = (case.token_grid(), case.grid);
         for cracks in [CrackRule::FixSigns, CrackRule::Grow, CrackRule::Off] {
             for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
                 let opts = FieldOptions { averaging, cracks, ..FieldOptions::default() };
-                let full = vertex_field(&lifted, grid, &opts);
+                let full = vertex_field(&case.lifted, grid, &opts);
                 let crossing = crossing_cells(&cells, averaging);
                 let sparse = crossing_field(crossing, &cells, cells.covered_cells(), grid, &opts);
-                let what = format!("{name} {preset} at {res}, {cracks:?}, {averaging:?}");
+                let what = format!("{}, {cracks:?}, {averaging:?}", case.what);
                 assert_eq!(sparse.stats, full.stats, "{what}: statistics");
                 let (a, dropped_a) = drop_unsupported(&sparse_mc(&sparse), &sparse);
                 let (b, dropped_b) = drop_unsupported(&sparse_mc(&full), &full);

@@ -12,9 +12,10 @@
 //! the cells left out through the [`TokenGrid`]; the decoded mesh is the one
 //! [`crate::field::vertex_field`] gives over every lifted cell (tests hold them equal).
 //!
-//! Cost: `O(N (m + 2)³)` plane evaluations for `N` tokens of factor `m`, one table lookup per
-//! shell cell, then a sort of the crossing cells. Memory: one token index per voxel of every
-//! macro-block with tokens, instead of a plane per covered decode cell.
+//! Cost: `O(N (m + 2)³)` for `N` tokens of factor `m`: the plane values at the centres of their
+//! `m³` cells once, one table lookup per shell cell, 8 values per voxel vertex; then a counting
+//! sort of each slab's crossing cells. Memory: a token index per voxel of every macro-block with
+//! tokens and a value per covered cell, instead of a plane and 8 corner indices per cell.
 
 use glam::{IVec3, UVec3};
 use rayon::prelude::*;

@@ -24,7 +24,8 @@
 //! [`average_field`] (`shaders/average_field.wgsl`; one vertex: [`vertex_value`]), and crack
 //! closing as [`crack_candidates`] (`shaders/crack_candidates.wgsl`: the cells across
 //! sign-changing faces), then [`crack_sign_fixes`] and [`grow_cracks`] (which the GPU decoder
-//! runs on the host too). The planes of covered cells are read through [`Planes`] and the field
+//! runs on the host too). [`crossing_field`] makes the same field from the crossing cells alone
+//! ([`crate::crossing`]). The planes of covered cells are read through [`Planes`] and the field
 //! being closed through [`CrackField`], so the GPU decoder runs the same code over cells it
 //! reads back from the device.
 //!

@@ -13,7 +13,9 @@
 //!   mesh ◀── mc (sparse marching cubes) ◀── field ◀── lift
 //! ```
 //!
-//! A pyramid's coarse tokens are refined for the decoder's lifting by [`refine`].
+//! A pyramid's coarse tokens are refined for the decoder's lifting by [`refine`]; tokens that
+//! span several decode cells are decoded through [`crossing`], which makes only the cells the
+//! surface crosses.
 //! [`pipeline`] runs the steps in order with timings; `closest` (BVH closest point) serves
 //! queries away from the voxels, [`grid_sdf`] is the exact-distance baseline decoder,
 //! `metrics` compares meshes and [`diagnostics`] flags the voxels where one plane is not enough

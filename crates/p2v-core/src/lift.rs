@@ -16,7 +16,9 @@
 //! voxel, plane and moved flag; `shaders/lift_tokens.wgsl`) and [`lift_cells`] (the decode
 //! cells of those planes, sorted; `shaders/lift_cells.wgsl`). [`lift`] runs both.
 //!
-//! Cost `O(N m³)` for `N` tokens, plus a sort of each slab of cells (one `x` of the grid).
+//! Cost `O(N m³)` for `N` tokens, plus a sort of each slab of cells (one `x` of the grid). The
+//! CPU decoder lifts every cell only for tokens at the decode resolution; for coarser ones
+//! [`crate::crossing`] makes just the cells the surface crosses, with the same field there.
 
 use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;

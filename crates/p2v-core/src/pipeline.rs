@@ -6,6 +6,7 @@
 //! pyramid: (watertight) → normalize → pseudonormals → coarse pivots → coarse plane refinement
 //!          → block scores → allocation map → pivots per level in its blocks → tokens
 //! decode: lift → field (+ crack closing) → marching cubes → prune → input frame
+//!         (tokens spanning several decode cells: the field of the crossing cells only)
 //! ```
 
 use std::str::FromStr;
