@@ -35,7 +35,7 @@ const TILE_VOXELS: u32 = 8;
 const NONE: u32 = u32::MAX;
 
 /// Which token covers each decode cell, in constant time: the decode grid is cut into tiles
-/// (a pyramid's macro-blocks, whose tokens share a level; cubes of [`TILE_VOXELS`] voxels for
+/// (a pyramid's macro-blocks, whose tokens share a level; cubes of 8³ voxels for
 /// tokens of one level), and each tile with tokens has a dense table of its voxels.
 pub struct TokenGrid<'a> {
     planes: &'a [Option<TokenPlane>],
