@@ -259,6 +259,16 @@ impl Voxel {
     }
 }
 
+/// Whether the crossing decode serves `tokens` on a decode grid of resolution `res`: some token
+/// spans several decode cells (below that, every covered cell is a crossing cell or nearly), and
+/// [`TokenGrid`] can say which level covers each cell (a block map, or tokens of one level).
+pub fn serves(tokens: &TokenSet, res: u32) -> bool {
+    let used = tokens.tokens_per_level();
+    let spans = tokens.meta.levels.iter().zip(&used).any(|(&r, &n)| n > 0 && res > r);
+    let one_level = tokens.levels.iter().all(|&l| Some(&l) == tokens.levels.first());
+    spans && (tokens.block_map.is_some() || one_level)
+}
+
 /// Flat index of tile `t` of a grid of `tiles³` tiles.
 #[inline]
 fn flat(t: UVec3, tiles: u32) -> usize {

@@ -716,7 +716,7 @@ pub fn crossing_field(
                 let touched = fixed_cells(&fixes, &covered);
                 covered.fixed = Some(fixes.iter().copied().collect());
                 let from: Vec<(u64, [f32; 8])> =
-                    touched.iter().map(|&c| (c, corner_values(&covered, c))).collect();
+                    touched.par_iter().map(|&c| (c, corner_values(&covered, c))).collect();
                 (crack_candidates(&from, grid, |n| covered.is_meshed(n)), from)
             }
             _ => (cracked, Vec::new()),
@@ -732,25 +732,29 @@ pub fn crossing_field(
             ..stats
         };
         // The fixes in the crossing cells' corners, then the cells they make change sign.
-        for &(v, value) in &fixes {
-            let v = unpack(v);
-            for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
-                let o = UVec3::from(o.map(u32::from));
-                if v.cmplt(o).any() {
-                    continue;
-                }
-                if let Ok(i) = crossing.binary_search_by_key(&pack(v - o), |c| c.0) {
-                    crossing[i].1[corner] = value;
-                }
-            }
-        }
-        let mut added: Vec<(u64, [f32; 8])> = from
-            .into_iter()
-            .filter(|(c, values)| {
-                !matches!(crate::mc::cell_case(*values), 0 | 255)
-                    && crossing.binary_search_by_key(c, |x| x.0).is_err()
+        let in_crossing = |c: u64| crossing.binary_search_by_key(&c, |x| x.0).ok();
+        let fixed_corners: Vec<(usize, usize, f32)> = fixes
+            .par_iter()
+            .flat_map_iter(|&(v, value)| {
+                let v = unpack(v);
+                CORNER_OFFSETS.iter().enumerate().filter_map(move |(corner, o)| {
+                    let o = UVec3::from(o.map(u32::from));
+                    if v.cmplt(o).any() {
+                        return None;
+                    }
+                    Some((in_crossing(pack(v - o))?, corner, value))
+                })
             })
             .collect();
+        let mut added: Vec<(u64, [f32; 8])> = from
+            .into_par_iter()
+            .filter(|(c, values)| {
+                !matches!(crate::mc::cell_case(*values), 0 | 255) && in_crossing(*c).is_none()
+            })
+            .collect();
+        for (i, corner, value) in fixed_corners {
+            crossing[i].1[corner] = value;
+        }
         grown = growth
             .cells
             .iter()

@@ -136,17 +136,40 @@ pub fn encode_bytes(unit_area: f64, triangles: usize, levels: &[u32]) -> f64 {
     MESH_BYTES_PER_TRIANGLE * triangles as f64 + peak.max(kept)
 }
 
+/// Peak bytes per crossing cell of the crossing decode ([`crate::crossing`]): the cell with its
+/// corner values, its field, marching cubes and the output mesh. Measured about 210 (igea.ply,
+/// pyramid-512 and pyramid-1024, where the crossing cells were `m²` per token of factor `m`).
+pub const CROSSING_BYTES_PER_CELL: f64 = 250.0;
+
+/// Crossing cells per token of factor `m`, in units of `m²`: a plane across a voxel of `m³`
+/// cells crosses up to `√3 m²` of them (measured 1.0 on average on igea.ply).
+pub const CROSSING_CELLS_PER_M2: f64 = 1.8;
+
+/// Bytes per covered cell of the crossing decode: the plane value at its centre and its share
+/// of the token slots.
+pub const COVERED_BYTES_PER_CELL: f64 = 8.0;
+
 /// Estimated peak bytes of decoding `tokens_per_level` tokens of the grid `levels` on a grid of
-/// resolution `res` (each token of level `r` becomes `(res / r)³` cells).
-pub fn decode_bytes(tokens_per_level: &[usize], levels: &[u32], res: u32) -> f64 {
-    let cells: f64 = tokens_per_level
+/// resolution `res` (each token of level `r` covers `m³` cells, `m = res / r`): every covered
+/// cell lifted, or with `crossing` the crossing decode ([`crate::crossing::serves`]), which
+/// makes only the about `m²` cells per token that the surface crosses.
+pub fn decode_bytes(tokens_per_level: &[usize], levels: &[u32], res: u32, crossing: bool) -> f64 {
+    let per_cell = |m: f64| {
+        if crossing {
+            CROSSING_BYTES_PER_CELL * CROSSING_CELLS_PER_M2 * m * m
+                + COVERED_BYTES_PER_CELL * m.powi(3)
+        } else {
+            DECODE_BYTES_PER_CELL * m.powi(3)
+        }
+    };
+    let bytes: f64 = tokens_per_level
         .iter()
         .zip(levels)
-        .map(|(&n, &r)| n as f64 * (f64::from(res) / f64::from(r.max(1))).powi(3))
+        .map(|(&n, &r)| n as f64 * per_cell(f64::from(res) / f64::from(r.max(1))))
         .sum();
     let r1 = f64::from(res) + 1.0;
     // Three row indices over the vertex grid (cells, vertices, crack closing), 4 bytes a row.
-    DECODE_BYTES_PER_CELL * cells + 12.0 * r1 * r1
+    bytes + 12.0 * r1 * r1
 }
 
 /// Estimated peak bytes of converting a mesh of `triangles` triangles and area `unit_area`
@@ -204,9 +227,10 @@ mod tests {
         let two = encode_bytes(1.0, 1000, &[256, 512]);
         assert!(two > e(1.0, 512) && two < 2.0 * e(1.0, 512));
         // Enough tokens that the cells, not the per-row tables, dominate.
-        assert!(
-            decode_bytes(&[1_000_000], &[256], 512) > 7.9 * decode_bytes(&[1_000_000], &[256], 256)
-        );
+        let d = |res, crossing| decode_bytes(&[1_000_000], &[256], res, crossing);
+        assert!(d(512, false) > 7.9 * d(256, false));
+        // The crossing decode makes about m² cells per token, not m³.
+        assert!(d(1024, true) > 3.5 * d(512, true) && d(1024, true) < 0.5 * d(1024, false));
         assert!(available_memory().is_none_or(|b| b > 0));
         assert_eq!(human_bytes(512.0), "512 B");
         assert_eq!(human_bytes(1.5 * 1024.0 * 1024.0), "1.5 MiB");

@@ -15,7 +15,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::active::ActiveVoxels;
-use crate::crossing::{TokenGrid, crossing_cells};
+use crate::crossing::{TokenGrid, crossing_cells, serves};
 use crate::error::{Error, Result};
 use crate::field::{FieldOptions, FieldStats, crossing_field, vertex_field};
 use crate::grid::{Grid, MAX_RESOLUTION};
@@ -444,8 +444,10 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
     tokens.validate()?;
     let res = opts.res.unwrap_or(tokens.meta.r_max);
     let grid = Grid::new(res)?;
+    // Tokens that span several decode cells: only the cells the surface crosses are made.
+    let crossing = serves(tokens, res);
     opts.memory_limit.check(
-        decode_bytes(&tokens.tokens_per_level(), &tokens.meta.levels, res),
+        decode_bytes(&tokens.tokens_per_level(), &tokens.meta.levels, res, crossing),
         &format!("decoding {} tokens at resolution {res}", tokens.len()),
     )?;
     let planes = stages.run("lift", || lift_tokens(tokens, grid))?;
@@ -453,10 +455,8 @@ pub fn decode(tokens: &TokenSet, opts: &DecodeOptions, stages: &mut Stages<'_>) 
         return Err(Error::token("the token file has no usable tokens"));
     }
     let degenerate_tokens = planes.iter().filter(|p| p.is_none()).count();
-    // Tokens that span several decode cells: only the cells the surface crosses are made.
-    let spans = planes.iter().flatten().any(|p| p.factor > 1);
     let token_grid =
-        if spans { stages.run("lift", || TokenGrid::new(tokens, &planes, grid))? } else { None };
+        if crossing { stages.run("lift", || TokenGrid::new(tokens, &planes, grid))? } else { None };
     let field = match token_grid {
         Some(cells) => stages.run("field", || {
             let crossing = crossing_cells(&cells, opts.field.averaging);
