@@ -194,7 +194,7 @@ impl<'a> TokenGrid<'a> {
     /// The index of the token that covers decode cell `cell` (on the grid).
     #[inline]
     fn token_index(&self, cell: UVec3) -> Option<u32> {
-        self.covering(cell).map(|(t, _)| t)
+        self.voxel(cell).map(|v| v.token)
     }
 
     /// The token that covers decode cell `cell` (on the grid), and the value of its plane at
