@@ -1,7 +1,7 @@
 //! The crossing decode (`p2v_core::crossing`) against lifting every covered cell: the same
 //! field where marching cubes reads it, the same statistics and the same mesh, to the bit, on
-//! pyramids (factors 4, 2 and 1 in one decode, CAD seams included) and on uniform tokens
-//! lifted to a finer grid, under every crack rule and averaging.
+//! pyramids (factors 4, 2 and 1 in one decode, CAD seams included; factors 6 and 3), and on
+//! uniform tokens lifted to a finer grid, under every crack rule and averaging.
 
 use p2v_core::crossing::{TokenGrid, crossing_cells};
 use p2v_core::field::{
@@ -11,17 +11,22 @@ use p2v_core::field::{
 use p2v_core::grid::{Grid, unpack};
 use p2v_core::lift::{LiftedCells, TokenPlane, lift_cells, lift_tokens};
 use p2v_core::mc::{cell_case, drop_unsupported, sparse_mc};
-use p2v_core::pipeline::{EncodeOptions, Stages, encode};
+use p2v_core::pipeline::{EncodeOptions, Preset, Stages, encode};
 use p2v_core::token::TokenSet;
 use p2v_tests::load;
 
-/// Every case: mesh, preset and decode resolution.
-const CASES: [(&str, &str, u32); 4] = [
-    ("spot.obj", "pyramid-512", 512),
-    ("fandisk.obj", "pyramid-512", 512),
-    ("ADIS16480.STL", "pyramid-512", 512),
-    ("rocker-arm.obj", "pivot-64", 256),
-];
+/// Every case: mesh, preset and decode resolution. The last one has factors 6 and 3 in
+/// macro-blocks of 96 decode cells: the lookups' divisions instead of shifts.
+fn cases() -> Vec<(&'static str, Preset, u32)> {
+    let preset = |name: &str| name.parse::<Preset>().expect("preset");
+    vec![
+        ("spot.obj", preset("pyramid-512"), 512),
+        ("fandisk.obj", preset("pyramid-512"), 512),
+        ("ADIS16480.STL", preset("pyramid-512"), 512),
+        ("rocker-arm.obj", preset("pivot-64"), 256),
+        ("spot.obj", Preset::Pyramid { levels: vec![48, 96], ratios: vec![0.8, 0.2] }, 288),
+    ]
+}
 
 /// A case's tokens, decode grid, token planes and every lifted cell.
 struct Case {
@@ -33,15 +38,15 @@ struct Case {
 }
 
 impl Case {
-    fn new((name, preset, res): (&str, &str, u32)) -> Case {
-        let opts =
-            EncodeOptions { preset: preset.parse().expect("preset"), ..EncodeOptions::default() };
+    fn new((name, preset, res): (&str, Preset, u32)) -> Case {
+        let what = format!("{name} {} at {res}", preset.name());
+        let opts = EncodeOptions { preset, ..EncodeOptions::default() };
         let tokens =
             encode(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens;
         let grid = Grid::new(res).expect("grid");
         let planes = lift_tokens(&tokens, grid).expect("planes");
         let lifted = lift_cells(&planes, grid).expect("lift");
-        Case { what: format!("{name} {preset} at {res}"), tokens, grid, planes, lifted }
+        Case { what, tokens, grid, planes, lifted }
     }
 
     fn token_grid(&self) -> TokenGrid<'_> {
@@ -53,7 +58,7 @@ impl Case {
 
 #[test]
 fn the_token_grid_finds_the_plane_lifting_gives_every_cell() {
-    let case = Case::new(CASES[1]);
+    let case = Case::new(cases().swap_remove(1));
     let (cells, lifted, grid) = (case.token_grid(), &case.lifted, case.grid);
     let index = LiftedPlanes::new(lifted, grid);
     assert_eq!(cells.covered_cells(), lifted.len());
@@ -72,7 +77,7 @@ fn the_token_grid_finds_the_plane_lifting_gives_every_cell() {
 
 #[test]
 fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
-    for case in CASES.map(Case::new) {
+    for case in cases().into_iter().map(Case::new) {
         let (cells, grid, what) = (case.token_grid(), case.grid, &case.what);
         let index = LiftedPlanes::new(&case.lifted, grid);
         for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
@@ -103,7 +108,7 @@ fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
 
 #[test]
 fn the_crossing_decode_is_the_decode_of_every_lifted_cell() {
-    for case in CASES.map(Case::new) {
+    for case in cases().into_iter().map(Case::new) {
         let (cells, grid) = (case.token_grid(), case.grid);
         for cracks in [CrackRule::FixSigns, CrackRule::Grow, CrackRule::Off] {
             for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
