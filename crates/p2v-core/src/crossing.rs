@@ -397,6 +397,7 @@ fn sort_slab(cells: &[(u64, [f32; 8])], x0: u32, width: u32, res: u32) -> Vec<(u
     sorted
 }
 
+/// Greatest common divisor.
 fn gcd(a: u32, b: u32) -> u32 {
     if b == 0 { a } else { gcd(b, a % b) }
 }
@@ -415,7 +416,8 @@ struct Scratch {
     cracked: Vec<u64>,
 }
 
-/// Appends the crossing cells of token `t`'s voxel to `scratch.found`.
+/// Appends the crossing cells of token `t`'s voxel to `scratch.found`, and the uncovered cells
+/// across their sign-changing faces to `scratch.cracked`.
 fn token_crossing(t: u32, cells: &TokenGrid<'_>, averaging: Averaging, scratch: &mut Scratch) {
     let Some(plane) = &cells.planes[t as usize] else { return };
     let grid = cells.grid;

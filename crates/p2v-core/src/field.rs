@@ -691,11 +691,12 @@ fn insert_cells(
 
 /// The field that [`vertex_field`] gives over every lifted cell, made from only the covered
 /// cells whose corners change sign and the uncovered cells across their sign-changing faces
-/// (`crossing`, [`crate::crossing::crossing_cells`]), while `rest` finds the plane of every covered cell, of
-/// `covered_cells` in all. Crack closing runs before the field is made, reading every covered
-/// cell through `rest`; the field then holds the crossing cells, the covered cells that the
-/// sign fixes make change sign and the grown cells. The covered cells it leaves out have
-/// corners of one sign, where marching cubes makes nothing, so the mesh is the same.
+/// (`crossing`, [`crate::crossing::crossing_cells`]), while `rest` finds the plane of every
+/// covered cell, of `covered_cells` in all. Crack closing runs before the field is made,
+/// reading every covered cell through `rest`; the field then holds the crossing cells, the
+/// covered cells that the sign fixes make change sign and the grown cells. The covered cells
+/// it leaves out have corners of one sign, where marching cubes makes nothing, so the mesh is
+/// the same.
 pub fn crossing_field(
     crossing: Crossing,
     rest: &impl Planes,
@@ -806,7 +807,7 @@ fn merge_into<T: Copy + Default>(a: &mut Vec<(u64, T)>, b: &[(u64, T)]) {
 }
 
 /// The values of the 8 corners of cell `cell` in `field` (0 where it has none).
-fn corner_values(field: &impl CrackField, cell: u64) -> [f32; 8] {
+pub fn corner_values(field: &impl CrackField, cell: u64) -> [f32; 8] {
     let idx = unpack(cell);
     CORNER_OFFSETS.map(|o| field.vertex_value(idx + UVec3::from(o.map(u32::from))).unwrap_or(0.0))
 }

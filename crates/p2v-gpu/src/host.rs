@@ -9,7 +9,7 @@
 //!   the covered cells read back from the device.
 
 use p2v_core::active::CellIndex;
-use p2v_core::field::{CrackField, Planes, vertex_value};
+use p2v_core::field::{CrackField, Planes, corner_values, vertex_value};
 use p2v_core::glam::UVec3;
 use p2v_core::grid::{Grid, pack, unpack};
 use p2v_core::lift::{CellPlane, TokenPlane, fine_cell_value, lift_token};
@@ -163,15 +163,7 @@ impl CrackField for FixedCells<'_> {
 
 /// The cells `cells` (keys) with their 8 corner values in `field`: a crack-closing frontier.
 pub fn frontier(cells: &[u64], field: &impl CrackField) -> Vec<(u64, [f32; 8])> {
-    cells
-        .iter()
-        .map(|&c| {
-            let idx = unpack(c);
-            let values = CORNER_OFFSETS
-                .map(|o| field.vertex_value(idx + UVec3::from(o.map(u32::from))).unwrap_or(0.0));
-            (c, values)
-        })
-        .collect()
+    cells.iter().map(|&c| (c, corner_values(field, c))).collect()
 }
 
 /// Packed key of a vertex given as two words, low first.
