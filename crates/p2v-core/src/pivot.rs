@@ -21,6 +21,7 @@
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use smallvec::SmallVec;
 
 use crate::active::ActiveVoxels;
 use crate::closest::PreparedTriangles;
@@ -347,16 +348,24 @@ pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(D
         if n == DVec3::ZERO {
             continue;
         }
-        let poly = clip_to_box(&corners, lo + inset, lo + (h - inset));
+        // Most triangles of a fine mesh lie wholly inside a coarse voxel: no clipping then.
+        let (box_lo, box_hi) = (lo + inset, lo + (h - inset));
+        let clipped;
+        let poly: &[DVec3] = if within(&corners, box_lo, box_hi) {
+            &corners
+        } else {
+            clipped = clip_to_box(&corners, box_lo, box_hi);
+            &clipped
+        };
         let Some(first) = poly.first() else {
             continue;
         };
-        whole.add(&poly, n);
+        whole.add(poly, n);
         let (min, max) = poly.iter().fold((*first, *first), |(a, b), &p| (a.min(p), b.max(p)));
         if min.cmpge(core_lo).all() && max.cmple(core_hi).all() {
-            core.add(&poly, n);
+            core.add(poly, n);
         } else if min.cmple(core_hi).all() && max.cmpge(core_lo).all() {
-            core.add(&clip_to_box(&poly, core_lo, core_hi), n);
+            core.add(&clip_to_box(poly, core_lo, core_hi), n);
         }
     }
     let w = PATCH_RIM_WEIGHT;
@@ -391,17 +400,27 @@ impl Moments {
     }
 }
 
+/// Whether every point of `poly` lies in the box `[lo, hi]`.
+fn within(poly: &[DVec3], lo: DVec3, hi: DVec3) -> bool {
+    poly.iter().all(|p| p.cmpge(lo).all() && p.cmple(hi).all())
+}
+
+/// A convex polygon of [`clip_to_box`], on the stack up to 16 vertices (it is made per triangle
+/// and voxel): a triangle clipped to a box has at most 3 + 6, that polygon clipped to a second
+/// box 9 + 6, unless rounding makes it a little concave.
+type Polygon = SmallVec<[DVec3; 16]>;
+
 /// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
-/// half-space at a time).
-fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Vec<DVec3> {
-    let mut cur: Vec<DVec3> = poly.to_vec();
+/// half-space at a time; a half-space holding every vertex is skipped, which changes nothing).
+fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
+    let mut cur: Polygon = poly.iter().copied().collect();
     for axis in 0..3 {
         for (bound, keep_below) in [(lo[axis], false), (hi[axis], true)] {
-            if cur.is_empty() {
-                return cur;
-            }
             let inside = |p: DVec3| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
-            let mut next = Vec::with_capacity(cur.len() + 1);
+            if cur.iter().all(|&p| inside(p)) {
+                continue;
+            }
+            let mut next = Polygon::new();
             for i in 0..cur.len() {
                 let (a, b) = (cur[i], cur[(i + 1) % cur.len()]);
                 let (ia, ib) = (inside(a), inside(b));
@@ -412,6 +431,9 @@ fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Vec<DVec3> {
                     let t = (bound - a[axis]) / (b[axis] - a[axis]);
                     next.push(a + t * (b - a));
                 }
+            }
+            if next.is_empty() {
+                return next;
             }
             cur = next;
         }
@@ -587,5 +609,52 @@ mod tests {
             let decoded = f64::from(s) * (c - p).normalize();
             assert!((decoded - n_out).length() < 1e-12);
         }
+    }
+
+    fn area(poly: &[DVec3]) -> f64 {
+        let mut m = Moments::default();
+        m.add(poly, DVec3::Z);
+        m.area
+    }
+
+    /// The 27 boxes of a 3×3×3 grid partition the space around a triangle: its clipped pieces
+    /// lie in their boxes and their areas add up to the triangle's.
+    #[test]
+    fn clipped_pieces_of_a_triangle_stay_in_their_boxes_and_add_up_to_it() {
+        const WALLS: [f64; 4] = [-9.0, 1.0, 2.0, 9.0];
+        let tris = [
+            [DVec3::new(0.1, 0.2, 0.3), DVec3::new(2.7, 0.9, 1.4), DVec3::new(1.2, 2.8, 2.5)],
+            [DVec3::new(1.2, 1.3, 1.1), DVec3::new(1.8, 1.4, 1.6), DVec3::new(1.5, 1.9, 1.2)],
+            [DVec3::new(-0.5, 1.5, 1.5), DVec3::new(3.5, 1.5, 1.5), DVec3::new(1.5, 3.5, 1.5)],
+        ];
+        for tri in tris {
+            let mut sum = 0.0;
+            for b in 0..27 {
+                let cell = [b / 9, b / 3 % 3, b % 3];
+                let lo = DVec3::from_array(cell.map(|i| WALLS[i]));
+                let hi = DVec3::from_array(cell.map(|i| WALLS[i + 1]));
+                let piece = clip_to_box(&tri, lo, hi);
+                let eps = 1e-12;
+                assert!(piece.iter().all(|p| p.cmpge(lo - eps).all() && p.cmple(hi + eps).all()));
+                sum += area(&piece);
+            }
+            assert!((sum - area(&tri)).abs() < 1e-12 * area(&tri), "{sum} vs {}", area(&tri));
+        }
+    }
+
+    /// Triangles of one plane give that plane back, whatever the box cuts off.
+    #[test]
+    fn a_planar_patch_gives_its_plane() {
+        let n = DVec3::new(1.0, 2.0, 2.0) / 3.0;
+        let (u, v) = n.any_orthonormal_pair();
+        let origin = DVec3::splat(0.5);
+        let at = |a: f64, b: f64| (origin + a * u + b * v).as_vec3();
+        let positions = vec![at(-0.9, -0.9), at(0.9, -0.8), at(0.8, 0.9), at(-0.8, 0.7)];
+        let mesh = TriMesh::new(positions, vec![[0, 1, 2], [0, 2, 3]]).expect("mesh");
+        let (q, m) = patch_plane(&mesh, &[0, 1], DVec3::splat(0.3), 0.4).expect("a plane");
+        let q0 = mesh.positions[0].as_dvec3();
+        assert!((m - n).length() < 1e-6, "{m} vs {n}");
+        assert!((q - q0).dot(n).abs() < 1e-6);
+        assert!(q.cmpgt(DVec3::splat(0.3)).all() && q.cmplt(DVec3::splat(0.7)).all());
     }
 }

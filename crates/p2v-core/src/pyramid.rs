@@ -230,11 +230,25 @@ impl BlockMap {
                 if beside { NEAR } else { 0 }
             })
             .collect();
+        // Tables instead of integer divisions: the test runs for every voxel that a triangle's
+        // bounding box touches, which costs more than the overlap tests it saves. Per grid
+        // coordinate: its block, and the first and last block within one voxel of it.
         let per = res / self.blocks;
-        move |v| match class[self.index(v / per)] {
-            0 => false,
-            NEAR => self.near_level(v, res, level),
-            _ => true,
+        let top = self.blocks - 1;
+        let block: Vec<[u32; 3]> = (0..res)
+            .map(|c| [c / per, c.saturating_sub(1) / per, ((c + 1) / per).min(top)])
+            .collect();
+        move |v| {
+            let [x, y, z] = [v.x, v.y, v.z].map(|c| block[c as usize]);
+            match class[self.index(UVec3::new(x[0], y[0], z[0]))] {
+                0 => false,
+                NEAR => (x[1]..=x[2]).any(|i| {
+                    (y[1]..=y[2]).any(|j| {
+                        (z[1]..=z[2]).any(|k| self.level(UVec3::new(i, j, k)) == Some(level))
+                    })
+                }),
+                _ => true,
+            }
         }
     }
 
