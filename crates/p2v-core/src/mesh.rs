@@ -214,31 +214,52 @@ impl TriMesh {
             .sum()
     }
 
-    /// Edge-based topology counts. Cost `O(T log T)`.
+    /// Edge-based topology counts. Cost `O(T + V)`: half-edges are bucketed by their lower
+    /// vertex (a counting sort) and only each vertex's few are sorted, which on a decoded mesh
+    /// of millions of triangles is several times faster than sorting them all.
     pub fn topology(&self) -> Topology {
-        // Each directed half-edge as (undirected key, direction, triangle).
-        let mut half: Vec<(u64, bool, u32)> = Vec::with_capacity(self.triangles.len() * 3);
-        for (ti, t) in self.triangles.iter().enumerate() {
+        let undirected = |t: &[u32; 3], e: usize| {
+            let (a, b) = (t[e], t[(e + 1) % 3]);
+            (a.min(b), a.max(b), a < b)
+        };
+        let mut start = vec![0u32; self.positions.len() + 1];
+        for t in &self.triangles {
             for e in 0..3 {
-                let (a, b) = (t[e], t[(e + 1) % 3]);
-                let forward = a < b;
-                let (lo, hi) = if forward { (a, b) } else { (b, a) };
-                half.push(((u64::from(lo) << 32) | u64::from(hi), forward, ti as u32));
+                start[undirected(t, e).0 as usize + 1] += 1;
             }
         }
-        half.par_sort_unstable();
+        for v in 1..start.len() {
+            start[v] += start[v - 1];
+        }
+        // Each directed half-edge as (upper vertex, direction, triangle), in its lower vertex's
+        // bucket: sorted, the buckets give the half-edges of every edge together, in the same
+        // order as one sort of (edge, direction, triangle).
+        let mut half = vec![(0u32, false, 0u32); 3 * self.triangles.len()];
+        let mut next = start.clone();
+        for (ti, t) in self.triangles.iter().enumerate() {
+            for e in 0..3 {
+                let (lo, hi, forward) = undirected(t, e);
+                let slot = &mut next[lo as usize];
+                half[*slot as usize] = (hi, forward, ti as u32);
+                *slot += 1;
+            }
+        }
         let mut topo = Topology { triangles: self.triangles.len(), ..Topology::default() };
         let mut uf = UnionFind::new(self.triangles.len());
-        for group in half.chunk_by(|x, y| x.0 == y.0) {
-            topo.edges += 1;
-            match group.len() {
-                1 => topo.boundary_edges += 1,
-                2 if group[0].1 == group[1].1 => topo.misoriented_edges += 1,
-                2 => {}
-                _ => topo.non_manifold_edges += 1,
-            }
-            for h in &group[1..] {
-                uf.union(group[0].2, h.2);
+        for w in start.windows(2) {
+            let bucket = &mut half[w[0] as usize..w[1] as usize];
+            bucket.sort_unstable();
+            for group in bucket.chunk_by(|x, y| x.0 == y.0) {
+                topo.edges += 1;
+                match group.len() {
+                    1 => topo.boundary_edges += 1,
+                    2 if group[0].1 == group[1].1 => topo.misoriented_edges += 1,
+                    2 => {}
+                    _ => topo.non_manifold_edges += 1,
+                }
+                for h in &group[1..] {
+                    uf.union(group[0].2, h.2);
+                }
             }
         }
         let mut used = vec![false; self.positions.len()];
@@ -310,6 +331,67 @@ mod tests {
         assert!(topo.is_watertight());
         assert_eq!((topo.misoriented_edges, topo.components, topo.euler), (0, 1, 2));
         assert!((cube().signed_volume() - 1.0).abs() < 1e-12);
+    }
+
+    /// Random triangles over a few vertices (open, non-manifold and misoriented edges, several
+    /// components) against counts taken edge by edge from a map and components by search.
+    #[test]
+    fn topology_matches_a_brute_force_count() {
+        use rand::{Rng, SeedableRng};
+        use std::collections::BTreeMap;
+        /// A half-edge's direction and triangle.
+        type Side = (bool, usize);
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        for n in [4u32, 12, 40] {
+            let triangles: Vec<[u32; 3]> = (0..2 * n)
+                .map(|_| {
+                    loop {
+                        let t = [0; 3].map(|_| rng.random_range(0..n));
+                        if t[0] != t[1] && t[1] != t[2] && t[0] != t[2] {
+                            break t;
+                        }
+                    }
+                })
+                .collect();
+            let mesh = TriMesh { positions: vec![Vec3::ZERO; n as usize + 2], triangles };
+            let mut edges: BTreeMap<(u32, u32), Vec<Side>> = BTreeMap::new();
+            for (ti, t) in mesh.triangles.iter().enumerate() {
+                for e in 0..3 {
+                    let (a, b) = (t[e], t[(e + 1) % 3]);
+                    edges.entry((a.min(b), a.max(b))).or_default().push((a < b, ti));
+                }
+            }
+            let mut seen = vec![false; mesh.triangles.len()];
+            let mut components = 0;
+            for first in 0..mesh.triangles.len() {
+                if seen[first] {
+                    continue;
+                }
+                components += 1;
+                let mut stack = vec![first];
+                seen[first] = true;
+                while let Some(t) = stack.pop() {
+                    for side in edges.values().filter(|s| s.iter().any(|h| h.1 == t)) {
+                        for &(_, u) in side {
+                            if !std::mem::replace(&mut seen[u], true) {
+                                stack.push(u);
+                            }
+                        }
+                    }
+                }
+            }
+            let count = |f: fn(&[Side]) -> bool| edges.values().filter(|s| f(s)).count();
+            let topo = mesh.topology();
+            assert_eq!(topo.edges, edges.len());
+            assert_eq!(topo.boundary_edges, count(|s| s.len() == 1));
+            assert_eq!(topo.non_manifold_edges, count(|s| s.len() > 2));
+            assert_eq!(topo.misoriented_edges, count(|s| s.len() == 2 && s[0].0 == s[1].0));
+            assert_eq!(topo.components, components);
+            assert_eq!(
+                topo.vertices,
+                mesh.triangles.iter().flatten().collect::<std::collections::BTreeSet<_>>().len()
+            );
+        }
     }
 
     #[test]
