@@ -6,7 +6,7 @@ use anyhow::Context;
 use p2v_core::pipeline::DecodeOptions;
 use p2v_core::{TokenSet, io};
 
-use super::{DecodeArgs, check_decodable, check_mesh_output, open_decoder, report_mesh};
+use super::{DecodeArgs, check_decodable, check_mesh_output, mesh_summary, open_decoder};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -47,6 +47,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     stages
         .run("write", || io::write_mesh(&decoded.mesh, &args.output))
         .with_context(|| format!("cannot write {}", args.output.display()))?;
+    let mesh = stages.run("check", || mesh_summary(&decoded.mesh));
     progress.finish();
 
     let mut report = Report::default();
@@ -56,7 +57,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("decode_res", decoded.res);
     report.set("device", decoder.device());
     report.set("field", decoded.field);
-    report_mesh(&mut report, "mesh", &decoded.mesh);
+    report.set("mesh", mesh);
     report.timings("timings", &stages.times);
     report.print(global);
     Ok(())

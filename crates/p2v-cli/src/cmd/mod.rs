@@ -349,21 +349,24 @@ pub fn check_mesh_output(path: &Path) -> anyhow::Result<()> {
 
 /// Adds a mesh's size and topology to `report` under `key`.
 pub fn report_mesh(report: &mut Report, key: &str, mesh: &TriMesh) {
+    report.set(key, mesh_summary(mesh));
+}
+
+/// A mesh's size, topology and bounds, as [`report_mesh`] reports them. On a decoded mesh of
+/// millions of triangles this takes a visible share of the run, so callers time it as a stage.
+pub fn mesh_summary(mesh: &TriMesh) -> serde_json::Value {
     let topo = mesh.topology();
     let (lo, hi) = mesh.bounds();
-    report.set(
-        key,
-        serde_json::json!({
-            "vertices": mesh.positions.len(),
-            "triangles": mesh.triangles.len(),
-            "watertight": topo.is_watertight(),
-            "boundary_edges": topo.boundary_edges,
-            "non_manifold_edges": topo.non_manifold_edges,
-            "misoriented_edges": topo.misoriented_edges,
-            "components": topo.components,
-            "euler": topo.euler,
-            "bounds_min": lo.to_array(),
-            "bounds_max": hi.to_array(),
-        }),
-    );
+    serde_json::json!({
+        "vertices": mesh.positions.len(),
+        "triangles": mesh.triangles.len(),
+        "watertight": topo.is_watertight(),
+        "boundary_edges": topo.boundary_edges,
+        "non_manifold_edges": topo.non_manifold_edges,
+        "misoriented_edges": topo.misoriented_edges,
+        "components": topo.components,
+        "euler": topo.euler,
+        "bounds_min": lo.to_array(),
+        "bounds_max": hi.to_array(),
+    })
 }

@@ -11,8 +11,8 @@ use p2v_core::token::SourceInfo;
 use p2v_core::{TokenSet, TriMesh};
 
 use super::{
-    DecodeArgs, EncodeArgs, check_decodable, check_mesh_output, load_mesh, open_decoder,
-    report_mesh,
+    DecodeArgs, EncodeArgs, check_decodable, check_mesh_output, load_mesh, mesh_summary,
+    open_decoder, report_mesh,
 };
 use crate::Global;
 use crate::report::{Progress, Report};
@@ -77,6 +77,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let mut checks = progress.stages();
     let quality = checks
         .run("p2s", || point_to_surface(&mesh, &decoded.mesh, &encoded.tokens, dopts.normalized))?;
+    let decoded_mesh = checks.run("topology", || mesh_summary(&decoded.mesh));
     progress.finish();
 
     let mut report = Report::default();
@@ -89,7 +90,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("pivots_moved", encoded.pivot_stats);
     report.set("device", decoder.device());
     report.set("field", decoded.field);
-    report_mesh(&mut report, "decoded_mesh", &decoded.mesh);
+    report.set("decoded_mesh", decoded_mesh);
     report.set("p2s_x1e3", quality);
     if let Some(out) = &args.output {
         report.set("output", out.display().to_string());
