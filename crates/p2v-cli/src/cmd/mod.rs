@@ -353,7 +353,8 @@ pub fn report_mesh(report: &mut Report, key: &str, mesh: &TriMesh) {
 }
 
 /// A mesh's size, topology and bounds, as [`report_mesh`] reports them. On a decoded mesh of
-/// millions of triangles this takes a visible share of the run, so callers time it as a stage.
+/// millions of triangles this takes a visible share of the run, so `decode` and `roundtrip`
+/// time it as a stage.
 pub fn mesh_summary(mesh: &TriMesh) -> serde_json::Value {
     let topo = mesh.topology();
     let (lo, hi) = mesh.bounds();
