@@ -612,19 +612,13 @@ pub fn close_cracks(
         return;
     }
 
-    *field = insert_cells(field, &growth.cells, |_| false, |v| growth_value(&growth, v));
+    *field = insert_cells(field, &growth.cells, |v| growth_value(&growth, v));
 }
 
-/// `field` with the cells `extra` (ascending keys, none of them in `field`) added, covered
-/// where `covered` says so; the vertices it brings are valued by `value`, the others keep
-/// theirs. Linear merges of the sorted cells and vertices, `O(C + V)`, without the corner
+/// `field` with the uncovered cells `extra` (ascending keys, none of them in `field`) added;
+/// the vertices they bring are valued by `value`, the others keep theirs. Linear merges of the sorted cells and vertices, `O(C + V)`, without the corner
 /// table's 8-way merge.
-fn insert_cells(
-    field: &Field,
-    extra: &[u64],
-    covered: impl Fn(u64) -> bool,
-    value: impl Fn(u64) -> f32,
-) -> Field {
+fn insert_cells(field: &Field, extra: &[u64], value: impl Fn(u64) -> f32) -> Field {
     let grid = field.grid;
     let corner_keys =
         |k: u64| CORNER_OFFSETS.map(|o| pack(unpack(k) + UVec3::from(o.map(u32::from))));
@@ -665,7 +659,7 @@ fn insert_cells(
     for (c, &key) in field.cells.iter().enumerate() {
         while let Some(&k) = next.next_if(|&&k| k < key) {
             cells.push(k);
-            cell_covered.push(covered(k));
+            cell_covered.push(false);
             cell_vertices.push(corners_of(k));
         }
         cells.push(key);
@@ -674,7 +668,7 @@ fn insert_cells(
     }
     for &k in next {
         cells.push(k);
-        cell_covered.push(covered(k));
+        cell_covered.push(false);
         cell_vertices.push(corners_of(k));
     }
     Field {
