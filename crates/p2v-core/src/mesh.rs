@@ -18,6 +18,18 @@ pub struct TriMesh {
     pub triangles: Vec<[u32; 3]>,
 }
 
+/// One side of an edge of a [`TriMesh`]: slot `slot` of triangle `triangle`, the edge from its
+/// corner `slot` to the next, whose higher vertex index is `upper` ([`TriMesh::for_each_edge`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub struct HalfEdge {
+    /// The higher of the edge's two vertex indices.
+    pub upper: u32,
+    /// The triangle.
+    pub triangle: u32,
+    /// The triangle's edge: from its corner `slot` to corner `slot + 1` (mod 3).
+    pub slot: u8,
+}
+
 /// What [`TriMesh::clean`] changed. Best value of every field: 0.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct CleanReport {
@@ -214,54 +226,60 @@ impl TriMesh {
             .sum()
     }
 
-    /// Edge-based topology counts. Cost `O(T + V)`: half-edges are bucketed by their lower
-    /// vertex (a counting sort) and only each vertex's few are sorted, which on a decoded mesh
-    /// of millions of triangles is several times faster than sorting them all.
-    pub fn topology(&self) -> Topology {
-        let undirected = |t: &[u32; 3], e: usize| {
-            let (a, b) = (t[e], t[(e + 1) % 3]);
-            (a.min(b), a.max(b), a < b)
-        };
+    /// Calls `f` once per undirected edge with its half-edges, in triangle order (then slot).
+    /// Cost `O(T + V)`: half-edges are bucketed by their lower vertex (a counting sort) and only
+    /// each vertex's few are sorted, which on a decoded mesh of millions of triangles is several
+    /// times faster than sorting them all.
+    pub fn for_each_edge(&self, mut f: impl FnMut(&[HalfEdge])) {
+        let lower = |t: &[u32; 3], e: usize| t[e].min(t[(e + 1) % 3]);
         let mut start = vec![0u32; self.positions.len() + 1];
         for t in &self.triangles {
             for e in 0..3 {
-                start[undirected(t, e).0 as usize + 1] += 1;
+                start[lower(t, e) as usize + 1] += 1;
             }
         }
         for v in 1..start.len() {
             start[v] += start[v - 1];
         }
-        // Each directed half-edge as (upper vertex, direction, triangle), in its lower vertex's
-        // bucket: sorted, the buckets give the half-edges of every edge together, in the same
-        // order as one sort of (edge, direction, triangle).
-        let mut half = vec![(0u32, false, 0u32); 3 * self.triangles.len()];
+        let empty = HalfEdge { upper: 0, triangle: 0, slot: 0 };
+        let mut half = vec![empty; 3 * self.triangles.len()];
         let mut next = start.clone();
         for (ti, t) in self.triangles.iter().enumerate() {
             for e in 0..3 {
-                let (lo, hi, forward) = undirected(t, e);
-                let slot = &mut next[lo as usize];
-                half[*slot as usize] = (hi, forward, ti as u32);
-                *slot += 1;
+                let i = &mut next[lower(t, e) as usize];
+                let upper = t[e].max(t[(e + 1) % 3]);
+                half[*i as usize] = HalfEdge { upper, triangle: ti as u32, slot: e as u8 };
+                *i += 1;
             }
         }
-        let mut topo = Topology { triangles: self.triangles.len(), ..Topology::default() };
-        let mut uf = UnionFind::new(self.triangles.len());
         for w in start.windows(2) {
             let bucket = &mut half[w[0] as usize..w[1] as usize];
             bucket.sort_unstable();
-            for group in bucket.chunk_by(|x, y| x.0 == y.0) {
-                topo.edges += 1;
-                match group.len() {
-                    1 => topo.boundary_edges += 1,
-                    2 if group[0].1 == group[1].1 => topo.misoriented_edges += 1,
-                    2 => {}
-                    _ => topo.non_manifold_edges += 1,
-                }
-                for h in &group[1..] {
-                    uf.union(group[0].2, h.2);
-                }
+            for edge in bucket.chunk_by(|x, y| x.upper == y.upper) {
+                f(edge);
             }
         }
+    }
+
+    /// Edge-based topology counts. Cost `O(T + V)` ([`for_each_edge`](Self::for_each_edge)).
+    pub fn topology(&self) -> Topology {
+        let mut topo = Topology { triangles: self.triangles.len(), ..Topology::default() };
+        let mut uf = UnionFind::new(self.triangles.len());
+        // A half-edge runs from its lower vertex to its upper one, or back.
+        let forward =
+            |h: &HalfEdge| self.triangles[h.triangle as usize][usize::from(h.slot)] != h.upper;
+        self.for_each_edge(|edge| {
+            topo.edges += 1;
+            match edge.len() {
+                1 => topo.boundary_edges += 1,
+                2 if forward(&edge[0]) == forward(&edge[1]) => topo.misoriented_edges += 1,
+                2 => {}
+                _ => topo.non_manifold_edges += 1,
+            }
+            for h in &edge[1..] {
+                uf.union(edge[0].triangle, h.triangle);
+            }
+        });
         let mut used = vec![false; self.positions.len()];
         for t in &self.triangles {
             for &i in t {

@@ -83,22 +83,6 @@ impl Pseudonormals {
             }
         }
 
-        // Half-edges as (undirected key, triangle, edge slot); sorting groups each edge's faces
-        // in triangle order, so the sums (and the result) do not depend on anything else.
-        let mut half: Vec<(u64, u32, u8)> = mesh
-            .triangles
-            .par_iter()
-            .enumerate()
-            .flat_map_iter(|(t, tri)| {
-                (0..3u8).map(move |e| {
-                    let (a, b) = (tri[e as usize], tri[(e as usize + 1) % 3]);
-                    let (lo, hi) = (a.min(b), a.max(b));
-                    ((u64::from(lo) << 32) | u64::from(hi), t as u32, e)
-                })
-            })
-            .collect();
-        half.par_sort_unstable();
-
         let mut tris: Vec<TriangleNormals> = (0..mesh.triangles.len())
             .into_par_iter()
             .map(|t| TriangleNormals {
@@ -108,13 +92,14 @@ impl Pseudonormals {
                     .map(|v| at_vertex[v as usize].normalize_or_zero().as_vec3()),
             })
             .collect();
-        for group in half.chunk_by(|x, y| x.0 == y.0) {
-            let sum: DVec3 = group.iter().map(|&(_, t, _)| faces[t as usize]).sum();
+        // Each edge's faces in triangle order, so the sums do not depend on anything else.
+        mesh.for_each_edge(|edge| {
+            let sum: DVec3 = edge.iter().map(|h| faces[h.triangle as usize]).sum();
             let n = sum.normalize_or_zero().as_vec3();
-            for &(_, t, e) in group {
-                tris[t as usize].edges[e as usize] = n;
+            for h in edge {
+                tris[h.triangle as usize].edges[usize::from(h.slot)] = n;
             }
-        }
+        });
         Pseudonormals { tris }
     }
 
