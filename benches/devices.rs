@@ -22,7 +22,7 @@ use std::time::Duration;
 use criterion::{BenchmarkId, Criterion, SamplingMode};
 use p2v_benches::mesh_name;
 use p2v_core::TokenSet;
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, StageTime, Stages, encode};
+use p2v_core::{DecodeOptions, EncodeOptions, Preset, StageTime, Stages, encode::encode_with};
 use p2v_gpu::{AdapterKinds, Decoder, Gpu};
 use p2v_tests::load;
 
@@ -86,7 +86,8 @@ fn main() {
     let mut table = Vec::new();
     for res in resolutions() {
         let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
-        let tokens = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
+        let tokens =
+            encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
         let mut medians = Vec::new();
         for (device, decoder) in &decoders {
             let runs = Runs { decoder, tokens: &tokens, runs: RefCell::new(Vec::new()) };

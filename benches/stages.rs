@@ -6,22 +6,24 @@
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use p2v_benches::mesh_name;
-use p2v_core::active::ActiveVoxels;
-use p2v_core::closest::MeshBvh;
-use p2v_core::crossing::{TokenGrid, crossing_cells};
-use p2v_core::diagnostics::{DiagnosticOptions, ambiguity};
-use p2v_core::field::{FieldOptions, crossing_field, vertex_field};
-use p2v_core::grid::Grid;
-use p2v_core::lift::{lift, lift_tokens};
-use p2v_core::mc::sparse_mc;
-use p2v_core::metrics::{MetricOptions, compare_meshes};
-use p2v_core::normalize::{DEFAULT_MARGIN, Normalization};
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
-use p2v_core::pivot::{MeshQueries, PivotOptions, PlaneRule, compute_pivots};
-use p2v_core::pyramid::{
+use p2v_core::decode::crossing::{TokenGrid, crossing_cells};
+use p2v_core::decode::field::{FieldOptions, crossing_field, vertex_field};
+use p2v_core::decode::lift::{lift, lift_tokens};
+use p2v_core::decode::mc::sparse_mc;
+use p2v_core::encode::pivot::{MeshQueries, PivotOptions, PlaneRule, compute_pivots};
+use p2v_core::encode::pyramid::{
     PyramidOptions, active_blocks, error_scores, paper_scores, pivots_in_blocks, score_samples,
 };
-use p2v_core::sign::Pseudonormals;
+use p2v_core::encode::sign::Pseudonormals;
+use p2v_core::eval::diagnostics::{DiagnosticOptions, ambiguity};
+use p2v_core::eval::metrics::{MetricOptions, compare_meshes};
+use p2v_core::geom::active::ActiveVoxels;
+use p2v_core::geom::closest::MeshBvh;
+use p2v_core::geom::grid::Grid;
+use p2v_core::geom::normalize::{DEFAULT_MARGIN, Normalization};
+use p2v_core::{
+    DecodeOptions, EncodeOptions, Preset, Stages, decode::decode_with, encode::encode_with,
+};
 use p2v_tests::load;
 
 fn stages(c: &mut Criterion) {
@@ -43,7 +45,7 @@ fn stages(c: &mut Criterion) {
         });
         let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
         g.bench_with_input(BenchmarkId::new("total", res), &opts, |b, opts| {
-            b.iter(|| encode(&mesh, opts, None, &mut Stages::default()).expect("encode"))
+            b.iter(|| encode_with(&mesh, opts, None, &mut Stages::default()).expect("encode"))
         });
     }
     g.finish();
@@ -52,7 +54,8 @@ fn stages(c: &mut Criterion) {
     g.sample_size(10);
     for res in [256u32, 512] {
         let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
-        let tokens = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
+        let tokens =
+            encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
         let grid = Grid::new(res).expect("grid");
         g.bench_with_input(BenchmarkId::new("lift", res), &tokens, |b, t| {
             b.iter(|| lift(t, grid).expect("lift"))
@@ -66,7 +69,9 @@ fn stages(c: &mut Criterion) {
             b.iter(|| sparse_mc(f))
         });
         g.bench_with_input(BenchmarkId::new("total", res), &tokens, |b, t| {
-            b.iter(|| decode(t, &DecodeOptions::default(), &mut Stages::default()).expect("decode"))
+            b.iter(|| {
+                decode_with(t, &DecodeOptions::default(), &mut Stages::default()).expect("decode")
+            })
         });
     }
     g.finish();
@@ -83,7 +88,7 @@ fn pyramid(c: &mut Criterion) {
         preset: "pyramid-512".parse().expect("preset"),
         ..EncodeOptions::default()
     };
-    let encoded = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode");
+    let encoded = encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode");
     let map = encoded.tokens.block_map.clone().expect("a pyramid has a block map");
     let mut g = c.benchmark_group(format!("pyramid-512/{name}"));
     g.sample_size(10);
@@ -120,7 +125,7 @@ fn pyramid(c: &mut Criterion) {
         });
     }
     g.bench_function("encode_total", |b| {
-        b.iter(|| encode(&mesh, &opts, None, &mut Stages::default()).expect("encode"))
+        b.iter(|| encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode"))
     });
     // The decoder's stages (the crossing decode), and lifting every covered cell beside them.
     let tokens = encoded.tokens;
@@ -150,7 +155,7 @@ fn pyramid(c: &mut Criterion) {
     });
     g.bench_function("decode_total", |b| {
         b.iter(|| {
-            decode(&tokens, &DecodeOptions::default(), &mut Stages::default()).expect("decode")
+            decode_with(&tokens, &DecodeOptions::default(), &mut Stages::default()).expect("decode")
         })
     });
     g.finish();
@@ -163,9 +168,9 @@ fn evaluation(c: &mut Criterion) {
     let mesh = load(&name);
     let unit = Normalization::fit(&mesh, DEFAULT_MARGIN).expect("fit").apply(&mesh);
     let opts = EncodeOptions { preset: Preset::Pivot { res: 256 }, ..EncodeOptions::default() };
-    let tokens = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
+    let tokens = encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens;
     let dopts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
-    let decoded = decode(&tokens, &dopts, &mut Stages::default()).expect("decode").mesh;
+    let decoded = decode_with(&tokens, &dopts, &mut Stages::default()).expect("decode").mesh;
     let mut g = c.benchmark_group(format!("evaluate/{name}"));
     g.sample_size(10);
     let metrics = MetricOptions::default();

@@ -1,10 +1,10 @@
 //! The per-voxel closest points found from the active voxels' own triangle lists equal the
 //! BVH's global query (same distance, same triangle).
 
-use p2v_core::active::ActiveVoxels;
-use p2v_core::closest::{MeshBvh, PreparedTriangles};
-use p2v_core::grid::{Grid, unpack};
-use p2v_core::normalize::{DEFAULT_MARGIN, Normalization};
+use p2v_core::geom::active::ActiveVoxels;
+use p2v_core::geom::closest::{MeshBvh, PreparedTriangles};
+use p2v_core::geom::grid::{Grid, unpack};
+use p2v_core::geom::normalize::{DEFAULT_MARGIN, Normalization};
 use p2v_tests::load;
 
 #[test]

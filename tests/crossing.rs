@@ -1,18 +1,19 @@
-//! The crossing decode (`p2v_core::crossing`) against lifting every covered cell: the same
+//! The crossing decode (`p2v_core::decode::crossing`) against lifting every covered cell: the same
 //! field where marching cubes reads it, the same statistics and the same mesh, to the bit, on
 //! pyramids (factors 4, 2 and 1 in one decode, CAD seams included; factors 6 and 3), and on
 //! uniform tokens lifted to a finer grid, under every crack rule and averaging.
 
-use p2v_core::crossing::{TokenGrid, crossing_cells};
-use p2v_core::field::{
+use p2v_core::decode::crossing::{TokenGrid, crossing_cells};
+use p2v_core::decode::cube::cell_case;
+use p2v_core::decode::field::{
     Averaging, CrackRule, FieldOptions, LiftedPlanes, Planes, average_field, crack_candidates,
     crossing_field, vertex_field,
 };
-use p2v_core::grid::{Grid, unpack};
-use p2v_core::lift::{LiftedCells, TokenPlane, lift_cells, lift_tokens};
-use p2v_core::mc::{cell_case, drop_unsupported, sparse_mc};
-use p2v_core::pipeline::{EncodeOptions, Preset, Stages, encode};
-use p2v_core::token::TokenSet;
+use p2v_core::decode::lift::{LiftedCells, TokenPlane, lift_cells, lift_tokens};
+use p2v_core::decode::mc::{drop_unsupported, sparse_mc};
+use p2v_core::format::TokenSet;
+use p2v_core::geom::grid::{Grid, unpack};
+use p2v_core::{EncodeOptions, Preset, Stages, encode::encode_with};
 use p2v_tests::load;
 
 /// Every case: mesh, preset and decode resolution. The last one has factors 6 and 3 in
@@ -42,7 +43,7 @@ impl Case {
         let what = format!("{name} {} at {res}", preset.name());
         let opts = EncodeOptions { preset, ..EncodeOptions::default() };
         let tokens =
-            encode(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens;
+            encode_with(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens;
         let grid = Grid::new(res).expect("grid");
         let planes = lift_tokens(&tokens, grid).expect("planes");
         let lifted = lift_cells(&planes, grid).expect("lift");

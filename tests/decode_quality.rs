@@ -1,14 +1,16 @@
 //! The decoder on the real watertight meshes: closed output, the topology of the exact-SDF
 //! decode of the same cells, and a point-to-surface error within a named factor of it.
 
-use p2v_core::active::ActiveVoxels;
-use p2v_core::closest::MeshBvh;
-use p2v_core::grid::Grid;
-use p2v_core::grid_sdf::grid_sdf_mesh;
-use p2v_core::metrics::{p2s_to_mesh, sample_surface};
-use p2v_core::normalize::Normalization;
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
-use p2v_core::winding::WindingTree;
+use p2v_core::eval::grid_sdf::grid_sdf_mesh;
+use p2v_core::eval::metrics::{p2s_to_mesh, sample_surface};
+use p2v_core::geom::active::ActiveVoxels;
+use p2v_core::geom::closest::MeshBvh;
+use p2v_core::geom::grid::Grid;
+use p2v_core::geom::normalize::Normalization;
+use p2v_core::geom::winding::WindingTree;
+use p2v_core::{
+    DecodeOptions, EncodeOptions, Preset, Stages, decode::decode_with, encode::encode_with,
+};
 use p2v_tests::{WATERTIGHT, load, p2s};
 use rayon::prelude::*;
 
@@ -46,9 +48,10 @@ fn check_resolution(res: u32) {
         .map(|&name| {
             let mesh = load(name);
             let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
-            let encoded = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode");
+            let encoded = encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode");
             let dopts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
-            let decoded = decode(&encoded.tokens, &dopts, &mut Stages::default()).expect("decode");
+            let decoded =
+                decode_with(&encoded.tokens, &dopts, &mut Stages::default()).expect("decode");
 
             let unit = Normalization::fit(&mesh, opts.margin).expect("fit").apply(&mesh);
             let active = ActiveVoxels::find(&unit, Grid::new(res).expect("grid"));

@@ -4,10 +4,12 @@
 //! Without a Vulkan adapter these tests skip with a message, unless `P2V_REQUIRE_GPU=1`
 //! (CI), where they fail.
 
-use p2v_core::field::{CrackRule, FieldOptions, FieldStats, ZERO_SNAP, average_field};
-use p2v_core::grid::Grid;
-use p2v_core::lift::{lift, lift_tokens};
-use p2v_core::pipeline::{DecodeOptions, Decoded, EncodeOptions, Preset, Stages, decode, encode};
+use p2v_core::decode::field::{CrackRule, FieldOptions, FieldStats, ZERO_SNAP, average_field};
+use p2v_core::decode::lift::{lift, lift_tokens};
+use p2v_core::geom::grid::Grid;
+use p2v_core::{
+    DecodeOptions, Decoded, EncodeOptions, Preset, Stages, decode::decode_with, encode::encode_with,
+};
 use p2v_core::{TokenSet, TriMesh};
 use p2v_gpu::decode::{device_field, device_token_planes};
 use p2v_gpu::shaders::{PLANE_FACTOR, PLANE_MOVED, PLANE_UNCERTAIN, PLANE_VALID};
@@ -47,7 +49,7 @@ fn gpu() -> Option<Gpu> {
 fn tokens(name: &str, preset: &str) -> TokenSet {
     let preset = preset.parse::<Preset>().expect("preset");
     let opts = EncodeOptions { preset, ..EncodeOptions::default() };
-    encode(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens
+    encode_with(&load(name), &opts, None, &mut Stages::default()).expect("encode").tokens
 }
 
 /// The largest vertex distance (normalized units) when the meshes have the same vertices and
@@ -101,7 +103,7 @@ struct Agreement {
 /// Decodes `tokens` on both devices with `opts`; a description of any difference, else what
 /// they agree on.
 fn parity(gpu: &Gpu, tokens: &TokenSet, opts: &DecodeOptions) -> Result<Agreement, String> {
-    let cpu = decode(tokens, opts, &mut Stages::default()).map_err(|e| format!("cpu: {e}"))?;
+    let cpu = decode_with(tokens, opts, &mut Stages::default()).map_err(|e| format!("cpu: {e}"))?;
     let (g, stats): (Decoded, GpuStats) =
         p2v_gpu::decode::decode(gpu, tokens, opts, &mut Stages::default())
             .map_err(|e| format!("gpu: {e}"))?;
@@ -178,7 +180,7 @@ fn gpu_decode_options_match_cpu() {
             DecodeOptions {
                 normalized: true,
                 field: FieldOptions {
-                    averaging: p2v_core::field::Averaging::Plain,
+                    averaging: p2v_core::decode::field::Averaging::Plain,
                     ..FieldOptions::default()
                 },
                 ..base
@@ -261,7 +263,7 @@ fn gpu_decode_errors_match_cpu() {
         ),
     ];
     for (what, t, opts) in cases {
-        let cpu = decode(t, &opts, &mut Stages::default()).expect_err(what);
+        let cpu = decode_with(t, &opts, &mut Stages::default()).expect_err(what);
         let g = p2v_gpu::decode::decode(&gpu, t, &opts, &mut Stages::default()).expect_err(what);
         assert_eq!((cpu.kind(), cpu.to_string()), (g.kind(), g.to_string()), "{what}");
     }

@@ -3,24 +3,24 @@
 
 use std::path::PathBuf;
 
-use p2v_core::closest::MeshBvh;
-use p2v_core::metrics::{p2s_to_mesh, sample_surface};
+use p2v_core::eval::metrics::{p2s_to_mesh, sample_surface};
+use p2v_core::geom::closest::MeshBvh;
 use p2v_core::{TriMesh, io};
 
-/// The watertight meshes of `shared/meshes` (its MANIFEST).
+/// The watertight meshes of `tests/data/meshes` (its MANIFEST).
 pub const WATERTIGHT: [&str; 6] =
     ["spot.obj", "fandisk.obj", "rocker-arm.obj", "Duck.glb", "ADIS16480.STL", "igea.ply"];
 
-/// The folder of real test meshes: `$P2V_MESHES`, else `shared/meshes` beside the checkout.
+/// The folder of real test meshes: `$P2V_MESHES`, else the repository's `tests/data/meshes`.
 pub fn meshes_dir() -> PathBuf {
-    if let Some(dir) = std::env::var_os("P2V_MESHES") {
-        return PathBuf::from(dir);
-    }
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    root.ancestors()
-        .map(|a| a.join("shared/meshes"))
-        .find(|p| p.is_dir())
-        .unwrap_or_else(|| panic!("no shared/meshes above {}; set P2V_MESHES", root.display()))
+    std::env::var_os("P2V_MESHES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/meshes"))
+}
+
+/// The folder of the corpus of real files (`tests/data/corpus`, its MANIFEST.md).
+pub fn corpus_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/corpus")
 }
 
 /// Loads and cleans `name` from [`meshes_dir`].

@@ -1,4 +1,4 @@
-//! Integration tests of the library on the real meshes of `shared/meshes` (one test binary).
+//! Integration tests of the library on the real meshes of `tests/data` (one test binary).
 
 mod active_closest;
 mod crossing;

@@ -2,13 +2,15 @@
 //! ambiguity diagnostics flag nothing.
 
 use p2v_core::TriMesh;
-use p2v_core::active::ActiveVoxels;
-use p2v_core::closest::MeshBvh;
-use p2v_core::diagnostics::{AmbiguityStats, DiagnosticOptions, ambiguity};
+use p2v_core::encode::sign::Pseudonormals;
+use p2v_core::eval::diagnostics::{AmbiguityStats, DiagnosticOptions, ambiguity};
+use p2v_core::geom::active::ActiveVoxels;
+use p2v_core::geom::closest::MeshBvh;
+use p2v_core::geom::grid::{Grid, unpack};
 use p2v_core::glam::{DMat3, DVec3, Vec3};
-use p2v_core::grid::{Grid, unpack};
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
-use p2v_core::sign::Pseudonormals;
+use p2v_core::{
+    DecodeOptions, EncodeOptions, Preset, Stages, decode::decode_with, encode::encode_with,
+};
 
 /// Allowed distance of a decoded vertex from its cube face, relative to the cube's half size:
 /// f32 pivots near |p| = 0.5 carry ~6e-8 of rounding, which tilts each plane's normal by about
@@ -38,9 +40,9 @@ fn a_rotated_cube_decodes_with_its_faces_exact_away_from_edges() {
     let cube = rotated_cube(rot, 1.0);
     let res = 64;
     let opts = EncodeOptions { preset: Preset::Pivot { res }, ..EncodeOptions::default() };
-    let encoded = encode(&cube, &opts, None, &mut Stages::default()).expect("encode");
-    let decoded =
-        decode(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default()).expect("decode");
+    let encoded = encode_with(&cube, &opts, None, &mut Stages::default()).expect("encode");
+    let decoded = decode_with(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default())
+        .expect("decode");
     assert!(decoded.mesh.topology().is_watertight());
 
     let voxel = 1.0 / (f64::from(res) * encoded.tokens.meta.normalization.scale);

@@ -4,9 +4,11 @@
 //! `pivot-256` at the same budget (printed with the paper's score and `pivot-256` lifted to 512).
 
 use p2v_core::TriMesh;
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
-use p2v_core::pyramid::{PyramidOptions, Score};
-use p2v_core::token::TokenSet;
+use p2v_core::encode::pyramid::{PyramidOptions, Score};
+use p2v_core::format::TokenSet;
+use p2v_core::{
+    DecodeOptions, EncodeOptions, Preset, Stages, decode::decode_with, encode::encode_with,
+};
 use p2v_tests::{WATERTIGHT, load, p2s};
 use rayon::prelude::*;
 
@@ -16,7 +18,7 @@ const P2S_SAMPLES: usize = 20_000;
 const TOKEN_SHARE: f64 = 0.2;
 /// The default pyramid's p2s must be below pivot-256's (its own resolution) on every mesh but
 /// these, whose measured ratio the test guards instead while a gap is open. None since the
-/// coarse planes are refined for the decoder's lifting (`p2v_core::refine`): rocker-arm,
+/// coarse planes are refined for the decoder's lifting (`p2v_core::encode::refine`): rocker-arm,
 /// curved almost everywhere with 78 % of its area at level 128, went from 1.035 to 0.98 (100k
 /// samples: 1.044 to 0.977; the other meshes 0.76–0.98).
 const P2S_ABOVE_PIVOT_256: [(&str, f64); 0] = [];
@@ -36,14 +38,14 @@ fn tokens(mesh: &TriMesh, preset: Preset, score: Score) -> TokenSet {
         pyramid: PyramidOptions { score, ..PyramidOptions::default() },
         ..EncodeOptions::default()
     };
-    encode(mesh, &opts, None, &mut Stages::default()).expect("encode").tokens
+    encode_with(mesh, &opts, None, &mut Stages::default()).expect("encode").tokens
 }
 
 /// The decoded mesh (normalized frame) at `res` (None: the tokens' own), with its boundary
 /// and non-manifold edge counts.
 fn decoded(tokens: &TokenSet, res: Option<u32>) -> (TriMesh, usize, usize) {
     let opts = DecodeOptions { res, normalized: true, ..DecodeOptions::default() };
-    let mesh = decode(tokens, &opts, &mut Stages::default()).expect("decode").mesh;
+    let mesh = decode_with(tokens, &opts, &mut Stages::default()).expect("decode").mesh;
     let t = mesh.topology();
     (mesh, t.boundary_edges, t.non_manifold_edges)
 }
@@ -64,9 +66,10 @@ fn pyramid_512_beats_uniform_resolution_at_the_same_budget() {
         .par_iter()
         .map(|&name| {
             let mesh = load(name);
-            let unit = p2v_core::Normalization::fit(&mesh, p2v_core::normalize::DEFAULT_MARGIN)
-                .expect("fit")
-                .apply(&mesh);
+            let unit =
+                p2v_core::Normalization::fit(&mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
+                    .expect("fit")
+                    .apply(&mesh);
             let pivot_512 = tokens(&mesh, Preset::Pivot { res: 512 }, Score::Error).len();
             let uniform = tokens(&mesh, Preset::Pivot { res: 256 }, Score::Error);
             let p2s_256 = p2s(&unit, &decoded(&uniform, None).0, P2S_SAMPLES);
@@ -143,9 +146,9 @@ fn every_block_at_the_top_level_gives_the_pivot_tokens_and_mesh() {
 
 #[test]
 fn lifting_reproduces_every_token_plane_exactly() {
-    use p2v_core::grid::{Grid, pack, unpack};
-    use p2v_core::lift::lift;
-    use p2v_core::mc::tables::CORNER_OFFSETS;
+    use p2v_core::decode::cube::CORNER_OFFSETS;
+    use p2v_core::decode::lift::lift;
+    use p2v_core::geom::grid::{Grid, pack, unpack};
     let mesh = load("rocker-arm.obj");
     let t = tokens(&mesh, custom(&[32, 64, 128], &[0.6, 0.3, 0.1]), Score::Error);
     assert!(t.tokens_per_level().iter().all(|&n| n > 0), "{:?}", t.tokens_per_level());
@@ -181,10 +184,10 @@ fn lifting_reproduces_every_token_plane_exactly() {
 
 #[test]
 fn a_finer_ratio_costs_tokens_and_lowers_the_chamfer_distance() {
-    use p2v_core::metrics::{chamfer, sample_surface};
+    use p2v_core::eval::metrics::{chamfer, sample_surface};
     for name in ["spot.obj", "fandisk.obj"] {
         let mesh = load(name);
-        let unit = p2v_core::Normalization::fit(&mesh, p2v_core::normalize::DEFAULT_MARGIN)
+        let unit = p2v_core::Normalization::fit(&mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
             .expect("fit")
             .apply(&mesh);
         let reference = sample_surface(&unit, 100_000, 3).expect("samples");

@@ -3,15 +3,17 @@
 //! hole); a holed mesh encoded with winding signs decodes closed.
 
 use p2v_core::TriMesh;
-use p2v_core::closest::MeshBvh;
+use p2v_core::encode::pivot::{PivotOptions, SignMode};
+use p2v_core::encode::sign::Pseudonormals;
+use p2v_core::eval::metrics::sample_surface;
+use p2v_core::geom::closest::MeshBvh;
+use p2v_core::geom::normalize::Normalization;
+use p2v_core::geom::winding::WindingTree;
 use p2v_core::glam::Vec3;
-use p2v_core::metrics::sample_surface;
-use p2v_core::normalize::Normalization;
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages, decode, encode};
-use p2v_core::pivot::{PivotOptions, SignMode};
-use p2v_core::sign::Pseudonormals;
-use p2v_core::watertight::WatertightOptions;
-use p2v_core::winding::WindingTree;
+use p2v_core::repair::watertight::WatertightOptions;
+use p2v_core::{
+    DecodeOptions, EncodeOptions, Preset, Stages, decode::decode_with, encode::encode_with,
+};
 use p2v_tests::{WATERTIGHT, load};
 use rayon::prelude::*;
 
@@ -144,18 +146,18 @@ fn a_box_with_a_hole_decodes_on_its_walls_and_closed_once_converted() {
         pivot: PivotOptions { sign: SignMode::Winding, ..PivotOptions::default() },
         ..EncodeOptions::default()
     };
-    let encoded = encode(&mesh, &opts, None, &mut Stages::default()).expect("encode");
+    let encoded = encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode");
     assert_eq!(encoded.tokens.meta.pivot.sign, SignMode::Winding);
     // Every token's sign is the winding number's at its voxel centre.
     let unit = encoded.tokens.meta.normalization.apply(&mesh);
     let tree = WindingTree::build(&unit);
-    let grid = p2v_core::grid::Grid::new(res).expect("grid");
+    let grid = p2v_core::geom::grid::Grid::new(res).expect("grid");
     for (p, &s) in encoded.tokens.pivots.iter().zip(&encoded.tokens.signs) {
         let c = grid.cell_center(grid.cell_of(*p)).as_vec3();
         assert_eq!(s == -1, tree.is_inside(c), "voxel at {c}");
     }
-    let decoded =
-        decode(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default()).expect("decode");
+    let decoded = decode_with(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default())
+        .expect("decode");
     println!("open box at {res}, winding signs: {:?}", decoded.mesh.topology());
     let voxel = 1.0 / (f64::from(res) * encoded.tokens.meta.normalization.scale);
     let bvh = MeshBvh::build(&mesh);
@@ -171,9 +173,9 @@ fn a_box_with_a_hole_decodes_on_its_walls_and_closed_once_converted() {
         watertight: Some(WatertightOptions { res: 64, ..WatertightOptions::default() }),
         ..opts
     };
-    let encoded = encode(&mesh, &converted, None, &mut Stages::default()).expect("encode");
-    let decoded =
-        decode(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default()).expect("decode");
+    let encoded = encode_with(&mesh, &converted, None, &mut Stages::default()).expect("encode");
+    let decoded = decode_with(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default())
+        .expect("decode");
     let topo = decoded.mesh.topology();
     assert!(topo.is_watertight() && topo.components == 1, "{topo:?}");
     // A closed cup around the walls: some volume, far less than the filled box's 8.

@@ -4,7 +4,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use p2v_core::TokenSet;
-use p2v_core::pipeline::{DecodeOptions, Stages, decode};
+use p2v_core::{DecodeOptions, Stages, decode::decode_with};
 
 /// Largest token set and grid decoded per input: decoding allocates row tables of `O(r²)`.
 const DECODE_MAX_TOKENS: usize = 4096;
@@ -15,6 +15,6 @@ fuzz_target!(|data: &[u8]| {
     let bytes = set.to_bytes().expect("an accepted token set writes");
     assert_eq!(TokenSet::from_bytes(&bytes).expect("and reads back"), set);
     if set.len() <= DECODE_MAX_TOKENS && set.meta.r_max <= DECODE_MAX_RES {
-        let _ = decode(&set, &DecodeOptions::default(), &mut Stages::default());
+        let _ = decode_with(&set, &DecodeOptions::default(), &mut Stages::default());
     }
 });

@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressState, ProgressStyle};
-use p2v_core::pipeline::{StageTime, Stages};
+use p2v_core::{StageTime, Stages};
 use serde_json::{Map, Value, json};
 
 use crate::Global;

@@ -12,11 +12,9 @@ fn p2v(args: &[&str]) -> Output {
 }
 
 fn meshes() -> PathBuf {
-    if let Some(dir) = std::env::var_os("P2V_MESHES") {
-        return PathBuf::from(dir);
-    }
-    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    here.ancestors().map(|a| a.join("shared/meshes")).find(|p| p.is_dir()).expect("shared/meshes")
+    std::env::var_os("P2V_MESHES").map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/meshes")
+    })
 }
 
 fn s(p: &Path) -> &str {
@@ -104,7 +102,7 @@ fn bad_token_files_and_options_fail_cleanly() {
 fn encoding_is_byte_identical_across_runs_and_thread_counts() {
     let dir = tempfile::tempdir().expect("tempdir");
     let input = meshes().join("fandisk.obj");
-    // A pyramid runs the parallel refinement of its coarse planes too (`p2v_core::refine`).
+    // A pyramid runs the parallel refinement of its coarse planes too (`p2v_core::encode::refine`).
     for preset in ["pivot-128", "pyramid-512"] {
         let mut files = Vec::new();
         for threads in ["1", "2", "2"] {

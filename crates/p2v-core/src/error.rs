@@ -74,6 +74,11 @@ impl Error {
         Error { kind, message: message.into(), source: Some(Box::new(source)) }
     }
 
+    /// The same error, kind and source, with `what` before its message (`what: message`).
+    pub fn context(self, what: impl std::fmt::Display) -> Self {
+        Error { message: format!("{what}: {}", self.message), ..self }
+    }
+
     /// What kind of failure this is.
     pub fn kind(&self) -> ErrorKind {
         self.kind

@@ -136,7 +136,7 @@ pub fn encode_bytes(unit_area: f64, triangles: usize, levels: &[u32]) -> f64 {
     MESH_BYTES_PER_TRIANGLE * triangles as f64 + peak.max(kept)
 }
 
-/// Peak bytes per crossing cell of the crossing decode ([`crate::crossing`]): the cell with its
+/// Peak bytes per crossing cell of the crossing decode ([`crate::decode::crossing`]): the cell with its
 /// corner values, its field, marching cubes and the output mesh. Measured about 210 (igea.ply,
 /// pyramid-512 and pyramid-1024, where the crossing cells were `m²` per token of factor `m`).
 pub const CROSSING_BYTES_PER_CELL: f64 = 250.0;
@@ -151,7 +151,7 @@ pub const COVERED_BYTES_PER_CELL: f64 = 8.0;
 
 /// Estimated peak bytes of decoding `tokens_per_level` tokens of the grid `levels` on a grid of
 /// resolution `res` (each token of level `r` covers `m³` cells, `m = res / r`): every covered
-/// cell lifted, or with `crossing` the crossing decode ([`crate::crossing::serves`]), which
+/// cell lifted, or with `crossing` the crossing decode ([`crate::decode::crossing::serves`]), which
 /// makes only the about `m²` cells per token that the surface crosses.
 pub fn decode_bytes(tokens_per_level: &[usize], levels: &[u32], res: u32, crossing: bool) -> f64 {
     let per_cell = |m: f64| {

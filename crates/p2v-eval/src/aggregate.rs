@@ -1,12 +1,11 @@
 //! Per-preset means over the meshes (the paper's tables are dataset means), pooled artifact
 //! shares per resolution, and the p2s ratios of the token presets to the grid-SDF baseline.
 
-use p2v_core::diagnostics::AmbiguityStats;
+use p2v_core::eval::diagnostics::AmbiguityStats;
 use serde::Serialize;
 
-use crate::dataset::MeshInfo;
 use crate::preset::{EvalPreset, PresetKind};
-use crate::run::PresetRun;
+use crate::run::{MeshInfo, PresetRun};
 
 /// One preset, averaged over the meshes it ran on. Distances ×10³ as in [`crate::Scores`].
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -29,7 +28,7 @@ pub struct PresetSummary {
     pub cd_l2_e3: f64,
     /// Mean EMD ×10³.
     pub emd_e3: f64,
-    /// Mean F-score per threshold, in [`p2v_core::metrics::MetricOptions::taus`] order.
+    /// Mean F-score per threshold, in [`p2v_core::eval::metrics::MetricOptions::taus`] order.
     pub fscores: Vec<f64>,
     /// Mean of the per-mesh mean p2s ×10³.
     pub p2s_mean_e3: f64,

@@ -9,17 +9,17 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use p2v_core::diagnostics::{AmbiguityStats, DiagnosticOptions, ambiguity_stats};
+use p2v_core::eval::diagnostics::{DiagnosticOptions, ambiguity_stats};
+use p2v_core::eval::metrics::{MetricOptions, sampling_floor};
+use p2v_core::geom::normalize::DEFAULT_MARGIN;
 use p2v_core::io::{self, MeshFormat};
-use p2v_core::metrics::{MetricOptions, sampling_floor};
-use p2v_core::normalize::DEFAULT_MARGIN;
 use p2v_core::{Error, Normalization, Result, TriMesh};
 use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::aggregate::{ArtifactSummary, P2sRatio, PresetSummary, p2s_ratios};
 use crate::preset::EvalPreset;
-use crate::run::{PresetRun, run_preset};
+use crate::run::{MeshInfo, PresetRun, run_preset};
 use crate::scores::Scores;
 
 /// What a report runs.
@@ -60,7 +60,7 @@ impl ReportOptions {
         self.metrics.validate()?;
         self.diagnostics.validate()?;
         for &r in &self.analyze_res {
-            p2v_core::grid::Grid::new(r)?;
+            p2v_core::geom::grid::Grid::new(r)?;
         }
         Ok(())
     }
@@ -106,25 +106,6 @@ pub struct Failure {
     pub preset: String,
     /// The error, in one line.
     pub reason: String,
-}
-
-/// A mesh that was evaluated: its size, floor and diagnostics.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct MeshInfo {
-    /// The file's name.
-    pub file: String,
-    /// Triangles after clean-up.
-    pub triangles: usize,
-    /// Vertices after clean-up.
-    pub vertices: usize,
-    /// The normalization every row of this mesh is measured in.
-    pub normalization: Normalization,
-    /// The input against an independent resample of itself.
-    pub floor: Scores,
-    /// Ambiguity diagnostics per resolution of [`ReportOptions::analyze_res`].
-    pub artifacts: Vec<AmbiguityStats>,
-    /// Seconds to load and clean the file.
-    pub load_seconds: f64,
 }
 
 /// Everything a report holds; the writers turn it into files.

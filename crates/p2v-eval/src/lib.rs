@@ -48,9 +48,9 @@ pub mod write;
 
 pub use aggregate::{ArtifactSummary, P2sRatio, PresetSummary};
 pub use dataset::{
-    DatasetReport, Event, Failure, MeshInfo, ReportOptions, Skipped, evaluate_files, list_files,
+    DatasetReport, Event, Failure, ReportOptions, Skipped, evaluate_files, list_files,
 };
 pub use preset::{EvalPreset, PresetKind};
-pub use run::{PresetRun, run_preset};
+pub use run::{MeshInfo, PresetRun, run_preset};
 pub use scores::{MeshEvaluation, REPORT_SCALE, Scores, evaluate_meshes};
 pub use write::{REPORT_FILES, write_report};

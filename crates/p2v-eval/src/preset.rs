@@ -4,8 +4,8 @@
 use std::fmt;
 use std::str::FromStr;
 
-use p2v_core::grid::Grid;
-use p2v_core::pipeline::Preset;
+use p2v_core::Preset;
+use p2v_core::geom::grid::Grid;
 use p2v_core::{Error, Result};
 
 /// The prefix of the baseline's name: `grid-sdf-R`.

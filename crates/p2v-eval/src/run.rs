@@ -8,19 +8,39 @@
 
 use std::time::Instant;
 
-use p2v_core::active::ActiveVoxels;
-use p2v_core::closest::MeshBvh;
-use p2v_core::grid::Grid;
-use p2v_core::grid_sdf::grid_sdf_field;
-use p2v_core::mc::{drop_unsupported, sparse_mc};
-use p2v_core::metrics::{MetricOptions, compare_meshes};
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Stages, decode, encode};
-use p2v_core::winding::WindingTree;
-use p2v_core::{Error, Result, Topology, TriMesh};
+use p2v_core::decode::mc::{drop_unsupported, sparse_mc};
+use p2v_core::eval::diagnostics::AmbiguityStats;
+use p2v_core::eval::grid_sdf::grid_sdf_field;
+use p2v_core::eval::metrics::{MetricOptions, compare_meshes};
+use p2v_core::geom::active::ActiveVoxels;
+use p2v_core::geom::closest::MeshBvh;
+use p2v_core::geom::grid::Grid;
+use p2v_core::geom::winding::WindingTree;
+use p2v_core::{DecodeOptions, EncodeOptions, Stages, decode::decode_with, encode::encode_with};
+use p2v_core::{Error, Normalization, Result, Topology, TriMesh};
 use serde::Serialize;
 
 use crate::preset::{EvalPreset, PresetKind};
 use crate::scores::Scores;
+
+/// A mesh that was evaluated: its size, floor and diagnostics.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MeshInfo {
+    /// The file's name.
+    pub file: String,
+    /// Triangles after clean-up.
+    pub triangles: usize,
+    /// Vertices after clean-up.
+    pub vertices: usize,
+    /// The normalization every row of this mesh is measured in.
+    pub normalization: Normalization,
+    /// The input against an independent resample of itself.
+    pub floor: Scores,
+    /// Ambiguity diagnostics per resolution of [`crate::dataset::ReportOptions::analyze_res`].
+    pub artifacts: Vec<AmbiguityStats>,
+    /// Seconds to load and clean the file.
+    pub load_seconds: f64,
+}
 
 /// A preset's result on one mesh: one row of `results.csv`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -67,11 +87,11 @@ pub fn run_preset(
         EvalPreset::Tokens(p) => {
             let opts = EncodeOptions { preset: p.clone(), ..EncodeOptions::default() };
             let t = Instant::now();
-            let encoded = encode(mesh, &opts, None, &mut Stages::default())?;
+            let encoded = encode_with(mesh, &opts, None, &mut Stages::default())?;
             let encode_seconds = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let dopts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
-            let d = decode(&encoded.tokens, &dopts, &mut Stages::default())?;
+            let d = decode_with(&encoded.tokens, &dopts, &mut Stages::default())?;
             Decoded {
                 mesh: d.mesh,
                 tokens: encoded.tokens.len(),

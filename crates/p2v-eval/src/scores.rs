@@ -1,8 +1,8 @@
 //! A [`Comparison`] in the units reports use (SPEC §6), and the comparison of two meshes in the
 //! reference's normalized frame that `p2v eval` prints.
 
-use p2v_core::metrics::{Comparison, MetricOptions, compare_meshes, sampling_floor};
-use p2v_core::normalize::DEFAULT_MARGIN;
+use p2v_core::eval::metrics::{Comparison, MetricOptions, compare_meshes, sampling_floor};
+use p2v_core::geom::normalize::DEFAULT_MARGIN;
 use p2v_core::{Normalization, Result, Topology, TriMesh};
 use serde::Serialize;
 
@@ -52,8 +52,8 @@ impl Scores {
     /// The scores of `c`; p2s fields are 0 where `c` has no p2s (bare point sets).
     pub fn from_comparison(c: &Comparison) -> Scores {
         let (to_cand, to_ref) = (c.p2s_ref_to_cand, c.p2s_cand_to_ref);
-        let mean = |p: Option<p2v_core::metrics::P2s>| p.map_or(0.0, |p| p.mean);
-        let max = |p: Option<p2v_core::metrics::P2s>| p.map_or(0.0, |p| p.max);
+        let mean = |p: Option<p2v_core::eval::metrics::P2s>| p.map_or(0.0, |p| p.mean);
+        let max = |p: Option<p2v_core::eval::metrics::P2s>| p.map_or(0.0, |p| p.max);
         Scores {
             cd_l1_e3: c.chamfer.l1 * REPORT_SCALE,
             cd_l2_e3: c.chamfer.l2 * REPORT_SCALE,

@@ -1,4 +1,4 @@
-//! The GPU decoder: tokens → watertight mesh, the stages of `p2v_core::pipeline::decode` with
+//! The GPU decoder: tokens → watertight mesh, the stages of `p2v_core::decode::decode_with` with
 //! lifting, the field and marching cubes on the device and the mesh equal to the CPU's.
 //!
 //! ```text
@@ -33,22 +33,22 @@
 
 use std::ops::Range;
 
-use p2v_core::field::{
+use p2v_core::decode::cube::{EDGE_AXIS, EDGE_CORNERS, flat_table};
+use p2v_core::decode::field::{
     Averaging, CrackField, CrackRule, FieldStats, Growth, ZERO_SNAP, crack_candidates,
     crack_sign_fixes, fixed_cells, grow_cracks, ring_value,
 };
+use p2v_core::decode::lift::{check_levels, lift};
+use p2v_core::decode::mc::drop_unsupported_triangles;
+use p2v_core::geom::grid::{Grid, pack};
 use p2v_core::glam::Vec3;
-use p2v_core::grid::{Grid, pack};
-use p2v_core::lift::{check_levels, lift};
-use p2v_core::mc::drop_unsupported_triangles;
-use p2v_core::mc::tables::{EDGE_AXIS, EDGE_CORNERS, flat_table};
-use p2v_core::pipeline::{DecodeOptions, Decoded, Stages};
+use p2v_core::{DecodeOptions, Decoded, Stages};
 use p2v_core::{Error, ErrorKind, Result, TokenSet, TriMesh};
 
 use crate::device::{Bind, Gpu};
 use crate::host::{FixedCells, HostCells, exact_vertex_values, frontier, key_of, token_record};
 use crate::shaders::{
-    GpuLevel, GpuToken, GpuTokenPlane, INFO_TOKEN, PLANE_VALID, Params, UNCERTAIN_WORDS,
+    GpuLevel, GpuToken, GpuTokenPlane, INFO_TOKEN, PLANE_VALID, Params, Stage, UNCERTAIN_WORDS,
 };
 
 /// Per-token decisions closer than this fraction of the level's `h` to their threshold are
@@ -78,7 +78,7 @@ pub struct GpuStats {
     pub vertices_rechecked: usize,
 }
 
-/// Decodes `tokens` on `gpu`; the same result as [`p2v_core::pipeline::decode`] (module docs).
+/// Decodes `tokens` on `gpu`; the same result as [`p2v_core::decode::decode_with`] (module docs).
 pub fn decode(
     gpu: &Gpu,
     tokens: &TokenSet,
@@ -216,7 +216,7 @@ pub fn decode(
 }
 
 /// The token planes as the device computes them, uncertain ones flagged and not re-made: for
-/// the parity tests of `shaders/lift_tokens.wgsl` against `p2v_core::lift::lift_tokens`.
+/// the parity tests of `shaders/lift_tokens.wgsl` against `p2v_core::decode::lift::lift_tokens`.
 pub fn device_token_planes(gpu: &Gpu, tokens: &TokenSet, grid: Grid) -> Result<Vec<GpuTokenPlane>> {
     tokens.validate()?;
     check_levels(tokens, grid)?;
@@ -228,7 +228,7 @@ pub fn device_token_planes(gpu: &Gpu, tokens: &TokenSet, grid: Grid) -> Result<V
 
 /// The field of the covered cells as the device computes it (vertex keys ascending, values),
 /// before crack closing and before the host re-makes the uncertain values: for the parity
-/// tests of `shaders/average_field.wgsl` against `p2v_core::field::average_field`. The whole
+/// tests of `shaders/average_field.wgsl` against `p2v_core::decode::field::average_field`. The whole
 /// grid must fit one slab.
 pub fn device_field(
     gpu: &Gpu,
@@ -434,7 +434,7 @@ impl Uploaded {
                     Bind::whole(5, list),
                 ];
                 let p = Params { base: w, capacity, ..params };
-                gpu.dispatch(encoder, "lift_tokens.wgsl", "lift_tokens", p, n, &binds)?;
+                gpu.dispatch(encoder, Stage::LiftTokens, "lift_tokens", p, n, &binds)?;
             }
             Ok(())
         })
@@ -449,7 +449,7 @@ impl Uploaded {
             let [_, planes] = self.token_binds(w, n);
             let binds = [planes, Bind::whole(6, &counts)];
             let p = Params { base: w, ..Params::default() };
-            gpu.dispatch(&mut encoder, "lift_tokens.wgsl", "count_planes", p, n, &binds)?;
+            gpu.dispatch(&mut encoder, Stage::LiftTokens, "count_planes", p, n, &binds)?;
         }
         gpu.finish(encoder)?;
         read_u32(gpu, &counts, 0..res)
@@ -584,10 +584,10 @@ impl Decoder<'_> {
             let [_, planes] = self.up.token_binds(w, n);
             let p = Params { base: w, ..params };
             let binds = [Bind { slot: 1, ..planes }, Bind::whole(3, &rows)];
-            gpu.dispatch(&mut encoder, "lift_cells.wgsl", "count_cells", p, n, &binds)?;
+            gpu.dispatch(&mut encoder, Stage::LiftCells, "count_cells", p, n, &binds)?;
         }
         let binds = [Bind::whole(2, &extra_buf), Bind::whole(3, &rows)];
-        gpu.dispatch(&mut encoder, "lift_cells.wgsl", "count_extra", params, extra_n, &binds)?;
+        gpu.dispatch(&mut encoder, Stage::LiftCells, "count_extra", params, extra_n, &binds)?;
         gpu.exclusive_scan(&mut encoder, &rows, rows_count + 1)?;
         gpu.finish(encoder)?;
         let own_first = (slab.own.start - slab.held.start) * res;
@@ -636,12 +636,12 @@ impl Decoder<'_> {
             let p = Params { base: w, ..params };
             let mut binds = sorted.to_vec();
             binds.push(Bind { slot: 1, ..planes });
-            gpu.dispatch(&mut encoder, "lift_cells.wgsl", "scatter_cells", p, n, &binds)?;
+            gpu.dispatch(&mut encoder, Stage::LiftCells, "scatter_cells", p, n, &binds)?;
         }
         let mut binds = sorted.to_vec();
         binds.push(Bind::whole(2, &extra_buf));
-        gpu.dispatch(&mut encoder, "lift_cells.wgsl", "scatter_extra", params, extra_n, &binds)?;
-        gpu.dispatch(&mut encoder, "lift_cells.wgsl", "sort_rows", params, count, &sorted)?;
+        gpu.dispatch(&mut encoder, Stage::LiftCells, "scatter_extra", params, extra_n, &binds)?;
+        gpu.dispatch(&mut encoder, Stage::LiftCells, "sort_rows", params, count, &sorted)?;
         gpu.finish(encoder)?;
         if gpu.read_words(&[(&status, 0)])?[0] > 0 {
             // Two tokens cover one cell: the CPU's lift says which, in its own words.
@@ -681,7 +681,7 @@ impl Decoder<'_> {
         binds.push(Bind::whole(5, &vrows));
         gpu.dispatch(
             &mut encoder,
-            "average_field.wgsl",
+            Stage::AverageField,
             "count_vertices",
             params,
             rows_count,
@@ -718,7 +718,7 @@ impl Decoder<'_> {
             let p = Params { capacity, host_count: table.entries.len() as u32, ..params };
             let mut binds = binds.clone();
             binds.push(Bind::whole(12, list));
-            gpu.dispatch(encoder, "average_field.wgsl", "write_vertices", p, rows_count, &binds)
+            gpu.dispatch(encoder, Stage::AverageField, "write_vertices", p, rows_count, &binds)
         })?;
         if records.is_empty() || raw {
             return Ok(Fit::Done(field));
@@ -731,7 +731,7 @@ impl Decoder<'_> {
         let mut encoder = gpu.encoder();
         let binds = [Bind::whole(7, &field.value), Bind::whole(11, &patches_buf)];
         let n = patches.len() as u32;
-        gpu.dispatch(&mut encoder, "average_field.wgsl", "patch_values", params, n, &binds)?;
+        gpu.dispatch(&mut encoder, Stage::AverageField, "patch_values", params, n, &binds)?;
         gpu.finish(encoder)?;
         table.add(&exact.iter().map(|e| (e.1, e.2)).collect::<Vec<_>>());
         Ok(Fit::Done(field))
@@ -766,7 +766,7 @@ impl Decoder<'_> {
             binds.push(Bind::whole(9, list));
             let p = Params { capacity, ..params };
             let n = cells.own.len() as u32;
-            self.gpu.dispatch(encoder, "crack_candidates.wgsl", "crack_candidates", p, n, &binds)
+            self.gpu.dispatch(encoder, Stage::CrackCandidates, "crack_candidates", p, n, &binds)
         })?;
         Ok(items.chunks_exact(2).map(|w| key_of([w[0], w[1]])).collect())
     }
@@ -787,7 +787,7 @@ impl Decoder<'_> {
         let mut encoder = gpu.encoder();
         let mut binds = view.clone();
         binds.extend([Bind::whole(9, &self.up.mc_table), Bind::whole(10, &counts)]);
-        gpu.dispatch(&mut encoder, "mc_classify.wgsl", "mc_classify", params, own_n, &binds)?;
+        gpu.dispatch(&mut encoder, Stage::McClassify, "mc_classify", params, own_n, &binds)?;
         gpu.exclusive_scan(&mut encoder, &counts, own_n + 1)?;
         gpu.finish(encoder)?;
         let triangles = gpu.read_words(&[(&counts, u64::from(own_n))])?[0];
@@ -808,7 +808,7 @@ impl Decoder<'_> {
             Bind::whole(12, &edge_index),
             Bind::whole(13, &tri_covered),
         ]);
-        gpu.dispatch(&mut encoder, "mc_emit.wgsl", "mc_emit", params, own_n, &binds)?;
+        gpu.dispatch(&mut encoder, Stage::McEmit, "mc_emit", params, own_n, &binds)?;
         gpu.exclusive_scan(&mut encoder, &edge_index, edge_slots)?;
         gpu.finish(encoder)?;
         let vertices = gpu.read_words(&[(&edge_index, u64::from(edge_slots - 1))])?[0];
@@ -827,13 +827,13 @@ impl Decoder<'_> {
         ]);
         gpu.dispatch(
             &mut encoder,
-            "mc_vertices.wgsl",
+            Stage::McVertices,
             "mc_positions",
             params,
             edge_slots - 1,
             &binds,
         )?;
-        gpu.dispatch(&mut encoder, "mc_vertices.wgsl", "mc_remap", params, 3 * triangles, &binds)?;
+        gpu.dispatch(&mut encoder, Stage::McVertices, "mc_remap", params, 3 * triangles, &binds)?;
         gpu.finish(encoder)?;
         let positions: Vec<f32> =
             read_u32(gpu, &positions, 0..3 * vertices)?.into_iter().map(f32::from_bits).collect();

@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex};
 use p2v_core::{Error, Result};
 use wgpu::util::DeviceExt;
 
-use crate::shaders::{Params, SCAN_BLOCK, STAGES, WORKGROUP, stage_source};
+use crate::shaders::{Params, SCAN_BLOCK, Stage, WORKGROUP};
 
 /// Environment variable naming the adapter to use: a case-insensitive substring of its name
 /// (e.g. `P2V_ADAPTER=llvmpipe`, `P2V_ADAPTER=4090`).
@@ -61,7 +61,7 @@ impl std::fmt::Display for AdapterDesc {
 
 /// One compiled stage file: its bind group layout (every binding of the file) and a pipeline
 /// per entry point.
-struct Stage {
+struct Compiled {
     layout: wgpu::BindGroupLayout,
     bindings: Vec<u32>,
     pipelines: HashMap<String, wgpu::ComputePipeline>,
@@ -74,7 +74,7 @@ pub struct Gpu {
     desc: AdapterDesc,
     limits: wgpu::Limits,
     binding_limit: u64,
-    stages: HashMap<&'static str, Stage>,
+    stages: HashMap<Stage, Compiled>,
     dummies: Vec<wgpu::Buffer>,
     errors: Arc<Mutex<Vec<String>>>,
 }
@@ -163,8 +163,8 @@ impl Gpu {
             }
         }));
         let mut stages = HashMap::new();
-        for (name, _, _) in STAGES {
-            stages.insert(name, compile(&device, name)?);
+        for stage in Stage::ALL {
+            stages.insert(stage, compile(&device, stage)?);
         }
         let dummies = (0..16)
             .map(|i| {
@@ -272,7 +272,7 @@ impl Gpu {
     pub(crate) fn dispatch(
         &self,
         encoder: &mut wgpu::CommandEncoder,
-        stage: &str,
+        stage: Stage,
         entry: &str,
         params: Params,
         items: u32,
@@ -289,19 +289,21 @@ impl Gpu {
     fn dispatch_groups(
         &self,
         encoder: &mut wgpu::CommandEncoder,
-        stage: &str,
+        stage: Stage,
         entry: &str,
         params: Params,
         items: u32,
         groups: u32,
         bindings: &[Bind<'_>],
     ) -> Result<()> {
-        let compiled =
-            self.stages.get(stage).ok_or_else(|| Error::device(format!("no stage {stage}")))?;
+        let compiled = self
+            .stages
+            .get(&stage)
+            .ok_or_else(|| Error::device(format!("no stage {}", stage.file())))?;
         let pipeline = compiled
             .pipelines
             .get(entry)
-            .ok_or_else(|| Error::device(format!("no entry point {entry} in {stage}")))?;
+            .ok_or_else(|| Error::device(format!("no entry point {entry} in {}", stage.file())))?;
         let params = Params { count: items, ..params };
         let uniform = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some("params"),
@@ -345,7 +347,7 @@ impl Gpu {
     }
 
     /// Scans the first `items` words of `buffer` in place into their exclusive prefix sums
-    /// (`shaders/exclusive_scan.wgsl`, CPU twin `p2v_core::mc::exclusive_scan`); with a zero
+    /// (`shaders/exclusive_scan.wgsl`, CPU twin `p2v_core::decode::mc::exclusive_scan`); with a zero
     /// after the counts, that word becomes their total.
     pub(crate) fn exclusive_scan(
         &self,
@@ -359,7 +361,7 @@ impl Gpu {
         let bind = [Bind::whole(1, buffer), Bind::whole(2, &sums)];
         self.dispatch_groups(
             encoder,
-            "exclusive_scan.wgsl",
+            Stage::ExclusiveScan,
             "scan_blocks",
             params,
             items,
@@ -370,7 +372,7 @@ impl Gpu {
             self.exclusive_scan(encoder, &sums, blocks)?;
             self.dispatch_groups(
                 encoder,
-                "exclusive_scan.wgsl",
+                Stage::ExclusiveScan,
                 "add_sums",
                 params,
                 items,
@@ -463,8 +465,8 @@ impl<'a> Bind<'a> {
 
 /// Compiles stage file `name`: its layout from the bindings naga finds in it, one pipeline per
 /// entry point.
-fn compile(device: &wgpu::Device, name: &'static str) -> Result<Stage> {
-    let source = stage_source(name).ok_or_else(|| Error::device(format!("no stage {name}")))?;
+fn compile(device: &wgpu::Device, stage: Stage) -> Result<Compiled> {
+    let (name, source) = (stage.file(), stage.source());
     let module = naga::front::wgsl::parse_str(&source)
         .map_err(|e| Error::device(format!("{name}: {}", e.emit_to_string(&source))))?;
     let mut entries = Vec::new();
@@ -513,7 +515,7 @@ fn compile(device: &wgpu::Device, name: &'static str) -> Result<Stage> {
             (ep.name.clone(), pipeline)
         })
         .collect();
-    Ok(Stage { layout, bindings: entries.iter().map(|e| e.binding).collect(), pipelines })
+    Ok(Compiled { layout, bindings: entries.iter().map(|e| e.binding).collect(), pipelines })
 }
 
 #[cfg(test)]
@@ -538,7 +540,7 @@ mod tests {
                 &gpu.read(&buffer, 0, u64::from(n + 1) * 4).expect("read"),
             );
             let mut want = data;
-            p2v_core::mc::exclusive_scan(&mut want);
+            p2v_core::decode::mc::exclusive_scan(&mut want);
             assert_eq!(got, want, "n = {n}");
         }
     }

@@ -8,13 +8,14 @@
 //! - crack closing (`field::crack_sign_fixes`, `field::grow_cracks`, `field::ring_value`) over
 //!   the covered cells read back from the device.
 
-use p2v_core::active::CellIndex;
-use p2v_core::field::{CrackField, Planes, corner_values, vertex_value};
+use p2v_core::TokenSet;
+use p2v_core::decode::cube::CORNER_OFFSETS;
+use p2v_core::decode::field::Averaging;
+use p2v_core::decode::field::{CrackField, Planes, corner_values, vertex_value};
+use p2v_core::decode::lift::{CellPlane, TokenPlane, fine_cell_value, lift_token};
+use p2v_core::geom::grid::CellIndex;
+use p2v_core::geom::grid::{Grid, pack, unpack};
 use p2v_core::glam::UVec3;
-use p2v_core::grid::{Grid, pack, unpack};
-use p2v_core::lift::{CellPlane, TokenPlane, fine_cell_value, lift_token};
-use p2v_core::mc::tables::CORNER_OFFSETS;
-use p2v_core::{TokenSet, field::Averaging};
 use rustc_hash::FxHashMap;
 
 use crate::shaders::{

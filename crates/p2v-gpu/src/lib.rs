@@ -2,7 +2,7 @@
 //!
 //! The decode stages of `p2v-core` as WGSL compute shaders run through wgpu on Vulkan: Mesa's
 //! lavapipe (software) in tests and CI, discrete GPUs in production. Tokens go in, the same
-//! watertight mesh as `p2v_core::pipeline::decode` comes out: same vertices in the same order,
+//! watertight mesh as `p2v_core::decode::decode_with` comes out: same vertices in the same order,
 //! same triangles, positions equal to `f32` rounding.
 //!
 //! ```text
@@ -52,7 +52,7 @@ pub mod shaders;
 
 use std::str::FromStr;
 
-use p2v_core::pipeline::{DecodeOptions, Decoded, Stages};
+use p2v_core::{DecodeOptions, Decoded, Stages};
 use p2v_core::{Error, Result, TokenSet};
 
 pub use decode::{GpuStats, TOKEN_MARGIN, VALUE_MARGIN_ULPS};
@@ -103,7 +103,7 @@ impl FromStr for DeviceChoice {
 
 /// A decoder on the device a [`DeviceChoice`] picked.
 pub enum Decoder {
-    /// `p2v_core::pipeline::decode`.
+    /// `p2v_core::decode::decode_with`.
     Cpu,
     /// [`decode::decode`] on this GPU.
     Gpu(Box<Gpu>),
@@ -141,7 +141,7 @@ impl Decoder {
         }
     }
 
-    /// Decodes `tokens` as [`p2v_core::pipeline::decode`] does, on this decoder's device.
+    /// Decodes `tokens` as [`p2v_core::decode::decode_with`] does, on this decoder's device.
     pub fn decode(
         &self,
         tokens: &TokenSet,
@@ -149,7 +149,7 @@ impl Decoder {
         stages: &mut Stages<'_>,
     ) -> Result<Decoded> {
         match self {
-            Decoder::Cpu => p2v_core::pipeline::decode(tokens, opts, stages),
+            Decoder::Cpu => p2v_core::decode::decode_with(tokens, opts, stages),
             Decoder::Gpu(gpu) => decode::decode(gpu, tokens, opts, stages).map(|d| d.0),
         }
     }

@@ -1,70 +1,120 @@
-//! The WGSL stages of `shaders/` (repository root), how each is put together from the shared
-//! files it needs, and the structs that cross to them.
+//! The WGSL stages of `shaders/` (this crate's folder, shown at the repository root as a link),
+//! how each is put together from the shared files it needs, and the structs that cross to them.
 //!
 //! WGSL has no includes: a stage's source is its shared files (`shaders/shared/*.wgsl`, in the
-//! order of [`STAGES`]) followed by the stage file. Every stage file has a CPU twin of the same
-//! name in `p2v-core` (see `ARCHITECTURE.md`).
+//! order [`Stage::shared`] gives) followed by the stage file. `shared/structs.wgsl` holds every
+//! struct the host and the stages share; each one the host reads or writes has a `#[repr(C)]`
+//! mirror here, and a test compares the two member by member through naga's reflection. Every
+//! stage file has a CPU twin of the same name in `p2v-core` ([`p2v_core::twins`]).
 
 use bytemuck::{Pod, Zeroable};
 
 /// The shared files: name and source.
-pub const SHARED: [(&str, &str); 3] = [
-    ("shared/grid.wgsl", include_str!("../../../shaders/shared/grid.wgsl")),
-    ("shared/cells.wgsl", include_str!("../../../shaders/shared/cells.wgsl")),
-    ("shared/vertices.wgsl", include_str!("../../../shaders/shared/vertices.wgsl")),
+pub const SHARED: [(&str, &str); 4] = [
+    ("shared/structs.wgsl", include_str!("../shaders/shared/structs.wgsl")),
+    ("shared/grid.wgsl", include_str!("../shaders/shared/grid.wgsl")),
+    ("shared/cells.wgsl", include_str!("../shaders/shared/cells.wgsl")),
+    ("shared/vertices.wgsl", include_str!("../shaders/shared/vertices.wgsl")),
 ];
 
-/// Every stage file: name, the shared files it needs (in order), source.
-pub const STAGES: [(&str, &[&str], &str); 8] = [
-    ("lift_tokens.wgsl", &["shared/grid.wgsl"], include_str!("../../../shaders/lift_tokens.wgsl")),
-    ("lift_cells.wgsl", &["shared/grid.wgsl"], include_str!("../../../shaders/lift_cells.wgsl")),
-    (
-        "average_field.wgsl",
-        &["shared/grid.wgsl", "shared/cells.wgsl"],
-        include_str!("../../../shaders/average_field.wgsl"),
-    ),
-    (
-        "crack_candidates.wgsl",
-        &["shared/grid.wgsl", "shared/cells.wgsl", "shared/vertices.wgsl"],
-        include_str!("../../../shaders/crack_candidates.wgsl"),
-    ),
-    (
-        "mc_classify.wgsl",
-        &["shared/grid.wgsl", "shared/vertices.wgsl"],
-        include_str!("../../../shaders/mc_classify.wgsl"),
-    ),
-    (
-        "mc_emit.wgsl",
-        &["shared/grid.wgsl", "shared/vertices.wgsl"],
-        include_str!("../../../shaders/mc_emit.wgsl"),
-    ),
-    (
-        "mc_vertices.wgsl",
-        &["shared/grid.wgsl", "shared/vertices.wgsl"],
-        include_str!("../../../shaders/mc_vertices.wgsl"),
-    ),
-    (
-        "exclusive_scan.wgsl",
-        &["shared/grid.wgsl"],
-        include_str!("../../../shaders/exclusive_scan.wgsl"),
-    ),
-];
-
-/// The full source of stage `name` (shared files first), or `None` for an unknown name.
-pub fn stage_source(name: &str) -> Option<String> {
-    let (_, shared, body) = STAGES.iter().find(|s| s.0 == name)?;
-    let mut source = String::new();
-    for file in *shared {
-        let (_, text) = SHARED.iter().find(|s| s.0 == *file)?;
-        source.push_str(text);
-        source.push('\n');
-    }
-    source.push_str(body);
-    Some(source)
+/// The compute stages of the GPU decoder, one WGSL file each, in pipeline order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Stage {
+    /// `lift_tokens.wgsl`: per token, its voxel, plane and moved flag.
+    LiftTokens,
+    /// `lift_cells.wgsl`: the decode cells of the planes, sorted by rows.
+    LiftCells,
+    /// `average_field.wgsl`: the vertices of the cells and their averaged values.
+    AverageField,
+    /// `crack_candidates.wgsl`: the cells across sign-changing faces.
+    CrackCandidates,
+    /// `mc_classify.wgsl`: case and triangle count per cell.
+    McClassify,
+    /// `mc_emit.wgsl`: triangles as grid-edge ids.
+    McEmit,
+    /// `mc_vertices.wgsl`: one vertex per used edge, triangles re-indexed.
+    McVertices,
+    /// `exclusive_scan.wgsl`: exclusive prefix sums between the stages.
+    ExclusiveScan,
 }
 
-/// Dispatch parameters of every stage. Keep in sync with `Params` in
-/// `shaders/shared/grid.wgsl` (field meanings there).
+impl Stage {
+    /// Every stage.
+    pub const ALL: [Stage; 8] = [
+        Stage::LiftTokens,
+        Stage::LiftCells,
+        Stage::AverageField,
+        Stage::CrackCandidates,
+        Stage::McClassify,
+        Stage::McEmit,
+        Stage::McVertices,
+        Stage::ExclusiveScan,
+    ];
+
+    /// The stage's file in `shaders/`.
+    pub fn file(self) -> &'static str {
+        match self {
+            Stage::LiftTokens => "lift_tokens.wgsl",
+            Stage::LiftCells => "lift_cells.wgsl",
+            Stage::AverageField => "average_field.wgsl",
+            Stage::CrackCandidates => "crack_candidates.wgsl",
+            Stage::McClassify => "mc_classify.wgsl",
+            Stage::McEmit => "mc_emit.wgsl",
+            Stage::McVertices => "mc_vertices.wgsl",
+            Stage::ExclusiveScan => "exclusive_scan.wgsl",
+        }
+    }
+
+    /// The shared files the stage needs, in order.
+    pub fn shared(self) -> &'static [&'static str] {
+        const BASE: &[&str] = &["shared/structs.wgsl", "shared/grid.wgsl"];
+        match self {
+            Stage::LiftTokens | Stage::LiftCells | Stage::ExclusiveScan => BASE,
+            Stage::AverageField => {
+                &["shared/structs.wgsl", "shared/grid.wgsl", "shared/cells.wgsl"]
+            }
+            Stage::CrackCandidates => &[
+                "shared/structs.wgsl",
+                "shared/grid.wgsl",
+                "shared/cells.wgsl",
+                "shared/vertices.wgsl",
+            ],
+            Stage::McClassify | Stage::McEmit | Stage::McVertices => {
+                &["shared/structs.wgsl", "shared/grid.wgsl", "shared/vertices.wgsl"]
+            }
+        }
+    }
+
+    /// The stage file's own source.
+    pub fn body(self) -> &'static str {
+        match self {
+            Stage::LiftTokens => include_str!("../shaders/lift_tokens.wgsl"),
+            Stage::LiftCells => include_str!("../shaders/lift_cells.wgsl"),
+            Stage::AverageField => include_str!("../shaders/average_field.wgsl"),
+            Stage::CrackCandidates => include_str!("../shaders/crack_candidates.wgsl"),
+            Stage::McClassify => include_str!("../shaders/mc_classify.wgsl"),
+            Stage::McEmit => include_str!("../shaders/mc_emit.wgsl"),
+            Stage::McVertices => include_str!("../shaders/mc_vertices.wgsl"),
+            Stage::ExclusiveScan => include_str!("../shaders/exclusive_scan.wgsl"),
+        }
+    }
+
+    /// The full source of the stage: its shared files, then its own.
+    pub fn source(self) -> String {
+        let mut source = String::new();
+        for file in self.shared() {
+            if let Some((_, text)) = SHARED.iter().find(|s| s.0 == *file) {
+                source.push_str(text);
+                source.push('\n');
+            }
+        }
+        source.push_str(self.body());
+        source
+    }
+}
+
+/// Dispatch parameters of every stage: `Params` of `shaders/shared/structs.wgsl` (field
+/// meanings there).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, Pod, Zeroable)]
 pub struct Params {
@@ -110,7 +160,7 @@ pub struct Params {
     pub pad1: u32,
 }
 
-/// One token level. Keep in sync with `Level` in `shaders/lift_tokens.wgsl`.
+/// One token level: `Level` of `shaders/shared/structs.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, Pod, Zeroable)]
 pub struct GpuLevel {
@@ -124,7 +174,7 @@ pub struct GpuLevel {
     pub table: u32,
 }
 
-/// One token. Keep in sync with `Token` in `shaders/lift_tokens.wgsl`.
+/// One token: `Token` of `shaders/shared/structs.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, Pod, Zeroable)]
 pub struct GpuToken {
@@ -134,8 +184,7 @@ pub struct GpuToken {
     pub code: u32,
 }
 
-/// The plane of one token. Keep in sync with `TokenPlane` in `shaders/lift_tokens.wgsl` and
-/// `shaders/lift_cells.wgsl`.
+/// The plane of one token: `TokenPlane` of `shaders/shared/structs.wgsl`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Pod, Zeroable)]
 pub struct GpuTokenPlane {
@@ -176,31 +225,33 @@ mod tests {
     use super::*;
 
     /// Every file in `shaders/` parses and validates, as composed for its stage; every file is
-    /// in the tables above and every table entry is a file.
+    /// a stage or a shared file, and every stage and shared file is on disk as compiled in.
     #[test]
     fn every_shader_parses_and_validates() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shaders");
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+        let known: Vec<(&str, &str)> =
+            Stage::ALL.iter().map(|s| (s.file(), s.body())).chain(SHARED).collect();
         let mut on_disk = Vec::new();
         for sub in ["", "shared"] {
             for entry in std::fs::read_dir(dir.join(sub)).expect("shaders dir") {
                 let path = entry.expect("entry").path();
                 if path.extension().is_some_and(|e| e == "wgsl") {
                     let name = path.file_name().expect("name").to_string_lossy().into_owned();
-                    on_disk.push(if sub.is_empty() { name } else { format!("{sub}/{name}") });
+                    let name = if sub.is_empty() { name } else { format!("{sub}/{name}") };
                     let text = std::fs::read_to_string(&path).expect("read shader");
-                    let known = STAGES.iter().map(|s| (s.0, s.2)).chain(SHARED);
-                    let name = on_disk.last().expect("pushed");
                     let (_, compiled) = known
-                        .into_iter()
+                        .iter()
                         .find(|s| s.0 == name)
-                        .unwrap_or_else(|| panic!("{name} is not in STAGES or SHARED"));
-                    assert_eq!(text, compiled, "{name}: stale include");
+                        .unwrap_or_else(|| panic!("{name} is neither a Stage nor in SHARED"));
+                    assert_eq!(&text, compiled, "{name}: stale include");
+                    on_disk.push(name);
                 }
             }
         }
-        assert_eq!(on_disk.len(), STAGES.len() + SHARED.len(), "{on_disk:?}");
-        for (name, _, _) in STAGES {
-            let source = stage_source(name).expect("source");
+        assert_eq!(on_disk.len(), known.len(), "{on_disk:?}");
+        for stage in Stage::ALL {
+            let source = stage.source();
+            let name = stage.file();
             let module = naga::front::wgsl::parse_str(&source)
                 .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(&source)));
             naga::valid::Validator::new(
@@ -212,88 +263,78 @@ mod tests {
         }
     }
 
-    /// Size and member offsets of the WGSL struct `name` of `stage`.
-    fn wgsl_layout(stage: &str, name: &str) -> (u32, Vec<(String, u32)>) {
-        let source = stage_source(stage).expect("source");
-        let module = naga::front::wgsl::parse_str(&source).expect("parse");
-        let ty = module
-            .types
-            .iter()
-            .find(|(_, t)| t.name.as_deref() == Some(name))
-            .unwrap_or_else(|| panic!("no struct {name} in {stage}"))
-            .1;
-        match &ty.inner {
-            naga::TypeInner::Struct { members, span } => (
-                *span,
-                members.iter().map(|m| (m.name.clone().unwrap_or_default(), m.offset)).collect(),
-            ),
-            other => panic!("{name} is {other:?}"),
-        }
+    /// A Rust mirror's size and its fields' names and offsets, in declaration order.
+    macro_rules! layout {
+        ($t:ty { $($field:ident),* $(,)? }) => {
+            (
+                std::mem::size_of::<$t>(),
+                vec![$((stringify!($field).to_string(), std::mem::offset_of!($t, $field))),*],
+            )
+        };
     }
 
+    /// Every struct of `shared/structs.wgsl` has a `#[repr(C)]` mirror of the same size with
+    /// the same members at the same offsets, or is one the host never reads or writes as a
+    /// struct; naga computes the WGSL layouts.
     #[test]
-    fn pod_mirrors_match_the_wgsl_layouts() {
-        use std::mem::{offset_of, size_of};
-        let (span, members) = wgsl_layout("lift_tokens.wgsl", "Params");
-        assert_eq!(span as usize, size_of::<Params>());
-        let offsets = [
-            ("res", offset_of!(Params, res)),
-            ("cell_x0", offset_of!(Params, cell_x0)),
-            ("cell_x1", offset_of!(Params, cell_x1)),
-            ("own_x0", offset_of!(Params, own_x0)),
-            ("own_x1", offset_of!(Params, own_x1)),
-            ("vertex_x0", offset_of!(Params, vertex_x0)),
-            ("vertex_x1", offset_of!(Params, vertex_x1)),
-            ("count", offset_of!(Params, count)),
-            ("base", offset_of!(Params, base)),
-            ("capacity", offset_of!(Params, capacity)),
-            ("flags", offset_of!(Params, flags)),
-            ("host_count", offset_of!(Params, host_count)),
-            ("h", offset_of!(Params, h)),
-            ("snap", offset_of!(Params, snap)),
-            ("value_margin", offset_of!(Params, value_margin)),
-            ("token_margin", offset_of!(Params, token_margin)),
-            ("wall_eps", offset_of!(Params, wall_eps)),
-            ("center_eps", offset_of!(Params, center_eps)),
-            ("pad0", offset_of!(Params, pad0)),
-            ("pad1", offset_of!(Params, pad1)),
+    fn every_shared_struct_matches_its_rust_mirror() {
+        let mirrors: Vec<(&str, (usize, Vec<(String, usize)>))> = vec![
+            (
+                "Params",
+                layout!(Params {
+                    res,
+                    cell_x0,
+                    cell_x1,
+                    own_x0,
+                    own_x1,
+                    vertex_x0,
+                    vertex_x1,
+                    count,
+                    base,
+                    capacity,
+                    flags,
+                    host_count,
+                    h,
+                    snap,
+                    value_margin,
+                    token_margin,
+                    wall_eps,
+                    center_eps,
+                    pad0,
+                    pad1,
+                }),
+            ),
+            ("Level", layout!(GpuLevel { res, factor, h, table })),
+            ("Token", layout!(GpuToken { pivot, code })),
+            ("TokenPlane", layout!(GpuTokenPlane { normal, center_value, cell, flags })),
         ];
-        let rust: Vec<(String, u32)> =
-            offsets.iter().map(|(n, o)| ((*n).to_string(), *o as u32)).collect();
-        assert_eq!(members, rust);
-
-        let (span, members) = wgsl_layout("lift_tokens.wgsl", "Level");
-        assert_eq!(span as usize, size_of::<GpuLevel>());
-        assert_eq!(
-            members.iter().map(|m| m.1 as usize).collect::<Vec<_>>(),
-            [
-                offset_of!(GpuLevel, res),
-                offset_of!(GpuLevel, factor),
-                offset_of!(GpuLevel, h),
-                offset_of!(GpuLevel, table)
-            ]
-        );
-
-        let (span, members) = wgsl_layout("lift_tokens.wgsl", "Token");
-        assert_eq!(span as usize, size_of::<GpuToken>());
-        assert_eq!(
-            members.iter().map(|m| m.1 as usize).collect::<Vec<_>>(),
-            [offset_of!(GpuToken, pivot), offset_of!(GpuToken, code)]
-        );
-
-        for stage in ["lift_tokens.wgsl", "lift_cells.wgsl"] {
-            let (span, members) = wgsl_layout(stage, "TokenPlane");
-            assert_eq!(span as usize, size_of::<GpuTokenPlane>(), "{stage}");
-            assert_eq!(
-                members.iter().map(|m| m.1 as usize).collect::<Vec<_>>(),
-                [
-                    offset_of!(GpuTokenPlane, normal),
-                    offset_of!(GpuTokenPlane, center_value),
-                    offset_of!(GpuTokenPlane, cell),
-                    offset_of!(GpuTokenPlane, flags)
-                ],
-                "{stage}"
-            );
+        // An append list: a count and a runtime-sized array, read back as plain words.
+        let gpu_only = ["List"];
+        let source = SHARED[0].1;
+        let module = naga::front::wgsl::parse_str(source).expect("structs.wgsl parses");
+        let mut seen = Vec::new();
+        for (_, ty) in module.types.iter() {
+            let (Some(name), naga::TypeInner::Struct { members, span }) = (&ty.name, &ty.inner)
+            else {
+                continue;
+            };
+            seen.push(name.clone());
+            if gpu_only.contains(&name.as_str()) {
+                continue;
+            }
+            let (_, (size, fields)) = mirrors
+                .iter()
+                .find(|m| m.0 == name)
+                .unwrap_or_else(|| panic!("struct {name} has no Rust mirror"));
+            let wgsl: Vec<(String, usize)> = members
+                .iter()
+                .map(|m| (m.name.clone().unwrap_or_default(), m.offset as usize))
+                .collect();
+            assert_eq!(*span as usize, *size, "{name}: size");
+            assert_eq!(&wgsl, fields, "{name}: members");
+        }
+        for (name, _) in &mirrors {
+            assert!(seen.iter().any(|s| s == name), "mirror {name} has no WGSL struct");
         }
     }
 }

@@ -16,9 +16,9 @@
 //! Cost: `O(N log N)` for `N` tokens (one sort); a dense block costs `4 R³` floats.
 
 use glam::{DVec3, UVec3, Vec3};
-use p2v_core::grid::Grid;
-use p2v_core::pivot::feasible_pivot;
-use p2v_core::token::TokenMeta;
+use p2v_core::encode::pivot::feasible_pivot;
+use p2v_core::format::TokenMeta;
+use p2v_core::geom::grid::Grid;
 use p2v_core::{Error, Result};
 
 /// Voxels per block axis at the finest stage (SPEC §4: `R_max`).
@@ -267,7 +267,7 @@ pub fn tokens_of_prediction(
         let s: f32 = if class == 2 { 1.0 } else { -1.0 };
         // The normal the decoder would read from the raw prediction.
         let n_out = (f64::from(s) * (c - p0)).try_normalize().unwrap_or(DVec3::Z);
-        let (p, _) = feasible_pivot(c, p0, s, n_out, lo, h, &meta.pivot);
+        let (p, _) = feasible_pivot(c, p0, s, n_out, lo, h, &meta.pivot.into());
         out.push(DecodedToken { level, voxel, pivot: p.as_vec3(), sign: s as i8 });
     }
     Ok(())
@@ -276,7 +276,7 @@ pub fn tokens_of_prediction(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use p2v_core::token::TokenSet;
+    use p2v_core::format::TokenSet;
 
     fn tokens(levels: Vec<u32>, pivots: Vec<Vec3>, token_levels: Vec<u8>) -> TokenSet {
         let n = pivots.len();

@@ -9,9 +9,9 @@
 
 use std::time::Instant;
 
-use p2v_core::grid::pack;
-use p2v_core::pyramid::BlockMap;
-use p2v_core::token::{FORMAT_VERSION, TokenSet};
+use p2v_core::encode::pyramid::BlockMap;
+use p2v_core::format::{FORMAT_VERSION, TokenSet};
+use p2v_core::geom::grid::pack;
 use p2v_core::{Error, Result};
 use serde::Serialize;
 
@@ -57,7 +57,7 @@ fn finish(run: &mut StageRun, batch: usize) {
 /// `r_max / 32` when the model has a stage for every level's blocks; otherwise, for tokens of
 /// one level, blocks of the model's largest stage (`r_max / max(stages)`), so that a model
 /// trained on coarse stages only still encodes `pivot-R` tokens.
-pub fn choose_blocks_per_axis(meta: &p2v_core::token::TokenMeta, stages: &[u32]) -> Result<u32> {
+pub fn choose_blocks_per_axis(meta: &p2v_core::format::TokenMeta, stages: &[u32]) -> Result<u32> {
     let covers = |b: u32| {
         meta.levels
             .iter()
@@ -208,7 +208,7 @@ pub fn decode_latents(
     tokens.sort_unstable_by_key(|t| (t.level, pack(t.voxel)));
     let (block_map, block_voxels) = block_map_of(latents)?;
     let set = TokenSet {
-        meta: p2v_core::token::TokenMeta {
+        meta: p2v_core::format::TokenMeta {
             version: FORMAT_VERSION,
             tool_version: env!("CARGO_PKG_VERSION").into(),
             block_voxels,

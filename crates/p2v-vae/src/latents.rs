@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use glam::UVec3;
-use p2v_core::token::TokenMeta;
+use p2v_core::format::TokenMeta;
 use p2v_core::{Error, ErrorKind, Result};
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};

@@ -41,18 +41,18 @@ pub const SHIPPED_MODEL_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../
 /// Token metadata for unit tests: the given levels (ratios split evenly when there are
 /// several), identity normalization, default pivot options.
 #[cfg(test)]
-pub(crate) fn test_token_meta(levels: Vec<u32>) -> p2v_core::token::TokenMeta {
+pub(crate) fn test_token_meta(levels: Vec<u32>) -> p2v_core::format::TokenMeta {
     let n = levels.len();
-    p2v_core::token::TokenMeta {
+    p2v_core::format::TokenMeta {
         format: "p2v".into(),
-        version: p2v_core::token::FORMAT_VERSION,
+        version: p2v_core::format::FORMAT_VERSION,
         preset: "test".into(),
         r_max: *levels.last().expect("a level"),
         ratios: if n > 1 { vec![1.0 / n as f64; n] } else { vec![] },
         levels,
         margin: 1.0 / 64.0,
         normalization: p2v_core::Normalization::identity(),
-        pivot: p2v_core::pivot::PivotOptions::default(),
+        pivot: p2v_core::encode::pivot::PivotOptions::default().into(),
         watertight: None,
         block_voxels: None,
         allocation: None,

@@ -4,12 +4,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use p2v_core::Normalization;
-use p2v_core::active::ActiveVoxels;
-use p2v_core::closest::MeshBvh;
-use p2v_core::diagnostics::{AmbiguityStats, DiagnosticOptions, ambiguity};
-use p2v_core::grid::Grid;
-use p2v_core::normalize::DEFAULT_MARGIN;
-use p2v_core::sign::Pseudonormals;
+use p2v_core::encode::sign::Pseudonormals;
+use p2v_core::eval::diagnostics::{AmbiguityStats, DiagnosticOptions, ambiguity};
+use p2v_core::geom::active::ActiveVoxels;
+use p2v_core::geom::closest::MeshBvh;
+use p2v_core::geom::grid::Grid;
+use p2v_core::geom::normalize::DEFAULT_MARGIN;
 
 use super::{load_mesh, report_mesh};
 use crate::Global;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use p2v_core::pipeline::DecodeOptions;
+use p2v_core::DecodeOptions;
 use p2v_core::{TokenSet, io};
 
 use super::{DecodeArgs, check_decodable, check_mesh_output, mesh_summary, open_decoder};

@@ -3,10 +3,10 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use p2v_core::encode::pyramid::level_map_mesh;
+use p2v_core::format::SourceInfo;
 use p2v_core::io;
-use p2v_core::pipeline::{Preset, encode};
-use p2v_core::pyramid::level_map_mesh;
-use p2v_core::token::SourceInfo;
+use p2v_core::{Preset, encode::encode_with};
 
 use super::{EncodeArgs, load_mesh};
 use crate::Global;
@@ -44,7 +44,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         progress.note(global, &format!("{}: {note}", args.input.display()));
     }
     let source = SourceInfo::of_file(&args.input)?;
-    let encoded = encode(&mesh, &opts, Some(source), &mut stages)
+    let encoded = encode_with(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {}", args.input.display()))?;
     stages
         .run("write", || encoded.tokens.write(&args.output))

@@ -14,14 +14,15 @@ pub mod watertight;
 use std::path::Path;
 
 use anyhow::Context;
-use p2v_core::field::{Averaging, CrackRule, FieldOptions};
-use p2v_core::grid::Grid;
-use p2v_core::metrics::MetricOptions;
-use p2v_core::pipeline::{DecodeOptions, EncodeOptions, Preset, Stages};
-use p2v_core::pivot::SignMode;
-use p2v_core::pyramid::Score;
-use p2v_core::watertight::{Components, WatertightOptions};
+use p2v_core::decode::field::{Averaging, CrackRule, FieldOptions};
+use p2v_core::encode::pivot::SignMode;
+use p2v_core::encode::policy::choose_sign;
+use p2v_core::encode::pyramid::Score;
+use p2v_core::eval::metrics::MetricOptions;
+use p2v_core::geom::grid::Grid;
+use p2v_core::repair::watertight::{Components, WatertightOptions};
 use p2v_core::{CleanReport, TokenSet, TriMesh, io};
+use p2v_core::{DecodeOptions, EncodeOptions, Preset, Stages};
 use p2v_gpu::{Decoder, DeviceChoice};
 
 use crate::Global;
@@ -191,30 +192,14 @@ impl EncodeArgs {
         self.sign.is_some()
     }
 
-    /// The safe sign mode for `mesh` when `--sign` was not given: a mesh that is not watertight
-    /// (and is not converted) gets winding-number signs, since the pseudonormal sign is only
-    /// exact on closed, oriented meshes. Returns the one-line note to tell the user, if any.
-    ///
-    /// Winding signs rather than a conversion: `--watertight` changes the geometry (offset,
-    /// filled cavities, dropped parts) and stays the user's choice. Measured at 256 on the
-    /// shared open meshes, winding signs left fewer boundary edges in the decode than
-    /// pseudonormals (woody 74 vs 1150, teapot 594 vs 1430, bunny 683 vs 955) or about as many,
-    /// for 2–4× the encode time; only a conversion makes such a decode closed.
+    /// The sign mode for `mesh` when `--sign` was not given
+    /// ([`p2v_core::encode::policy::choose_sign`]); returns the one-line note to tell the user,
+    /// if any.
     pub fn choose_sign(&self, mesh: &TriMesh, opts: &mut EncodeOptions) -> Option<String> {
-        if self.sign.is_some() || opts.watertight.is_some() {
+        if self.sign.is_some() {
             return None;
         }
-        let topo = mesh.topology();
-        if topo.is_watertight() && topo.misoriented_edges == 0 {
-            return None;
-        }
-        opts.pivot.sign = SignMode::Winding;
-        Some(format!(
-            "not watertight ({} boundary, {} non-manifold, {} misoriented edges): using \
-             winding-number signs (--sign winding); the decode keeps the mesh's holes, \
-             --watertight closes it first",
-            topo.boundary_edges, topo.non_manifold_edges, topo.misoriented_edges
-        ))
+        choose_sign(mesh, opts).map(|choice| choice.to_string())
     }
 }
 
@@ -292,7 +277,7 @@ pub fn open_decoder(
 pub fn check_decodable(tokens: &TokenSet, opts: &DecodeOptions) -> anyhow::Result<()> {
     tokens.validate()?;
     let grid = Grid::new(opts.res.unwrap_or(tokens.meta.r_max))?;
-    p2v_core::lift::check_levels(tokens, grid)?;
+    p2v_core::decode::lift::check_levels(tokens, grid)?;
     Ok(())
 }
 

@@ -3,11 +3,11 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use p2v_core::closest::MeshBvh;
+use p2v_core::eval::metrics::{P2s, p2s_to_mesh, sample_surface};
+use p2v_core::format::SourceInfo;
+use p2v_core::geom::closest::MeshBvh;
 use p2v_core::io::{self, MeshFormat};
-use p2v_core::metrics::{P2s, p2s_to_mesh, sample_surface};
-use p2v_core::pipeline::{DecodeOptions, encode};
-use p2v_core::token::SourceInfo;
+use p2v_core::{DecodeOptions, encode::encode_with};
 use p2v_core::{TokenSet, TriMesh};
 
 use super::{
@@ -62,7 +62,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     if let Some(note) = args.encode.choose_sign(&mesh, &mut opts) {
         progress.note(global, &format!("{name}: {note}"));
     }
-    let encoded = encode(&mesh, &opts, Some(source), &mut stages)
+    let encoded = encode_with(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {name}"))?;
     let encode_times = std::mem::take(&mut stages.times);
     check_decodable(&encoded.tokens, &dopts).context("cannot decode the tokens")?;

@@ -5,9 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use p2v_core::TokenSet;
-use p2v_core::metrics::{Comparison, MetricOptions, compare_meshes};
-use p2v_core::pipeline::{DecodeOptions, Decoded, decode, encode};
-use p2v_core::token::SourceInfo;
+use p2v_core::eval::metrics::{Comparison, MetricOptions, compare_meshes};
+use p2v_core::format::SourceInfo;
+use p2v_core::{DecodeOptions, Decoded, decode::decode_with, encode::encode_with};
 use p2v_vae::codec::{DEFAULT_BATCH, StageRun, decode_latents, encode_tokens};
 use p2v_vae::latents::Latents;
 use p2v_vae::model::VaeModel;
@@ -209,11 +209,11 @@ fn metrics_json(c: &Comparison) -> serde_json::Value {
 fn decode_normalized(
     tokens: &TokenSet,
     dopts: &DecodeOptions,
-    stages: &mut p2v_core::pipeline::Stages<'_>,
+    stages: &mut p2v_core::Stages<'_>,
     what: &str,
 ) -> anyhow::Result<Decoded> {
     let opts = DecodeOptions { normalized: true, ..*dopts };
-    decode(tokens, &opts, stages).with_context(|| format!("cannot decode the {what} tokens"))
+    decode_with(tokens, &opts, stages).with_context(|| format!("cannot decode the {what} tokens"))
 }
 
 fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
@@ -229,7 +229,7 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
     let (mut model, name) = stages.run("load model", || a.model.open())?;
     let (mesh, _) = load_mesh(&a.input, &mut stages)?;
     let source = SourceInfo::of_file(&a.input)?;
-    let encoded = encode(&mesh, &opts, Some(source), &mut stages)
+    let encoded = encode_with(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {}", a.input.display()))?;
     let tokens = &encoded.tokens;
     let (latents, enc_runs) = stages

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use p2v_core::io;
-use p2v_core::watertight::{Components, WatertightOptions, make_watertight};
+use p2v_core::repair::watertight::{Components, WatertightOptions, make_watertight};
 
 use super::{check_mesh_output, load_mesh, report_mesh};
 use crate::Global;

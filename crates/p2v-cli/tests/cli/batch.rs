@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use p2v_core::pipeline::{DecodeOptions, Preset, Stages, decode};
-use p2v_core::pivot::SignMode;
+use p2v_core::encode::pivot::SignMode;
+use p2v_core::{DecodeOptions, Preset, Stages, decode::decode_with};
 use p2v_core::{ErrorKind, TokenSet};
 
 use super::{meshes, p2v, s};
@@ -123,7 +123,7 @@ fn every_shared_mesh_goes_through_batch_watertight_and_decodes_closed() {
             let set = TokenSet::from_bytes(bytes).expect("valid token file");
             assert!(set.meta.watertight.is_some(), "{name}: conversion not recorded");
             assert_eq!(set.meta.pivot.sign, SignMode::Pseudonormal, "{name}");
-            let decoded = decode(&set, &DecodeOptions::default(), &mut Stages::default())
+            let decoded = decode_with(&set, &DecodeOptions::default(), &mut Stages::default())
                 .unwrap_or_else(|e| panic!("{name}: {e}"));
             let topo = decoded.mesh.topology();
             println!(

@@ -20,7 +20,7 @@ use glam::{DMat4, DQuat, DVec3, DVec4, Vec3};
 
 use super::{finish, malformed, malformed_by, push_fan, push_strip, unsupported};
 use crate::error::{Error, ErrorKind, Result};
-use crate::mesh::TriMesh;
+use crate::geom::mesh::TriMesh;
 
 /// Extensions that compress geometry beyond what we decode.
 const COMPRESSION: [&str; 3] =

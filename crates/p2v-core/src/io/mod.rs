@@ -22,7 +22,7 @@ use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use crate::error::{Error, ErrorKind, Result};
-use crate::mesh::TriMesh;
+use crate::geom::mesh::TriMesh;
 
 /// A mesh file format, chosen by file extension.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -323,13 +323,11 @@ pub(crate) mod tests {
 
     use super::*;
 
-    /// The shared folder of real test meshes, found above this crate.
+    /// The repository's folder of real test meshes (`tests/data/meshes`), or `$P2V_MESHES`.
     pub(crate) fn meshes_dir() -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .ancestors()
-            .map(|dir| dir.join("shared/meshes"))
-            .find(|dir| dir.is_dir())
-            .expect("a shared/meshes folder above CARGO_MANIFEST_DIR")
+        std::env::var_os("P2V_MESHES").map(PathBuf::from).unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/meshes")
+        })
     }
 
     /// The bytes of test mesh `name`.

@@ -6,7 +6,7 @@ use glam::Vec3;
 
 use super::{finish, malformed, malformed_by, unsupported};
 use crate::error::Result;
-use crate::mesh::TriMesh;
+use crate::geom::mesh::TriMesh;
 
 /// Reads OBJ text: all objects and groups become one mesh, polygons are fan-triangulated,
 /// points and lines are ignored and materials are not loaded.

@@ -11,7 +11,7 @@ use ply_rs_bw::ply::{
 
 use super::{finish, malformed, malformed_by, push_fan, push_strip, unsupported};
 use crate::error::Result;
-use crate::mesh::TriMesh;
+use crate::geom::mesh::TriMesh;
 
 /// Names PLY writers use for a face's corner list.
 const FACE_LISTS: [&str; 2] = ["vertex_indices", "vertex_index"];

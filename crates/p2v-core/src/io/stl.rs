@@ -7,7 +7,7 @@ use glam::Vec3;
 
 use super::{finish, malformed, malformed_by};
 use crate::error::Result;
-use crate::mesh::TriMesh;
+use crate::geom::mesh::TriMesh;
 
 /// Size of a binary STL's header: 80 free bytes and a little-endian `u32` triangle count.
 const BINARY_HEADER: usize = 84;

@@ -57,7 +57,7 @@ pub fn summary(report: &DatasetReport) -> String {
          point-to-surface distance, mean of both directions), which has no floor. *Num*: \
          primitives stored (pivot tokens of 4 numbers, or SDF values of 1 for `grid-sdf`). \
          Times are wall clock{}.\n",
-        1.0 - 2.0 * p2v_core::normalize::DEFAULT_MARGIN,
+        1.0 - 2.0 * p2v_core::geom::normalize::DEFAULT_MARGIN,
         m.samples,
         m.seed,
         m.emd_points,

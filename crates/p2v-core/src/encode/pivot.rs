@@ -1,0 +1,638 @@
+//! Pivots (SPEC §2, paper §3.1): per active voxel, the closest surface point `p` of its centre
+//! `c`, moved strictly inside the voxel, and the sign `s` of `c` (+1 outside, -1 inside).
+//!
+//! The decoder reads a token as the plane whose foot from `c` is `p`:
+//! `{x : (x - p)·n = 0}` with `n = s (c - p) / |c - p|`. When the closest point `p0` lies inside
+//! the voxel this is exactly the tangent plane at `p0`, so planar surfaces are reproduced
+//! exactly. Two cases need the feasibility rules:
+//!
+//! - `p0` outside the voxel (the surface grazes an edge or corner of it): the tangent plane
+//!   cannot be represented, because a plane's foot from `c` is unique. Following the paper, `p`
+//!   comes from alternating projections (POCS) between the tangent plane and the voxel box shrunk
+//!   by `wall_eps · h`, then a hard clamp into that box. Such a pivot ends on the shrunk box's
+//!   wall, which is how the decoder recognizes a moved pivot from the token alone.
+//! - `|c - p| < center_eps · h` (the centre is on the surface): `n` would be undefined, so `p`
+//!   moves to `c - s · center_eps · h · n_out` along the outward pseudonormal, which makes the
+//!   decoded normal equal to it; the plane shifts by at most `center_eps · h`.
+//!
+//! Cost: `O(V · t)` for `V` active voxels with `t` triangles each; parallel over voxels, results
+//! in voxel order (deterministic).
+
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use smallvec::SmallVec;
+
+use crate::encode::sign::Pseudonormals;
+use crate::error::{Error, Result};
+use crate::format::PivotRecord;
+pub use crate::format::{PlaneRule, SignMode};
+use crate::geom::active::ActiveVoxels;
+use crate::geom::closest::PreparedTriangles;
+use crate::geom::grid::{Grid, unpack};
+use crate::geom::mesh::TriMesh;
+use crate::geom::winding::WindingTree;
+
+/// How pivots are made feasible and signed. Stored in token files so that decoders know.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PivotOptions {
+    /// Distance kept from the voxel walls, as a fraction of `h`.
+    pub wall_eps: f64,
+    /// Smallest distance of a pivot from its voxel centre, as a fraction of `h`. Below about
+    /// `1e-2` the `f32` pivot no longer fixes the normal well (at `r = 1024`, `f32` resolves
+    /// `3e-5 h` near the cube's faces).
+    pub center_eps: f64,
+    /// POCS iterations before the final clamp.
+    pub pocs_iterations: u32,
+    /// How signs are found. Token files written before this field existed used
+    /// [`SignMode::Pseudonormal`], which is what a missing field reads as.
+    #[serde(default)]
+    pub sign: SignMode,
+    /// Which plane a token stands for. Files written before this field existed used
+    /// [`PlaneRule::Closest`], which is what a missing field reads as.
+    #[serde(default)]
+    pub plane: PlaneRule,
+}
+
+impl Default for PivotOptions {
+    fn default() -> Self {
+        PivotOptions {
+            wall_eps: 1e-3,
+            center_eps: 1e-2,
+            pocs_iterations: 8,
+            sign: SignMode::Pseudonormal,
+            plane: PlaneRule::Closest,
+        }
+    }
+}
+
+impl PivotOptions {
+    /// Rejects values that would let pivots leave their voxel.
+    pub fn validate(&self) -> Result<()> {
+        if PivotRecord::from(*self).is_valid() {
+            Ok(())
+        } else {
+            Err(Error::options(format!("pivot options out of range: {self:?}")))
+        }
+    }
+}
+
+impl From<PivotOptions> for PivotRecord {
+    fn from(o: PivotOptions) -> PivotRecord {
+        let PivotOptions { wall_eps, center_eps, pocs_iterations, sign, plane } = o;
+        PivotRecord { wall_eps, center_eps, pocs_iterations, sign, plane }
+    }
+}
+
+impl From<PivotRecord> for PivotOptions {
+    fn from(r: PivotRecord) -> PivotOptions {
+        let PivotRecord { wall_eps, center_eps, pocs_iterations, sign, plane } = r;
+        PivotOptions { wall_eps, center_eps, pocs_iterations, sign, plane }
+    }
+}
+
+/// Counts of what the feasibility rules did. Best value of each: 0.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct PivotStats {
+    /// Pivots whose closest point was outside the voxel and were moved by POCS + clamp.
+    pub moved_outside: usize,
+    /// Pivots that were too close to the voxel centre and were pushed along the normal.
+    pub moved_off_center: usize,
+    /// Voxel signs checked against the winding number because neighbouring planes disagreed.
+    pub signs_checked: usize,
+    /// Of those, signs the winding number flipped (the pseudonormal was wrong).
+    pub signs_flipped: usize,
+}
+
+/// The pivot tokens of one grid, in voxel-key order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pivots {
+    /// The grid of the voxels.
+    pub grid: Grid,
+    /// Packed voxel keys, ascending.
+    pub keys: Vec<u64>,
+    /// The pivot of each voxel, normalized frame, strictly inside its voxel.
+    pub points: Vec<Vec3>,
+    /// The sign of each voxel centre: +1 outside, -1 inside.
+    pub signs: Vec<i8>,
+    /// What feasibility did.
+    pub stats: PivotStats,
+}
+
+impl Pivots {
+    /// Keeps the pivots whose voxel `keep` accepts, in order.
+    pub fn retain(&mut self, keep: impl Fn(glam::UVec3) -> bool) {
+        let mut k = 0;
+        for i in 0..self.keys.len() {
+            if keep(unpack(self.keys[i])) {
+                self.keys[k] = self.keys[i];
+                self.points[k] = self.points[i];
+                self.signs[k] = self.signs[i];
+                k += 1;
+            }
+        }
+        self.keys.truncate(k);
+        self.points.truncate(k);
+        self.signs.truncate(k);
+    }
+
+    /// Number of pivots.
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    /// Whether there are no pivots.
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+}
+
+/// The pivots of every active voxel of `mesh` (normalized frame), signed as `opts.sign` says:
+/// by pseudonormals, repaired where they contradict the neighbouring planes
+/// ([`repair_signs`]), or by the winding number throughout.
+pub fn compute_pivots(
+    mesh: &TriMesh,
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    opts: &PivotOptions,
+) -> Pivots {
+    compute_pivots_with(&MeshQueries::new(mesh), active, normals, opts)
+}
+
+/// What [`compute_pivots`] builds from the mesh, kept so that several grids of one mesh (the
+/// levels of a pyramid) build it once: the prepared triangles, and the winding-number tree,
+/// built on first use.
+pub struct MeshQueries<'a> {
+    mesh: &'a TriMesh,
+    tris: PreparedTriangles,
+    winding: std::sync::OnceLock<WindingTree>,
+}
+
+impl<'a> MeshQueries<'a> {
+    /// The queries of `mesh` (normalized frame); the winding tree waits for its first use.
+    pub fn new(mesh: &'a TriMesh) -> Self {
+        MeshQueries {
+            mesh,
+            tris: PreparedTriangles::new(mesh),
+            winding: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// The mesh.
+    pub fn mesh(&self) -> &'a TriMesh {
+        self.mesh
+    }
+
+    fn winding(&self) -> &WindingTree {
+        self.winding.get_or_init(|| WindingTree::build(self.mesh))
+    }
+}
+
+/// [`compute_pivots`] with the mesh's queries built by the caller.
+pub fn compute_pivots_with(
+    queries: &MeshQueries<'_>,
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    opts: &PivotOptions,
+) -> Pivots {
+    let mesh = queries.mesh;
+    let grid = active.grid;
+    let tris = &queries.tris;
+    let winding = (opts.sign == SignMode::Winding).then(|| queries.winding());
+    let results: Vec<(Vec3, i8, u8)> = (0..active.len())
+        .into_par_iter()
+        .map(|v| {
+            let hit = active.closest_hit(tris, v);
+            let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
+            let s = match winding {
+                Some(tree) => {
+                    if tree.is_inside(c) {
+                        -1.0
+                    } else {
+                        1.0
+                    }
+                }
+                None => normals.sign(c, &hit),
+            };
+            let closest = pivot_of(active, normals, &hit, v, s, opts);
+            match opts.plane {
+                PlaneRule::Closest => closest,
+                PlaneRule::PatchFit => fitted_pivot(mesh, active, v, s, opts).unwrap_or(closest),
+            }
+        })
+        .collect();
+    let mut pivots = Pivots {
+        grid,
+        keys: active.keys.clone(),
+        points: results.iter().map(|r| r.0).collect(),
+        signs: results.iter().map(|r| r.1).collect(),
+        stats: PivotStats::default(),
+    };
+    let mut moved: Vec<u8> = results.iter().map(|r| r.2).collect();
+    if winding.is_none() {
+        repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
+    }
+    for &m in &moved {
+        pivots.stats.moved_outside += usize::from(m & MOVED_OUTSIDE != 0);
+        pivots.stats.moved_off_center += usize::from(m & MOVED_OFF_CENTER != 0);
+    }
+    pivots
+}
+
+/// The token of active voxel `v` from its closest-point `hit` and sign `s`.
+fn pivot_of(
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    hit: &crate::geom::closest::Hit,
+    v: usize,
+    s: f32,
+    opts: &PivotOptions,
+) -> (Vec3, i8, u8) {
+    let grid = active.grid;
+    let idx = unpack(active.keys[v]);
+    let c = grid.cell_center(idx);
+    let n_out = normals.normal(hit).as_dvec3();
+    let (p, moved) =
+        feasible_pivot(c, hit.point.as_dvec3(), s, n_out, grid.vertex_pos(idx), grid.h(), opts);
+    (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, moved)
+}
+
+/// [`PlaneRule::PatchFit`] fits a plane only where the patch's mean unit normal is at least this
+/// long (1 for a flat patch): across a sharp edge or a thin part one plane fits no side, and
+/// the closest point's plane is kept.
+pub const PATCH_COHERENCE: f64 = 0.5;
+
+/// [`patch_plane`] leaves out the part of the patch within this fraction of `h` of the voxel's
+/// walls. A face lying on a wall, or within rounding of one (common on CAD meshes, whose faces
+/// meet the grid planes), belongs to the patches of both voxels and pulls the plane of the one
+/// it only touches. Measured on ADIS16480's pyramid-512: p2s 0.0220 without, 0.0157 with it (1/16 did as
+/// well there but worse on igea, 1/64 and less did worse on ADIS16480).
+pub const PATCH_INSET: f64 = 1.0 / 32.0;
+
+/// [`patch_plane`] weighs the patch outside the voxel's core (its inner half, `[h/4, 3h/4]³`)
+/// by this much against the core. Lifted to `r_max`, a coarse voxel's own plane is the field
+/// alone in its core, while nearer the walls the field averages it with its neighbours', so
+/// its plane should fit the core first. Measured on pyramid-512, against the unweighted fit
+/// inset by 1/16: p2s spot 0.0273 → 0.0267, rocker-arm 0.0442 → 0.0428, igea 0.0349 → 0.0340
+/// (weight 0.5, with the 1/16 inset: 0.0269, 0.0432, 0.0350).
+pub const PATCH_RIM_WEIGHT: f64 = 0.3;
+
+/// The token of active voxel `v` (sign `s`) for the plane that fits its surface patch
+/// ([`PlaneRule::PatchFit`]), or `None` where the rule falls back to the closest point.
+fn fitted_pivot(
+    mesh: &TriMesh,
+    active: &ActiveVoxels,
+    v: usize,
+    s: f32,
+    opts: &PivotOptions,
+) -> Option<(Vec3, i8, u8)> {
+    let grid = active.grid;
+    let idx = unpack(active.keys[v]);
+    let (lo, h) = (grid.vertex_pos(idx), grid.h());
+    let (q, n) = patch_plane(mesh, active.triangles_of(v), lo, h)?;
+    let c = grid.cell_center(idx);
+    let side = (c - q).dot(n);
+    // The centre must lie clearly on the side its sign says, or the decoded normal flips.
+    if side * f64::from(s) < opts.center_eps * h {
+        return None;
+    }
+    let p = c - side * n;
+    let (box_lo, box_hi) = (lo + opts.wall_eps * h, lo + (1.0 - opts.wall_eps) * h);
+    let inside = p.cmpgt(box_lo).all() && p.cmplt(box_hi).all();
+    // The decoder tells moved pivots by a coordinate on the shrunk box's wall or a distance of
+    // exactly `center_eps · h`; a fitted pivot must not look moved.
+    let near_wall = |x: f64, l: f64, hgh: f64| {
+        (x - l).abs() < 0.5 * opts.wall_eps * h || (x - hgh).abs() < 0.5 * opts.wall_eps * h
+    };
+    let looks_moved = (0..3).any(|a| near_wall(p[a], box_lo[a], box_hi[a]))
+        || (side.abs() - opts.center_eps * h).abs() <= 0.1 * opts.center_eps * h;
+    (inside && !looks_moved).then(|| (p.as_vec3(), if s < 0.0 { -1 } else { 1 }, 0))
+}
+
+/// The plane fitted to the part of the triangles `tris` of `mesh` inside the voxel
+/// `[lo, lo + h]³`, [`PATCH_INSET`] away from its walls: its weighted area centroid and its
+/// weighted mean unit normal, normalized, the part outside the voxel's core weighing
+/// [`PATCH_RIM_WEIGHT`]; `None` when the patch has no area or its normals spread (mean normal
+/// shorter than [`PATCH_COHERENCE`]). Each triangle is clipped to the boxes
+/// (Sutherland–Hodgman).
+pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(DVec3, DVec3)> {
+    let inset = PATCH_INSET * h;
+    let (core_lo, core_hi) = (lo + 0.25 * h, lo + 0.75 * h);
+    let mut whole = Moments::default();
+    let mut core = Moments::default();
+    for &t in tris {
+        let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
+        let n = (corners[1] - corners[0]).cross(corners[2] - corners[0]).normalize_or_zero();
+        if n == DVec3::ZERO {
+            continue;
+        }
+        // Most triangles of a fine mesh lie wholly inside a coarse voxel: no clipping then.
+        let (box_lo, box_hi) = (lo + inset, lo + (h - inset));
+        let clipped;
+        let poly: &[DVec3] = if within(&corners, box_lo, box_hi) {
+            &corners
+        } else {
+            clipped = clip_to_box(&corners, box_lo, box_hi);
+            &clipped
+        };
+        let Some(first) = poly.first() else {
+            continue;
+        };
+        whole.add(poly, n);
+        let (min, max) = poly.iter().fold((*first, *first), |(a, b), &p| (a.min(p), b.max(p)));
+        if min.cmpge(core_lo).all() && max.cmple(core_hi).all() {
+            core.add(poly, n);
+        } else if min.cmple(core_hi).all() && max.cmpge(core_lo).all() {
+            core.add(&clip_to_box(poly, core_lo, core_hi), n);
+        }
+    }
+    let w = PATCH_RIM_WEIGHT;
+    let area = w * whole.area + (1.0 - w) * core.area;
+    let centroid = w * whole.centroid + (1.0 - w) * core.centroid;
+    let normal = w * whole.normal + (1.0 - w) * core.normal;
+    if area.is_nan() || area <= 0.0 {
+        return None;
+    }
+    let mean = normal / area;
+    (mean.length() >= PATCH_COHERENCE).then(|| (centroid / area, mean.normalize()))
+}
+
+/// Area, area-weighted centroid sum and area-weighted unit-normal sum of polygons.
+#[derive(Default)]
+struct Moments {
+    area: f64,
+    centroid: DVec3,
+    normal: DVec3,
+}
+
+impl Moments {
+    /// Adds the convex polygon `poly` (fanned into triangles) of unit normal `n`.
+    fn add(&mut self, poly: &[DVec3], n: DVec3) {
+        for k in 1..poly.len().saturating_sub(1) {
+            let (a, b, c) = (poly[0], poly[k], poly[k + 1]);
+            let w = 0.5 * (b - a).cross(c - a).length();
+            self.area += w;
+            self.centroid += w * (a + b + c) / 3.0;
+            self.normal += w * n;
+        }
+    }
+}
+
+/// Whether every point of `poly` lies in the box `[lo, hi]`.
+fn within(poly: &[DVec3], lo: DVec3, hi: DVec3) -> bool {
+    poly.iter().all(|p| p.cmpge(lo).all() && p.cmple(hi).all())
+}
+
+/// A convex polygon of [`clip_to_box`], on the stack up to 16 vertices (it is made per triangle
+/// and voxel): a triangle clipped to a box has at most 3 + 6, that polygon clipped to a second
+/// box 9 + 6, unless rounding makes it a little concave.
+type Polygon = SmallVec<[DVec3; 16]>;
+
+/// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
+/// half-space at a time; a half-space holding every vertex is skipped, which changes nothing).
+fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
+    let mut cur: Polygon = poly.iter().copied().collect();
+    for axis in 0..3 {
+        for (bound, keep_below) in [(lo[axis], false), (hi[axis], true)] {
+            let inside = |p: DVec3| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
+            if cur.iter().all(|&p| inside(p)) {
+                continue;
+            }
+            let mut next = Polygon::new();
+            for i in 0..cur.len() {
+                let (a, b) = (cur[i], cur[(i + 1) % cur.len()]);
+                let (ia, ib) = (inside(a), inside(b));
+                if ia {
+                    next.push(a);
+                }
+                if ia != ib {
+                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
+                    next.push(a + t * (b - a));
+                }
+            }
+            if next.is_empty() {
+                return next;
+            }
+            cur = next;
+        }
+    }
+    cur
+}
+
+/// A neighbour's plane must predict a voxel centre's sign wrongly by more than this (fraction
+/// of `h`) for the pair to be checked against the winding number. Sharp edges and thin parts
+/// trip it too; that only costs winding-number queries, which then agree.
+const SIGN_DISAGREEMENT: f64 = 0.5;
+
+/// Repairs signs that the pseudonormal got wrong (SPEC §2): where a mesh self-intersects or
+/// folds, the pseudonormal of the nearest feature can face the wrong way, and one wrong sign
+/// breaks the decoded surface around it. Face-neighbouring voxels whose planes contradict
+/// each other's signs are checked against the generalized winding number ([`WindingTree`]);
+/// every voxel whose sign flips has its 26 neighbours checked too, until nothing flips. The
+/// tree is only built when some pair disagrees. Counts go to [`PivotStats`].
+fn repair_signs(
+    queries: &MeshQueries<'_>,
+    active: &ActiveVoxels,
+    normals: &Pseudonormals,
+    opts: &PivotOptions,
+    pivots: &mut Pivots,
+    moved: &mut [u8],
+) {
+    let grid = active.grid;
+    let h = grid.h();
+    let res = grid.res() as i32;
+    let plane = |pivots: &Pivots, v: usize| {
+        let c = grid.cell_center(unpack(pivots.keys[v]));
+        let p = pivots.points[v].as_dvec3();
+        (p, f64::from(pivots.signs[v]) * (c - p).normalize_or_zero())
+    };
+    let mut suspects: Vec<u32> = (0..active.len())
+        .into_par_iter()
+        .flat_map_iter(|v| {
+            let idx = unpack(active.keys[v]).as_ivec3();
+            let (p, n) = plane(pivots, v);
+            let pivots = &*pivots;
+            glam::IVec3::AXES.into_iter().flat_map(|a| [a, -a]).filter_map(move |off| {
+                let m = idx + off;
+                if m.min_element() < 0 || m.max_element() >= res {
+                    return None;
+                }
+                let w = active.find_cell(m.as_uvec3())?;
+                let predicted = (grid.cell_center(m.as_uvec3()) - p).dot(n);
+                let contradicts = predicted * f64::from(pivots.signs[w]) < 0.0
+                    && predicted.abs() > SIGN_DISAGREEMENT * h;
+                contradicts.then_some([v as u32, w as u32])
+            })
+        })
+        .flatten()
+        .collect();
+    if suspects.is_empty() {
+        return;
+    }
+    let (tree, tris) = (queries.winding(), &queries.tris);
+    let mut checked = vec![false; active.len()];
+    while !suspects.is_empty() {
+        suspects.sort_unstable();
+        suspects.dedup();
+        suspects.retain(|&v| !std::mem::replace(&mut checked[v as usize], true));
+        pivots.stats.signs_checked += suspects.len();
+        let flips: Vec<(u32, (Vec3, i8, u8))> = suspects
+            .par_iter()
+            .filter_map(|&v| {
+                let v = v as usize;
+                let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
+                let s: f32 = if tree.is_inside(c) { -1.0 } else { 1.0 };
+                if s as i8 == pivots.signs[v] {
+                    return None;
+                }
+                let hit = active.closest_hit(tris, v);
+                Some((v as u32, pivot_of(active, normals, &hit, v, s, opts)))
+            })
+            .collect();
+        pivots.stats.signs_flipped += flips.len();
+        let mut next = Vec::new();
+        for &(v, (p, s, m)) in &flips {
+            let v = v as usize;
+            pivots.points[v] = p;
+            pivots.signs[v] = s;
+            moved[v] = m;
+            let idx = unpack(active.keys[v]).as_ivec3();
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let m = idx + glam::IVec3::new(dx, dy, dz);
+                        if m.min_element() >= 0
+                            && m.max_element() < res
+                            && let Some(w) = active.find_cell(m.as_uvec3())
+                        {
+                            next.push(w as u32);
+                        }
+                    }
+                }
+            }
+        }
+        suspects = next;
+    }
+}
+
+const MOVED_OUTSIDE: u8 = 1;
+const MOVED_OFF_CENTER: u8 = 2;
+
+/// Applies the feasibility rules to closest point `p0` of voxel centre `c` (voxel min corner
+/// `lo`, size `h`, sign `s`, outward normal `n_out` of the feature `p0` lies on).
+/// Returns the pivot and which rules moved it.
+pub fn feasible_pivot(
+    c: DVec3,
+    p0: DVec3,
+    s: f32,
+    n_out: DVec3,
+    lo: DVec3,
+    h: f64,
+    opts: &PivotOptions,
+) -> (DVec3, u8) {
+    let box_lo = lo + opts.wall_eps * h;
+    let box_hi = lo + (1.0 - opts.wall_eps) * h;
+    let inside = p0.cmpge(box_lo).all() && p0.cmple(box_hi).all();
+    let mut moved = 0;
+    let n_out = n_out.try_normalize().unwrap_or(DVec3::Z);
+    let mut p = p0;
+    if !inside {
+        moved |= MOVED_OUTSIDE;
+        let tangent = (c - p0).try_normalize().filter(|_| (c - p0).length() > 1e-9 * h);
+        let n = tangent.unwrap_or(n_out);
+        for _ in 0..opts.pocs_iterations {
+            p = p.clamp(box_lo, box_hi);
+            p -= (p - p0).dot(n) * n;
+        }
+        p = p.clamp(box_lo, box_hi);
+    }
+    if (c - p).length() < opts.center_eps * h {
+        moved |= MOVED_OFF_CENTER;
+        let s = f64::from(s.signum());
+        p = c - s * opts.center_eps * h * n_out;
+    }
+    (p, moved)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const H: f64 = 1.0 / 256.0;
+
+    #[test]
+    fn inside_points_stay_and_outside_points_land_on_the_shrunk_wall() {
+        let opts = PivotOptions::default();
+        let lo = DVec3::splat(0.1);
+        let c = lo + 0.5 * H;
+        let p0 = c + DVec3::new(0.2, -0.1, 0.3) * H;
+        assert_eq!(feasible_pivot(c, p0, 1.0, DVec3::X, lo, H, &opts), (p0, 0));
+
+        let far = c + DVec3::new(0.9, 0.1, 0.0) * H;
+        let (p, moved) = feasible_pivot(c, far, 1.0, DVec3::X, lo, H, &opts);
+        assert_eq!(moved, MOVED_OUTSIDE);
+        assert!((p.x - (lo.x + (1.0 - opts.wall_eps) * H)).abs() < 1e-15);
+        assert!(p.cmpgt(lo).all() && p.cmplt(lo + H).all());
+    }
+
+    #[test]
+    fn a_centre_on_the_surface_decodes_the_surface_normal() {
+        let opts = PivotOptions::default();
+        let lo = DVec3::ZERO;
+        let c = lo + 0.5 * H;
+        let n_out = DVec3::new(1.0, 2.0, 2.0) / 3.0;
+        for s in [1.0f32, -1.0] {
+            let (p, moved) = feasible_pivot(c, c, s, n_out, lo, H, &opts);
+            assert_eq!(moved, MOVED_OFF_CENTER);
+            let decoded = f64::from(s) * (c - p).normalize();
+            assert!((decoded - n_out).length() < 1e-12);
+        }
+    }
+
+    fn area(poly: &[DVec3]) -> f64 {
+        let mut m = Moments::default();
+        m.add(poly, DVec3::Z);
+        m.area
+    }
+
+    /// The 27 boxes of a 3×3×3 grid partition the space around a triangle: its clipped pieces
+    /// lie in their boxes and their areas add up to the triangle's.
+    #[test]
+    fn clipped_pieces_of_a_triangle_stay_in_their_boxes_and_add_up_to_it() {
+        const WALLS: [f64; 4] = [-9.0, 1.0, 2.0, 9.0];
+        let tris = [
+            [DVec3::new(0.1, 0.2, 0.3), DVec3::new(2.7, 0.9, 1.4), DVec3::new(1.2, 2.8, 2.5)],
+            [DVec3::new(1.2, 1.3, 1.1), DVec3::new(1.8, 1.4, 1.6), DVec3::new(1.5, 1.9, 1.2)],
+            [DVec3::new(-0.5, 1.5, 1.5), DVec3::new(3.5, 1.5, 1.5), DVec3::new(1.5, 3.5, 1.5)],
+        ];
+        for tri in tris {
+            let mut sum = 0.0;
+            for b in 0..27 {
+                let cell = [b / 9, b / 3 % 3, b % 3];
+                let lo = DVec3::from_array(cell.map(|i| WALLS[i]));
+                let hi = DVec3::from_array(cell.map(|i| WALLS[i + 1]));
+                let piece = clip_to_box(&tri, lo, hi);
+                let eps = 1e-12;
+                assert!(piece.iter().all(|p| p.cmpge(lo - eps).all() && p.cmple(hi + eps).all()));
+                sum += area(&piece);
+            }
+            assert!((sum - area(&tri)).abs() < 1e-12 * area(&tri), "{sum} vs {}", area(&tri));
+        }
+    }
+
+    /// Triangles of one plane give that plane back, whatever the box cuts off.
+    #[test]
+    fn a_planar_patch_gives_its_plane() {
+        let n = DVec3::new(1.0, 2.0, 2.0) / 3.0;
+        let (u, v) = n.any_orthonormal_pair();
+        let origin = DVec3::splat(0.5);
+        let at = |a: f64, b: f64| (origin + a * u + b * v).as_vec3();
+        let positions = vec![at(-0.9, -0.9), at(0.9, -0.8), at(0.8, 0.9), at(-0.8, 0.7)];
+        let mesh = TriMesh::new(positions, vec![[0, 1, 2], [0, 2, 3]]).expect("mesh");
+        let (q, m) = patch_plane(&mesh, &[0, 1], DVec3::splat(0.3), 0.4).expect("a plane");
+        let q0 = mesh.positions[0].as_dvec3();
+        assert!((m - n).length() < 1e-6, "{m} vs {n}");
+        assert!((q - q0).dot(n).abs() < 1e-6);
+        assert!(q.cmpgt(DVec3::splat(0.3)).all() && q.cmplt(DVec3::splat(0.7)).all());
+    }
+}

@@ -1,0 +1,456 @@
+//! Pyramid allocation (SPEC §4, paper §3.2): which macro-block gets which token level, and the
+//! pivots of each level in its own blocks only.
+//!
+//! The normalized cube is cut into `B³` macro-blocks, `B = r_max / R_max` with
+//! [`BLOCK_VOXELS`] `= R_max = 32`; a block of level `r` holds `(r/B)³` voxels of the grid of
+//! resolution `r`. A block is *active* when an active voxel of the coarsest level lies in it
+//! (every finer active voxel lies in an active coarse one: its closed cube is inside the coarse
+//! voxel's). Active blocks are ranked by a score and cut by quantiles into levels: the lowest
+//! scores get the coarsest level ([`allocate`]). Two scores:
+//!
+//! - [`Score::Paper`], the paper's curvature score ([`paper_scores`]):
+//!   `S_B = (c̄ + λ_var σ_c + λ_grad ‖∇c̄‖ + λ_n η̄) √N` over the `N` surface samples of the block,
+//!   with `c̄`, `σ_c` the mean and standard deviation of `|H|` ([`crate::geom::curvature`]), `‖∇c̄‖`
+//!   the central-difference gradient of `c̄` over the face-neighbouring active blocks (one-sided
+//!   where a neighbour is missing, 0 where both are), and `η̄` the mean of `1 − n·n̄` between the
+//!   samples' face normals and their normalized mean.
+//! - [`Score::Error`]: the error the coarsest level's tokens leave in the block, which the
+//!   encoder can measure: blocks where coarse planes miss the surface (sharp edges, thin parts,
+//!   detail) go to fine levels, flat and gently curved blocks stay coarse. Where the coarse
+//!   tokens are kept and lifted, it is the decoded field's residual after
+//!   [`crate::encode::refine::refine_planes`], summed over the block's evenly spread points
+//!   ([`residual_scores`]): the error of the field the decoder will make, with the averaging of
+//!   neighbouring planes. Otherwise (no block keeps the coarsest level) it is each sample's
+//!   distance from the plane of its own coarse token, summed over the block's samples
+//!   ([`error_scores`]; area-weighted, since samples are area-uniform).
+//!
+//! Blocks that no sample falls in score 0 and so get the coarsest level.
+//!
+//! Cost: sampling and scoring `O(S log T)` for `S` samples; [`pivots_in_blocks`] computes
+//! pivots only in the blocks of its level and a one-voxel halo around them (so that every
+//! kept pivot sees the same neighbours as in a full-grid encode), never the whole grid.
+
+use glam::{DVec3, UVec3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::encode::pivot::{MeshQueries, PivotOptions, Pivots, PlaneRule, compute_pivots_with};
+use crate::encode::sign::Pseudonormals;
+use crate::error::{Error, Result};
+use crate::format::AllocationRecord;
+pub use crate::format::{BlockMap, Score};
+use crate::geom::active::ActiveVoxels;
+use crate::geom::curvature::{sample_curvature, vertex_mean_curvature};
+use crate::geom::grid::{Grid, unpack};
+use crate::geom::mesh::TriMesh;
+use crate::geom::sample::{SurfaceSamples, sample_surface_with_triangles};
+
+/// `R_max`: voxels per block edge at the finest level (SPEC §4).
+pub const BLOCK_VOXELS: u32 = 32;
+
+/// How a pyramid is built: how blocks are scored, and which plane coarse tokens stand for.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PyramidOptions {
+    /// Which score ranks the blocks.
+    pub score: Score,
+    /// `λ_var` of the paper's score: weight of the curvature's standard deviation.
+    pub lambda_var: f64,
+    /// `λ_grad`: weight of the curvature gradient across blocks.
+    pub lambda_grad: f64,
+    /// `λ_n`: weight of the normal deviation.
+    pub lambda_n: f64,
+    /// Surface samples the paper's score is measured on (and the error score when no block
+    /// keeps the coarsest level; otherwise it reads [`crate::encode::refine::even_points`]).
+    pub samples: usize,
+    /// Seed of the samples.
+    pub seed: u64,
+    /// The plane rule of the tokens of every level below `r_max`, which the decoder lifts onto
+    /// the finer grid (the finest level keeps [`PivotOptions::plane`]).
+    pub coarse_planes: PlaneRule,
+}
+
+impl Default for PyramidOptions {
+    fn default() -> Self {
+        PyramidOptions {
+            score: Score::default(),
+            lambda_var: 0.5,
+            lambda_grad: 0.3,
+            lambda_n: 3.0,
+            samples: 100_000,
+            seed: 0,
+            coarse_planes: PlaneRule::PatchFit,
+        }
+    }
+}
+
+impl From<PyramidOptions> for AllocationRecord {
+    fn from(o: PyramidOptions) -> AllocationRecord {
+        let PyramidOptions {
+            score,
+            lambda_var,
+            lambda_grad,
+            lambda_n,
+            samples,
+            seed,
+            coarse_planes,
+        } = o;
+        AllocationRecord { score, lambda_var, lambda_grad, lambda_n, samples, seed, coarse_planes }
+    }
+}
+
+impl PyramidOptions {
+    /// Rejects negative or non-finite weights and sample counts out of `1..=10⁸`.
+    pub fn validate(&self) -> Result<()> {
+        for (name, v) in [
+            ("lambda-var", self.lambda_var),
+            ("lambda-grad", self.lambda_grad),
+            ("lambda-n", self.lambda_n),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::options(format!("--{name} must be finite and >= 0, not {v}")));
+            }
+        }
+        if !(1..=100_000_000).contains(&self.samples) {
+            return Err(Error::options(format!(
+                "score samples must be in 1..=100000000, not {}",
+                self.samples
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The flat indices ([`BlockMap::index`] order) of the blocks of a `blocks³` block grid that
+/// contain one of the voxels `keys` (grid of resolution `res`), ascending.
+pub fn active_blocks(keys: &[u64], res: u32, blocks: u32) -> Vec<u32> {
+    let per = res / blocks;
+    let n = blocks;
+    let mut out: Vec<u32> = keys
+        .iter()
+        .map(|&k| {
+            let b = unpack(k) / per;
+            (b.x * n + b.y) * n + b.z
+        })
+        .collect();
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// Per point: the position of its block in `active` (ascending flat block indices), if any.
+fn point_blocks(
+    points: &[glam::Vec3],
+    grid: Grid,
+    blocks: u32,
+    active: &[u32],
+) -> Vec<Option<usize>> {
+    let per = grid.res() / blocks;
+    points
+        .par_iter()
+        .map(|&p| {
+            let b = grid.cell_of(p) / per;
+            active.binary_search(&((b.x * blocks + b.y) * blocks + b.z)).ok()
+        })
+        .collect()
+}
+
+/// Area-uniform samples of `mesh` for scoring ([`PyramidOptions::samples`], seed).
+pub fn score_samples(mesh: &TriMesh, opts: &PyramidOptions) -> Result<SurfaceSamples> {
+    sample_surface_with_triangles(mesh, opts.samples, opts.seed)
+}
+
+/// The paper's score (module docs) of each active block (`active`, ascending flat indices of a
+/// `blocks³` grid over the normalized cube), from samples of `mesh` (normalized frame). `grid`
+/// is the coarsest level's grid, which assigns samples to blocks like voxels are.
+pub fn paper_scores(
+    mesh: &TriMesh,
+    samples: &SurfaceSamples,
+    grid: Grid,
+    blocks: u32,
+    active: &[u32],
+    opts: &PyramidOptions,
+) -> Vec<f64> {
+    let curvature = vertex_mean_curvature(mesh);
+    let owner = point_blocks(&samples.points, grid, blocks, active);
+    let n = active.len();
+    let (mut count, mut sum, mut sum_sq) = (vec![0.0f64; n], vec![0.0f64; n], vec![0.0f64; n]);
+    let mut normal_sum = vec![DVec3::ZERO; n];
+    let normal_of = |s: usize| {
+        let [a, b, c] = mesh.corners(samples.triangles[s] as usize).map(|p| p.as_dvec3());
+        (b - a).cross(c - a).normalize_or_zero()
+    };
+    for (s, b) in owner.iter().enumerate() {
+        let Some(b) = *b else { continue };
+        let k =
+            f64::from(sample_curvature(mesh, &curvature, samples.triangles[s], samples.points[s]));
+        count[b] += 1.0;
+        sum[b] += k;
+        sum_sq[b] += k * k;
+        normal_sum[b] += normal_of(s);
+    }
+    let mean_normal: Vec<DVec3> = normal_sum.iter().map(|n| n.normalize_or_zero()).collect();
+    let mut deviation = vec![0.0f64; n];
+    for (s, b) in owner.iter().enumerate() {
+        if let Some(b) = *b {
+            deviation[b] += 1.0 - normal_of(s).dot(mean_normal[b]);
+        }
+    }
+    let mean: Vec<Option<f64>> =
+        (0..n).map(|b| (count[b] > 0.0).then(|| sum[b] / count[b])).collect();
+    let at = |x: i64, y: i64, z: i64| -> Option<f64> {
+        let m = i64::from(blocks);
+        if [x, y, z].iter().any(|&c| c < 0 || c >= m) {
+            return None;
+        }
+        let flat = ((x * m + y) * m + z) as u32;
+        active.binary_search(&flat).ok().and_then(|i| mean[i])
+    };
+    (0..n)
+        .map(|b| {
+            let Some(c_mean) = mean[b] else { return 0.0 };
+            let flat = active[b];
+            let m = blocks;
+            let (x, y, z) =
+                (i64::from(flat / (m * m)), i64::from((flat / m) % m), i64::from(flat % m));
+            let mut grad_sq = 0.0;
+            for (dx, dy, dz) in [(1, 0, 0), (0, 1, 0), (0, 0, 1)] {
+                let d = match (at(x + dx, y + dy, z + dz), at(x - dx, y - dy, z - dz)) {
+                    (Some(p), Some(q)) => 0.5 * (p - q),
+                    (Some(p), None) => p - c_mean,
+                    (None, Some(q)) => c_mean - q,
+                    (None, None) => 0.0,
+                };
+                grad_sq += d * d;
+            }
+            let var = (sum_sq[b] / count[b] - c_mean * c_mean).max(0.0);
+            let eta = deviation[b] / count[b];
+            (c_mean
+                + opts.lambda_var * var.sqrt()
+                + opts.lambda_grad * grad_sq.sqrt()
+                + opts.lambda_n * eta)
+                * count[b].sqrt()
+        })
+        .collect()
+}
+
+/// The error score (module docs) of each active block: the sum over the block's samples of
+/// the distance from the sample to the plane of the coarse token of its voxel. `coarse` are the
+/// pivots of the coarsest level over the whole grid.
+pub fn error_scores(
+    samples: &SurfaceSamples,
+    coarse: &Pivots,
+    blocks: u32,
+    active: &[u32],
+) -> Vec<f64> {
+    let grid = coarse.grid;
+    let owner = point_blocks(&samples.points, grid, blocks, active);
+    let errors: Vec<Option<(usize, f64)>> = samples
+        .points
+        .par_iter()
+        .zip(&owner)
+        .map(|(&x, &b)| {
+            let b = b?;
+            let cell = grid.cell_of(x);
+            let t = coarse.keys.binary_search(&crate::geom::grid::pack(cell)).ok()?;
+            let c = grid.cell_center(cell);
+            let p = coarse.points[t].as_dvec3();
+            let n = (c - p).normalize_or_zero();
+            Some((b, (x.as_dvec3() - p).dot(n).abs()))
+        })
+        .collect();
+    let mut scores = vec![0.0f64; active.len()];
+    for (b, e) in errors.into_iter().flatten() {
+        scores[b] += e;
+    }
+    scores
+}
+
+/// The decoded-error score of each active block (`active`, ascending flat indices of a
+/// `blocks³` grid; `grid` the coarsest level's): the sum of `|residual|` over the `points` that
+/// lie in the block, each point standing for the same area.
+pub fn residual_scores(
+    points: &[glam::Vec3],
+    residual: &[f64],
+    grid: Grid,
+    blocks: u32,
+    active: &[u32],
+) -> Vec<f64> {
+    let owner = point_blocks(points, grid, blocks, active);
+    let mut scores = vec![0.0f64; active.len()];
+    for (b, r) in owner.iter().zip(residual) {
+        if let Some(b) = *b {
+            scores[b] += r.abs();
+        }
+    }
+    scores
+}
+
+/// How many of `n` ranked blocks each level gets: the cumulative shares of `ratios` (which sum
+/// to 1), rounded, so that the counts add up to `n`.
+pub fn quantile_counts(n: usize, ratios: &[f64]) -> Vec<usize> {
+    let total: f64 = ratios.iter().sum();
+    let mut cum = 0.0;
+    let mut prev = 0usize;
+    ratios
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| {
+            cum += r;
+            let end =
+                if i + 1 == ratios.len() { n } else { ((cum / total) * n as f64).round() as usize };
+            let end = end.clamp(prev, n);
+            let count = end - prev;
+            prev = end;
+            count
+        })
+        .collect()
+}
+
+/// The allocation map: the active blocks `active` (ascending flat indices of a `blocks³` grid)
+/// sorted by `scores` (ties by block index, so the map is deterministic), cut by
+/// [`quantile_counts`] into the levels of `ratios`, lowest scores to level 0.
+pub fn allocate(blocks: u32, active: &[u32], scores: &[f64], ratios: &[f64]) -> Result<BlockMap> {
+    let mut order: Vec<usize> = (0..active.len()).collect();
+    order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]).then(active[a].cmp(&active[b])));
+    let mut levels = vec![BlockMap::INACTIVE; (blocks as usize).pow(3)];
+    let mut rank = order.into_iter();
+    for (level, count) in quantile_counts(active.len(), ratios).into_iter().enumerate() {
+        for b in rank.by_ref().take(count) {
+            levels[active[b] as usize] = level as u8;
+        }
+    }
+    BlockMap::new(blocks, levels)
+}
+
+/// The pivots of the active voxels of `grid` (the mesh of `queries`, normalized frame) that lie
+/// in the blocks `map` gives level `level`,
+/// and in the empty blocks next to them, which then take the level.
+///
+/// Only the voxels in those blocks and a one-voxel halo around them are found and solved: the
+/// halo holds every neighbour a kept voxel's exact closest point and sign repair read, so the
+/// kept pivots are those of a full-grid encode (and equal them when every block has the level).
+/// Empty blocks are adopted because block activity comes from the coarsest grid, and a face
+/// lying exactly on a block wall can round to touch the fine voxels on both sides of the wall
+/// but the coarse voxels on one side only: without the voxels of the other side, the fine
+/// surface there would have a crack along the wall.
+pub fn pivots_in_blocks(
+    queries: &MeshQueries<'_>,
+    normals: &Pseudonormals,
+    grid: Grid,
+    map: &mut BlockMap,
+    level: u8,
+    opts: &PivotOptions,
+) -> Pivots {
+    let res = grid.res();
+    let active = ActiveVoxels::find_where(queries.mesh(), grid, map.near_level_test(res, level));
+    let mut pivots = compute_pivots_with(queries, &active, normals, opts);
+    let adopted: Vec<UVec3> = pivots
+        .keys
+        .iter()
+        .map(|&k| map.block_of(unpack(k), res))
+        .filter(|&b| map.level(b).is_none())
+        .collect();
+    for b in adopted {
+        map.set(b, level);
+    }
+    pivots.retain(|v| map.level_of_voxel(v, res) == Some(level));
+    pivots
+}
+
+/// Colours of the levels in [`level_map_mesh`], finest first: red, blue, green, cyan (the
+/// paper's figure 8 for 512, 256, 128, …), then magenta and yellow.
+pub const LEVEL_COLORS: [[u8; 4]; 6] = [
+    [220, 40, 40, 255],
+    [40, 80, 220, 255],
+    [40, 180, 60, 255],
+    [40, 200, 210, 255],
+    [200, 60, 200, 255],
+    [220, 200, 40, 255],
+];
+/// Colour of faces outside every active block (or of levels past [`LEVEL_COLORS`]).
+pub const NO_LEVEL_COLOR: [u8; 4] = [150, 150, 150, 255];
+
+/// The allocation map drawn on a mesh: `mesh` (any frame) with every face coloured by the
+/// level of the block its centroid falls in, reading positions through `unit` (the same mesh
+/// in the normalized frame of `map`) and `levels` levels. Faces get vertices of their own, so
+/// that colours do not bleed across block walls; returns the mesh and one colour per vertex.
+pub fn level_map_mesh(
+    mesh: &TriMesh,
+    unit: &TriMesh,
+    map: &BlockMap,
+    levels: usize,
+) -> Result<(TriMesh, Vec<[u8; 4]>)> {
+    let mut positions = Vec::with_capacity(3 * mesh.triangles.len());
+    let mut colors = Vec::with_capacity(3 * mesh.triangles.len());
+    for t in 0..mesh.triangles.len() {
+        let [a, b, c] = unit.corners(t);
+        let centroid = (a + b + c) / 3.0;
+        let color = map
+            .level(map.block_at(centroid))
+            .and_then(|l| levels.checked_sub(1 + usize::from(l)))
+            .and_then(|rank| LEVEL_COLORS.get(rank).copied())
+            .unwrap_or(NO_LEVEL_COLOR);
+        positions.extend(mesh.corners(t));
+        colors.extend([color; 3]);
+    }
+    let triangles =
+        (0..mesh.triangles.len() as u32).map(|t| [3 * t, 3 * t + 1, 3 * t + 2]).collect();
+    Ok((TriMesh::new(positions, triangles)?, colors))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantile_counts_add_up_and_follow_the_ratios() {
+        assert_eq!(quantile_counts(100, &[0.85, 0.10, 0.05]), vec![85, 10, 5]);
+        assert_eq!(quantile_counts(7, &[0.5, 0.5]), vec![4, 3]);
+        assert_eq!(quantile_counts(3, &[0.0, 0.0, 1.0]), vec![0, 0, 3]);
+        assert_eq!(quantile_counts(0, &[0.85, 0.10, 0.05]), vec![0, 0, 0]);
+        for n in 0..50 {
+            assert_eq!(quantile_counts(n, &[0.5, 0.35, 0.12, 0.03]).iter().sum::<usize>(), n);
+        }
+    }
+
+    #[test]
+    fn allocation_gives_the_lowest_scores_the_coarsest_level() {
+        let active = [0u32, 3, 5, 7];
+        let map = allocate(2, &active, &[4.0, 1.0, 3.0, 2.0], &[0.5, 0.25, 0.25]).expect("map");
+        assert_eq!(map.as_slice(), &[2, 255, 255, 0, 255, 1, 255, 0]);
+        assert_eq!(map.blocks_per_level(3), vec![2, 1, 1]);
+    }
+
+    #[test]
+    fn halo_reaches_one_voxel_into_neighbouring_blocks() {
+        let mut levels = vec![0u8; 8];
+        levels[1] = 1; // block (0, 0, 1)
+        let map = BlockMap::new(2, levels).expect("map");
+        // Grid 8: 4 voxels per block; block (0,0,1) holds z in 4..8.
+        assert!(map.near_level(UVec3::new(0, 0, 4), 8, 1));
+        assert!(map.near_level(UVec3::new(3, 3, 3), 8, 1));
+        assert!(!map.near_level(UVec3::new(0, 0, 2), 8, 1));
+        assert!(!map.near_level(UVec3::new(5, 0, 5), 8, 1));
+        assert!(map.near_level(UVec3::new(4, 3, 5), 8, 1));
+    }
+
+    #[test]
+    fn the_block_wise_near_level_test_agrees_with_near_level() {
+        // 4³ blocks: blocks far from, beside and of level 1, on grids of 1 and 4 voxels per block.
+        let mut levels = vec![0u8; 64];
+        levels[(4 + 2) * 4 + 1] = 1; // block (1, 2, 1)
+        levels[3] = BlockMap::INACTIVE;
+        let map = BlockMap::new(4, levels).expect("map");
+        for res in [4, 16] {
+            let test = map.near_level_test(res, 1);
+            for x in 0..res {
+                for y in 0..res {
+                    for z in 0..res {
+                        let v = UVec3::new(x, y, z);
+                        assert_eq!(test(v), map.near_level(v, res, 1), "{v} at {res}");
+                    }
+                }
+            }
+        }
+    }
+}

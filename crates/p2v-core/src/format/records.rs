@@ -1,0 +1,136 @@
+//! The plain, versioned metadata records of a token file: what the encoder, the pyramid's
+//! allocation and the watertight conversion did, in the words of the format.
+//!
+//! The encoder converts its options into these records, so that renaming or adding an encoder
+//! option never changes the `.p2v` format; a new field here needs `#[serde(default)]` so that
+//! files written before it still read. Cost: none (plain data).
+
+use serde::{Deserialize, Serialize};
+
+/// How the inside/outside sign of a voxel centre is found (SPEC §2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SignMode {
+    /// The angle-weighted pseudonormal of the closest feature (`Pseudonormals`), exact and
+    /// cheap on closed, oriented, non-self-intersecting meshes, with the winding number where
+    /// neighbouring planes contradict it (`repair_signs`).
+    #[default]
+    Pseudonormal,
+    /// The generalized winding number of every voxel centre (`WindingTree`, inside where
+    /// `w ≥ 1/2`): consistent on open, self-intersecting and badly oriented meshes; one
+    /// winding-number query per active voxel.
+    Winding,
+}
+
+/// Which plane of the surface a token is made to stand for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlaneRule {
+    /// The paper's: the tangent plane at the closest surface point of the voxel centre.
+    #[default]
+    Closest,
+    /// The plane that fits the surface patch inside the voxel (`patch_plane`): through the
+    /// patch's area centroid, normal to its area-weighted mean normal, the voxel's core
+    /// weighing most. The token is the foot of
+    /// the voxel centre on it. Where the patch is not nearly flat (normals spread more than
+    /// `PATCH_COHERENCE` allows), or the foot would not be a feasible pivot of the right
+    /// side, the token falls back to [`PlaneRule::Closest`]. Meant for tokens decoded on a
+    /// finer grid (the coarse levels of a pyramid), where one plane spans many decode cells and
+    /// a tangent plane drifts from a curved surface towards the voxel's sides.
+    PatchFit,
+}
+
+/// How a pyramid's active blocks are ranked (`encode::pyramid`'s docs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Score {
+    /// The paper's curvature and normal score.
+    Paper,
+    /// The error the coarse tokens leave on the surface (module docs).
+    #[default]
+    Error,
+}
+
+impl Score {
+    /// The name used on the command line and in token files.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Score::Paper => "paper",
+            Score::Error => "error",
+        }
+    }
+}
+
+/// Which connected components of the converted surface to keep.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Components {
+    /// The component with the most triangles (ties: the first in grid order), as the paper.
+    #[default]
+    Largest,
+    /// Every component.
+    All,
+}
+
+/// The feasibility rules and sign mode the pivots of a token file were made with: what a
+/// decoder needs to tell a pivot the feasibility step moved from one it did not.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PivotRecord {
+    /// Distance kept from the voxel walls, as a fraction of `h`.
+    pub wall_eps: f64,
+    /// Smallest distance of a pivot from its voxel centre, as a fraction of `h`.
+    pub center_eps: f64,
+    /// POCS iterations before the final clamp.
+    pub pocs_iterations: u32,
+    /// How signs were found. Files written before this field existed used
+    /// [`SignMode::Pseudonormal`], which is what a missing field reads as.
+    #[serde(default)]
+    pub sign: SignMode,
+    /// Which plane a token stands for. Files written before this field existed used
+    /// [`PlaneRule::Closest`], which is what a missing field reads as.
+    #[serde(default)]
+    pub plane: PlaneRule,
+}
+
+impl PivotRecord {
+    /// Whether the rules keep every pivot inside its voxel and off its centre: both margins in
+    /// `(0, 1/4)` of `h`, at most 1000 POCS iterations.
+    pub fn is_valid(&self) -> bool {
+        self.wall_eps > 0.0
+            && self.wall_eps < 0.25
+            && self.center_eps > 0.0
+            && self.center_eps < 0.25
+            && self.pocs_iterations <= 1000
+    }
+}
+
+/// How a pyramid's blocks were allocated to levels (`allocation` in the metadata).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AllocationRecord {
+    /// Which score ranked the blocks.
+    pub score: Score,
+    /// `λ_var` of the paper's score.
+    pub lambda_var: f64,
+    /// `λ_grad` of the paper's score.
+    pub lambda_grad: f64,
+    /// `λ_n` of the paper's score.
+    pub lambda_n: f64,
+    /// Surface samples of the score.
+    pub samples: usize,
+    /// Seed of the samples.
+    pub seed: u64,
+    /// The plane rule of the tokens of every level below `r_max`.
+    pub coarse_planes: PlaneRule,
+}
+
+/// The watertight conversion a mesh went through before it was encoded (`watertight` in the
+/// metadata).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WatertightRecord {
+    /// Grid resolution of the conversion.
+    pub res: u32,
+    /// Distance of the converted surface from the input, in voxels of that grid.
+    pub offset: f64,
+    /// Which components were kept.
+    pub components: Components,
+}

@@ -1,0 +1,625 @@
+//! Watertight conversion: any triangle mesh or soup → a closed, consistently oriented surface
+//! that encloses it, by unsigned distance, a flood fill of the outside and sparse marching
+//! cubes on a grid of resolution `R` (the preprocessing of the paper's §4, after Dora, Chen et
+//! al. 2025: UDF → flood fill → SDF → marching cubes → largest component).
+//!
+//! Input: a mesh in any frame (cleaned or not; holes, open parts, duplicated faces, flipped or
+//! inconsistent winding and self-intersections are all fine). Output: a mesh in the same frame.
+//! Internally the mesh is normalized into `[-0.5, 0.5]³` with a margin of `offset + 2` voxels,
+//! just enough room for the band on every side, so the mesh spans the grid almost fully.
+//!
+//! **Field.** With `h = 1/R` and the offset `τ = offset · h` (`offset` in `(1/2, 4]` voxels,
+//! default 3/4), a grid vertex is *near* when its unsigned distance `u` to the mesh is below
+//! `τ`, else *far*. The far vertices reached from the grid's border by a flood fill along grid
+//! edges are *outside*; far vertices the fill does not reach (closed cavities, the inside of a
+//! closed part) are *enclosed*. The signed field is `u − τ` at near and outside vertices
+//! (negative near, positive outside) and `−h` at enclosed ones, which never share a grid edge
+//! with an outside vertex, so only their sign matters. Its zero set is the outer sheet of the
+//! `τ`-offset of the mesh. Values are kept at least [`CLEARANCE`]` · h` away from zero, so no
+//! surface vertex lands on a grid vertex (no zero-area triangles); this moves the surface by at
+//! most that much.
+//!
+//! **Band.** Unsigned distances are computed only in a narrow band: at the corners of the
+//! active voxels (those a triangle touches) dilated by `⌈offset⌉ − 1` cells — no dilation at the
+//! default offset, since a vertex that is no corner of an active voxel is at least `h` from the
+//! surface — and then at the corners of the cells around the near vertices (`u` capped at
+//! `τ + h`, beyond which a vertex shares no edge with a near one). The flood fill needs no
+//! distances at all: the far vertices of each grid row form runs between its near vertices, a
+//! row without near vertices is one run that touches the border, and runs of neighbouring rows
+//! that share a `k` are joined (union-find), so its cost is linear in the near vertices, not in
+//! `R³`.
+//!
+//! **Why it is closed.** The leak-proof condition is `τ > h/2`: a grid edge that crosses the
+//! surface has an endpoint within `h/2` of it, so no flood path crosses the surface. Marching
+//! cubes runs on the cells around the near vertices; a sign change needs a near vertex (outside
+//! and enclosed vertices never share an edge, nor a face whose other two corners are far), so
+//! every cell across a sign-changing face is meshed and the surface has no boundary edges.
+//!
+//! **What happens to real meshes.**
+//! - Closed meshes come back offset outward by `τ` (plus the marching-cubes facets); cavities
+//!   and inner structures (the parts inside another part) are filled: only the outer sheet stays.
+//! - Holes narrower than about `2τ` are closed over; wider openings let the fill in, and the
+//!   open walls become solid shells `2τ` thicker than the walls (a cup stays a cup).
+//! - Open surfaces (a sheet, a Möbius strip) become closed slabs of thickness about `2τ`.
+//! - Thin parts: anything thinner than `2τ` becomes a solid of thickness about `2τ`; parts closer
+//!   to each other than `2τ` merge; features finer than `h` are lost, as in any grid method.
+//! - Separate parts give separate components: [`Components::Largest`] (default, as the paper)
+//!   keeps the one with the most triangles, [`Components::All`] keeps them all.
+//!
+//! Cost: one active-voxel pass, `O(V)` capped closest-point queries for `V` band vertices (BVH),
+//! sorts of the band, sparse marching cubes; parallel and deterministic.
+
+use glam::{IVec3, UVec3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::decode::field::Field;
+use crate::decode::mc::sparse_mc;
+use crate::error::{Error, Result};
+pub use crate::format::Components;
+use crate::format::WatertightRecord;
+use crate::geom::active::ActiveVoxels;
+use crate::geom::closest::MeshBvh;
+use crate::geom::grid::{Grid, KEY_BITS, MAX_RESOLUTION, pack, unpack};
+use crate::geom::mesh::{TriMesh, UnionFind};
+use crate::geom::normalize::Normalization;
+use crate::limits::{MemoryLimit, watertight_bytes};
+
+/// Smallest conversion resolution: below it the margin of `offset + 2` voxels leaves no room
+/// for the mesh.
+pub const MIN_RESOLUTION: u32 = 16;
+
+/// Largest offset, in voxels: the band grows as `offset³`, and beyond a few voxels a coarser
+/// grid does the same job for less.
+pub const MAX_OFFSET: f64 = 4.0;
+
+/// Smallest magnitude of a field value, as a fraction of `h` (see the module docs).
+pub const CLEARANCE: f32 = 1e-3;
+
+/// Options of [`make_watertight`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WatertightOptions {
+    /// Grid resolution of the conversion, `MIN_RESOLUTION..=MAX_RESOLUTION`.
+    pub res: u32,
+    /// Distance `τ` of the output surface from the input, in voxels of that grid, in
+    /// `(0.5, MAX_OFFSET]`.
+    pub offset: f64,
+    /// Which components to keep.
+    pub components: Components,
+}
+
+impl Default for WatertightOptions {
+    fn default() -> Self {
+        WatertightOptions { res: 512, offset: 0.75, components: Components::Largest }
+    }
+}
+
+impl From<WatertightOptions> for WatertightRecord {
+    fn from(o: WatertightOptions) -> WatertightRecord {
+        let WatertightOptions { res, offset, components } = o;
+        WatertightRecord { res, offset, components }
+    }
+}
+
+/// The offset of [`WatertightOptions::for_tokens`], in voxels of the token grid.
+pub const TOKEN_OFFSET: f64 = 1.5;
+
+impl WatertightOptions {
+    /// The conversion before encoding tokens whose finest level is `r_max`: on the token grid
+    /// itself, with an offset of [`TOKEN_OFFSET`] voxels, so that no part of the converted
+    /// surface is thinner than 3 token voxels. Thinner slabs (open sheets, thin walls) put both
+    /// of their faces into one voxel, which holds one plane: measured on the shared meshes at
+    /// 256, an offset of 0.75 voxels left decodes with holes (ADIS16480.STL 474 boundary
+    /// edges, suzanne.obj 74, cycloidal.ply 5745), 1.5 left none.
+    pub fn for_tokens(r_max: u32) -> WatertightOptions {
+        WatertightOptions {
+            res: r_max.clamp(MIN_RESOLUTION, MAX_RESOLUTION),
+            offset: TOKEN_OFFSET,
+            components: Components::Largest,
+        }
+    }
+
+    /// The conversion before encoding tokens of the levels `levels` (ascending). A block of the
+    /// coarsest level holds one plane per coarse voxel, so the thinnest part must span 3 of
+    /// *those*: an offset of [`TOKEN_OFFSET`] voxels of the coarsest grid. Offsets that large
+    /// are cheaper on a coarser conversion grid (see [`MAX_OFFSET`]): the conversion runs at
+    /// twice the coarsest resolution (at most the finest) with an offset of twice
+    /// [`TOKEN_OFFSET`]. One level is [`WatertightOptions::for_tokens`]. Measured with
+    /// pyramid-512: the conversion of [`WatertightOptions::for_tokens`]`(512)` left decodes with
+    /// holes (ADIS16480.STL 24 boundary edges, bunny.ply 702).
+    pub fn for_levels(levels: &[u32]) -> WatertightOptions {
+        let (r_min, r_max) = match levels {
+            [] => return WatertightOptions::for_tokens(MIN_RESOLUTION),
+            [r] => return WatertightOptions::for_tokens(*r),
+            [first, .., last] => (*first, *last),
+        };
+        let res = (2 * r_min).min(r_max);
+        WatertightOptions {
+            offset: TOKEN_OFFSET * f64::from(res) / f64::from(r_min),
+            ..WatertightOptions::for_tokens(res)
+        }
+    }
+
+    /// Rejects out-of-range options.
+    pub fn validate(&self) -> Result<()> {
+        if !(MIN_RESOLUTION..=MAX_RESOLUTION).contains(&self.res) {
+            return Err(Error::options(format!(
+                "watertight resolution {} is out of range: use {MIN_RESOLUTION}..={MAX_RESOLUTION}",
+                self.res
+            )));
+        }
+        if !(self.offset > 0.5 && self.offset <= MAX_OFFSET) {
+            return Err(Error::options(format!(
+                "watertight offset {} voxels is out of range: use more than 0.5 (or the outside \
+                 leaks through the surface) and at most {MAX_OFFSET}",
+                self.offset
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What [`make_watertight`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct WatertightStats {
+    /// Voxels a triangle touches.
+    pub active_cells: usize,
+    /// Grid vertices within the offset of the mesh.
+    pub near_vertices: usize,
+    /// Far vertices of the meshed cells that the flood fill did not reach (inside a closed part
+    /// or a cavity).
+    pub enclosed_vertices: usize,
+    /// Cells marching cubes ran on.
+    pub meshed_cells: usize,
+    /// Connected components of the surface before [`Components`] chose.
+    pub components: usize,
+    /// Components dropped. Best: 0.
+    pub dropped_components: usize,
+    /// Triangles in those.
+    pub dropped_triangles: usize,
+}
+
+/// A watertight surface and how it was made.
+#[derive(Debug, Clone)]
+pub struct Watertight {
+    /// The closed surface, in the input's frame.
+    pub mesh: TriMesh,
+    /// What the conversion did.
+    pub stats: WatertightStats,
+}
+
+/// Converts `mesh` (any frame) into a closed surface around it (module docs).
+///
+/// Fails on an invalid mesh or options, with [`crate::ErrorKind::ResourceLimit`] before any
+/// work when the estimate ([`watertight_bytes`]) is over `limit`, and when nothing is left of
+/// the surface (a mesh whose every part is far below one voxel).
+pub fn make_watertight(
+    mesh: &TriMesh,
+    opts: &WatertightOptions,
+    limit: MemoryLimit,
+) -> Result<Watertight> {
+    mesh.validate()?;
+    opts.validate()?;
+    let grid = Grid::new(opts.res)?;
+    let h = grid.h();
+    let normalization = Normalization::fit(mesh, (opts.offset + 2.0) * h)?;
+    let unit_area = mesh.area() * normalization.scale * normalization.scale;
+    limit.check(
+        watertight_bytes(unit_area, mesh.triangles.len(), opts.res, opts.offset),
+        &format!("a watertight conversion at resolution {}", opts.res),
+    )?;
+    let unit = normalization.apply(mesh);
+    let active = ActiveVoxels::find(&unit, grid);
+    let bvh = MeshBvh::build(&unit);
+
+    let tau = (opts.offset * h) as f32;
+    // Beyond τ + h a vertex shares no grid edge with a near vertex: only its sign matters.
+    let reach = opts.offset * h + h;
+    let reach_sq = (reach * reach * (1.0 + 1e-3)) as f32;
+    let udf = |v: UVec3| {
+        bvh.closest(grid.vertex_pos(v).as_vec3(), reach_sq)
+            .map_or(f32::INFINITY, |hit| hit.dist_sq.sqrt())
+    };
+    let dilation = opts.offset.ceil() as u32 - 1;
+    let probe = Field::from_fn(grid, dilate(&active.keys, grid, dilation), udf);
+    let near: Vec<u64> = probe
+        .vertices
+        .iter()
+        .zip(&probe.values)
+        .filter(|&(_, &u)| u < tau)
+        .map(|(&v, _)| v)
+        .collect();
+    let runs = FarRuns::flood(&near, grid.res());
+    let cells = cells_around(&near, grid.res());
+
+    let clearance = CLEARANCE * h as f32;
+    let enclosed = -(h as f32);
+    let is_near = |v: UVec3| probe.vertex(v).is_some_and(|i| probe.values[i] < tau);
+    let field = Field::from_fn(grid, cells, |v| {
+        // The near set is exactly the probed vertices below τ: a vertex outside the probe is far
+        // whatever rounding says. A far vertex off the probe needs its distance only when it
+        // shares an edge with a near vertex; elsewhere its sign is all that counts.
+        let u = match probe.vertex(v) {
+            Some(i) => probe.values[i],
+            None if edge_neighbours(v).any(is_near) => udf(v).max(tau),
+            None => f32::INFINITY,
+        };
+        if u < tau {
+            (u - tau).min(-clearance)
+        } else if runs.is_outside(v) {
+            if u.is_finite() { (u - tau).max(clearance) } else { h as f32 }
+        } else {
+            enclosed
+        }
+    });
+    let enclosed_vertices = field.values.iter().filter(|&&x| x == enclosed).count();
+    let surface = sparse_mc(&field).mesh;
+    let (kept, components, dropped) = keep_components(&surface, opts.components);
+    if kept.triangles.is_empty() {
+        return Err(Error::mesh(format!(
+            "the watertight surface at resolution {} is empty: no grid vertex lies within {} \
+             voxels of the mesh",
+            opts.res, opts.offset
+        )));
+    }
+    let stats = WatertightStats {
+        active_cells: active.len(),
+        near_vertices: near.len(),
+        enclosed_vertices,
+        meshed_cells: field.cells.len(),
+        components,
+        dropped_components: dropped.0,
+        dropped_triangles: dropped.1,
+    };
+    Ok(Watertight { mesh: normalization.unapply(&kept), stats })
+}
+
+/// `keys` (sorted cell keys) with every cell within Chebyshev distance `d` added, sorted: one
+/// pass per axis (a box is the product of three intervals), `2d + 1` candidates per cell each.
+fn dilate(keys: &[u64], grid: Grid, d: u32) -> Vec<u64> {
+    let mut out = keys.to_vec();
+    if d == 0 {
+        return out;
+    }
+    let (d, top) = (d as i32, grid.res() as i32 - 1);
+    for axis in IVec3::AXES {
+        out = out
+            .par_iter()
+            .flat_map_iter(|&k| {
+                let c = unpack(k).as_ivec3();
+                (-d..=d)
+                    .map(move |t| c + axis * t)
+                    .filter(move |n| n.min_element() >= 0 && n.max_element() <= top)
+            })
+            .map(|n| pack(n.as_uvec3()))
+            .collect();
+        out.par_sort_unstable();
+        out.dedup();
+    }
+    out
+}
+
+/// The 6 grid vertices that share an edge with `v` (those below 0 are left out).
+fn edge_neighbours(v: UVec3) -> impl Iterator<Item = UVec3> {
+    UVec3::AXES.into_iter().flat_map(move |a| [v.checked_sub(a), Some(v + a)]).flatten()
+}
+
+/// The cells (grid of resolution `res`) that have one of the `near` vertices (sorted keys) as a
+/// corner, sorted: an 8-way merge of the lists `near − δ`, each sorted because `near` is.
+fn cells_around(near: &[u64], res: u32) -> Vec<u64> {
+    let deltas: [UVec3; 8] = std::array::from_fn(|c| {
+        let c = c as u32;
+        UVec3::new(c & 1, (c >> 1) & 1, c >> 2)
+    });
+    let cell = |d: usize, v: u64| {
+        let cell = unpack(v).checked_sub(deltas[d])?;
+        (cell.max_element() < res).then(|| pack(cell))
+    };
+    let mut heads = [0usize; 8];
+    let mut cells = Vec::with_capacity(2 * near.len());
+    loop {
+        let mut min = u64::MAX;
+        for (d, head) in heads.iter_mut().enumerate() {
+            // Skip the vertices whose cell across `δ` falls off the grid.
+            while *head < near.len() && cell(d, near[*head]).is_none() {
+                *head += 1;
+            }
+            if let Some(c) = near.get(*head).and_then(|&v| cell(d, v)) {
+                min = min.min(c);
+            }
+        }
+        if min == u64::MAX {
+            return cells;
+        }
+        cells.push(min);
+        for (d, head) in heads.iter_mut().enumerate() {
+            if near.get(*head).and_then(|&v| cell(d, v)) == Some(min) {
+                *head += 1;
+            }
+        }
+    }
+}
+
+/// The far vertices of the vertex grid `{0..=res}³` as runs along `k` between the near vertices
+/// of each row `(i, j)`, and which runs the flood fill from the border reaches (module docs).
+struct FarRuns {
+    res: u32,
+    /// Row keys `i << KEY_BITS | j` of the rows that hold near vertices, ascending.
+    rows: Vec<u64>,
+    /// The runs of `rows[r]` are `runs[first[r]..first[r + 1]]`.
+    first: Vec<u32>,
+    /// Far runs `[k0, k1]`, inclusive, ascending within a row.
+    runs: Vec<[u32; 2]>,
+    /// Per run, whether the flood fill reaches it.
+    outside: Vec<bool>,
+}
+
+impl FarRuns {
+    /// Runs of the far vertices around `near` (sorted vertex keys) and the flood fill over them.
+    fn flood(near: &[u64], res: u32) -> FarRuns {
+        let mut rows = Vec::new();
+        let mut first = vec![0u32];
+        let mut runs = Vec::new();
+        for row in near.chunk_by(|a, b| a >> KEY_BITS == b >> KEY_BITS) {
+            rows.push(row[0] >> KEY_BITS);
+            let mut k0 = 0;
+            for &v in row {
+                let k = unpack(v).z;
+                if k > k0 {
+                    runs.push([k0, k - 1]);
+                }
+                k0 = k + 1;
+            }
+            if k0 <= res {
+                runs.push([k0, res]);
+            }
+            first.push(runs.len() as u32);
+        }
+        let out = runs.len() as u32;
+        let mut sets = UnionFind::new(runs.len() + 1);
+        let row_of = |key: u64| rows.binary_search(&key).ok();
+        for (r, &key) in rows.iter().enumerate() {
+            let (i, j) = ((key >> KEY_BITS) as u32, (key & ((1 << KEY_BITS) - 1)) as u32);
+            let mine = first[r]..first[r + 1];
+            let on_border = i == 0 || j == 0 || i == res || j == res;
+            for run in mine.clone() {
+                let [k0, k1] = runs[run as usize];
+                if on_border || k0 == 0 || k1 == res {
+                    sets.union(run, out);
+                }
+            }
+            let neighbours = [
+                (i > 0).then(|| key - (1 << KEY_BITS)),
+                (i < res).then(|| key + (1 << KEY_BITS)),
+                (j > 0).then(|| key - 1),
+                (j < res).then(|| key + 1),
+            ];
+            for n in neighbours.into_iter().flatten() {
+                let Some(q) = row_of(n) else {
+                    // A row without near vertices is all far and reaches the border at k = 0.
+                    for run in mine.clone() {
+                        sets.union(run, out);
+                    }
+                    continue;
+                };
+                let (mut a, mut b) = (mine.start, first[q]);
+                while a < mine.end && b < first[q + 1] {
+                    let ([a0, a1], [b0, b1]) = (runs[a as usize], runs[b as usize]);
+                    if a0 <= b1 && b0 <= a1 {
+                        sets.union(a, b);
+                    }
+                    if a1 < b1 {
+                        a += 1;
+                    } else {
+                        b += 1;
+                    }
+                }
+            }
+        }
+        let root = sets.find(out);
+        let outside = (0..out).map(|run| sets.find(run) == root).collect();
+        FarRuns { res, rows, first, runs, outside }
+    }
+
+    /// Whether far vertex `v` is reached from the border (`false` for a near vertex).
+    fn is_outside(&self, v: UVec3) -> bool {
+        if v.x > self.res || v.y > self.res || v.z > self.res {
+            return true;
+        }
+        let key = (u64::from(v.x) << KEY_BITS) | u64::from(v.y);
+        let Ok(r) = self.rows.binary_search(&key) else {
+            return true;
+        };
+        let row = self.first[r] as usize..self.first[r + 1] as usize;
+        let runs = &self.runs[row.clone()];
+        let at = runs.partition_point(|run| run[1] < v.z);
+        runs.get(at).is_some_and(|run| run[0] <= v.z) && self.outside[row.start + at]
+    }
+}
+
+/// The components of `mesh` chosen by `which`, the number of components, and the (components,
+/// triangles) dropped. Components join triangles through shared vertices.
+fn keep_components(mesh: &TriMesh, which: Components) -> (TriMesh, usize, (usize, usize)) {
+    let mut sets = UnionFind::new(mesh.positions.len());
+    for t in &mesh.triangles {
+        sets.union(t[0], t[1]);
+        sets.union(t[0], t[2]);
+    }
+    let roots: Vec<u32> = mesh.triangles.iter().map(|t| sets.find(t[0])).collect();
+    let mut sizes = vec![0usize; mesh.positions.len()];
+    for &r in &roots {
+        sizes[r as usize] += 1;
+    }
+    let components = sizes.iter().filter(|&&s| s > 0).count();
+    let keep_root = match which {
+        Components::All => None,
+        // Ties go to the smallest root, i.e. the component met first in grid order.
+        Components::Largest => {
+            sizes.iter().enumerate().max_by_key(|&(r, &s)| (s, std::cmp::Reverse(r))).map(|x| x.0)
+        }
+    };
+    let Some(keep_root) = keep_root.filter(|_| components > 1) else {
+        return (mesh.clone(), components, (0, 0));
+    };
+    let mut new_index = vec![u32::MAX; mesh.positions.len()];
+    let mut kept = TriMesh::default();
+    for (t, &r) in mesh.triangles.iter().zip(&roots) {
+        if r as usize != keep_root {
+            continue;
+        }
+        kept.triangles.push(t.map(|v| {
+            if new_index[v as usize] == u32::MAX {
+                new_index[v as usize] = kept.positions.len() as u32;
+                kept.positions.push(mesh.positions[v as usize]);
+            }
+            new_index[v as usize]
+        }));
+    }
+    let dropped = (components - 1, mesh.triangles.len() - kept.triangles.len());
+    (kept, components, dropped)
+}
+
+#[cfg(test)]
+mod tests {
+    use glam::Vec3;
+
+    use super::*;
+
+    /// The cube `[0, 1]³` as 12 outward triangles, without the faces listed in `open`
+    /// (0: x = 0, 1: x = 1, 2: y = 0, 3: y = 1, 4: z = 0, 5: z = 1).
+    fn cube_without(open: &[usize]) -> TriMesh {
+        let positions = (0..8)
+            .map(|i| Vec3::new((i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32))
+            .collect();
+        let quads =
+            [[0, 4, 6, 2], [1, 3, 7, 5], [0, 1, 5, 4], [2, 6, 7, 3], [0, 2, 3, 1], [4, 5, 7, 6]];
+        let triangles = quads
+            .iter()
+            .enumerate()
+            .filter(|(f, _)| !open.contains(f))
+            .flat_map(|(_, q)| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+            .collect();
+        TriMesh::new(positions, triangles).expect("cube")
+    }
+
+    fn opts(res: u32) -> WatertightOptions {
+        WatertightOptions { res, ..WatertightOptions::default() }
+    }
+
+    /// The conversion's offset surface of a unit cube at resolution `res` is a cube grown by
+    /// `τ` (in the cube's units: `offset / (res · scale)`), rounded at its edges.
+    #[test]
+    fn a_closed_cube_grows_by_the_offset_and_stays_one_closed_piece() {
+        let res = 32;
+        let out = make_watertight(&cube_without(&[]), &opts(res), MemoryLimit::Unlimited)
+            .expect("convert");
+        let topo = out.mesh.topology();
+        assert!(topo.is_watertight(), "{topo:?}");
+        assert_eq!((topo.components, topo.euler, topo.misoriented_edges), (1, 2, 0));
+        assert!(out.mesh.signed_volume() > 1.0, "outward and enclosing the cube");
+        // Unit cube → 1 - 2 (0.75 + 2)/32 normalized units: τ in cube units.
+        let tau = 0.75 / f64::from(res) / (1.0 - 2.0 * 2.75 / f64::from(res));
+        let (lo, hi) = out.mesh.bounds();
+        // Marching cubes on a linear field places face vertices within rounding of the offset.
+        const FACE_TOL: f64 = 1e-4;
+        for (a, b) in [(lo.x, 0.0), (lo.y, 0.0), (lo.z, 0.0), (hi.x, 1.0), (hi.y, 1.0), (hi.z, 1.0)]
+        {
+            assert!((f64::from(a - b).abs() - tau).abs() < FACE_TOL, "{a} vs {b} ± {tau}");
+        }
+        assert!(out.stats.enclosed_vertices > 0, "the cube's inside is enclosed");
+    }
+
+    #[test]
+    fn an_open_box_becomes_a_closed_shell_around_its_walls() {
+        let out = make_watertight(&cube_without(&[5]), &opts(32), MemoryLimit::Unlimited)
+            .expect("convert");
+        let topo = out.mesh.topology();
+        assert!(topo.is_watertight(), "{topo:?}");
+        // A cup: a genus-0 closed surface around the walls, the fill went in through the top.
+        assert_eq!((topo.components, topo.euler), (1, 2));
+        assert_eq!(out.stats.enclosed_vertices, 0);
+        // Far less volume than the filled cube: only the walls, about 2τ thick.
+        assert!(out.mesh.signed_volume() < 0.5, "volume {}", out.mesh.signed_volume());
+    }
+
+    #[test]
+    fn a_single_triangle_becomes_a_slab_and_parts_can_be_kept_or_dropped() {
+        let sheet = TriMesh::new(
+            vec![Vec3::ZERO, Vec3::X, Vec3::Y, Vec3::new(3.0, 0.0, 0.0), Vec3::new(3.0, 0.1, 0.0)],
+            vec![[0, 1, 2], [1, 3, 4]],
+        )
+        .expect("two triangles");
+        let all = make_watertight(
+            &sheet,
+            &WatertightOptions { components: Components::All, ..opts(64) },
+            MemoryLimit::Unlimited,
+        )
+        .expect("all");
+        assert!(all.mesh.topology().is_watertight());
+        assert_eq!(all.stats.components, 1, "the two triangles share a vertex");
+
+        let apart = TriMesh::new(
+            vec![
+                Vec3::ZERO,
+                Vec3::X,
+                Vec3::Y,
+                Vec3::new(3.0, 0.0, 0.0),
+                Vec3::new(3.0, 0.1, 0.0),
+                Vec3::new(3.0, 0.0, 0.1),
+            ],
+            vec![[0, 1, 2], [3, 4, 5]],
+        )
+        .expect("two parts");
+        let all = make_watertight(
+            &apart,
+            &WatertightOptions { components: Components::All, ..opts(64) },
+            MemoryLimit::Unlimited,
+        )
+        .expect("all");
+        assert_eq!((all.mesh.topology().components, all.stats.dropped_components), (2, 0));
+        let largest = make_watertight(&apart, &opts(64), MemoryLimit::Unlimited).expect("largest");
+        assert_eq!(largest.mesh.topology().components, 1);
+        assert_eq!(largest.stats.dropped_components, 1);
+        assert!(largest.mesh.triangles.len() > largest.stats.dropped_triangles);
+    }
+
+    #[test]
+    fn runs_flood_around_a_closed_ring_of_near_vertices() {
+        // A closed box of near vertices on the 9³ vertex grid: 3..=5 on every axis, hollow.
+        let res = 8;
+        let mut near = Vec::new();
+        for i in 3..=5u32 {
+            for j in 3..=5u32 {
+                for k in 3..=5u32 {
+                    if [i, j, k] != [4, 4, 4] {
+                        near.push(pack(UVec3::new(i, j, k)));
+                    }
+                }
+            }
+        }
+        let runs = FarRuns::flood(&near, res);
+        assert!(!runs.is_outside(UVec3::new(4, 4, 4)), "the centre is enclosed");
+        for v in [[0, 0, 0], [4, 4, 0], [4, 4, 8], [2, 4, 4], [6, 4, 4], [4, 2, 4]] {
+            assert!(runs.is_outside(UVec3::from(v)), "{v:?}");
+        }
+        // Opening one face lets the fill in.
+        let open: Vec<u64> =
+            near.iter().copied().filter(|&k| k != pack(UVec3::new(4, 4, 5))).collect();
+        assert!(FarRuns::flood(&open, res).is_outside(UVec3::new(4, 4, 4)));
+    }
+
+    #[test]
+    fn options_out_of_range_are_refused() {
+        for bad in [
+            WatertightOptions { res: 8, ..WatertightOptions::default() },
+            WatertightOptions { res: MAX_RESOLUTION + 1, ..WatertightOptions::default() },
+            WatertightOptions { offset: 0.5, ..WatertightOptions::default() },
+            WatertightOptions { offset: 4.5, ..WatertightOptions::default() },
+        ] {
+            assert!(
+                make_watertight(&cube_without(&[]), &bad, MemoryLimit::Unlimited).is_err(),
+                "{bad:?}"
+            );
+        }
+    }
+}
