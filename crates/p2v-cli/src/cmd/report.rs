@@ -16,7 +16,7 @@ use crate::report::Report;
 #[derive(Debug, clap::Args)]
 #[command(
     after_help = "Writes results.csv, artifacts.csv, results.json, summary.md, tradeoff.svg and artifacts.svg.\n\n\
-                  Example:\n  p2v report ../shared/meshes --presets pivot-128,pivot-256,grid-sdf-256 -o report/"
+                  Example:\n  p2v report tests/data/meshes --presets pivot-128,pivot-256,grid-sdf-256 -o report/"
 )]
 pub struct Args {
     /// Folder of meshes (its files, not its subfolders).
