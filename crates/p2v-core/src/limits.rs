@@ -19,28 +19,28 @@ use crate::error::{Error, ErrorKind, Result};
 /// Active voxels per unit of normalized area and `r²`. Measured on the shared meshes at 256,
 /// 512 and 1024: 0.95–1.5, and 2.04 for woody.obj, a flat mesh on a grid plane, which
 /// activates the voxels on both sides (the worst case of the closed-voxel rule).
-pub const VOXELS_PER_AREA: f64 = 2.1;
+pub(crate) const VOXELS_PER_AREA: f64 = 2.1;
 /// (voxel, triangle) pairs per active voxel, beyond [`PAIRS_PER_TRIANGLE`]: measured at most
 /// 2.42 per voxel (cycloidal.ply at 256, parts close together) of which the bound on the voxels
 /// already covers all but 1.6.
-pub const PAIRS_PER_VOXEL: f64 = 1.6;
+pub(crate) const PAIRS_PER_VOXEL: f64 = 1.6;
 /// (voxel, triangle) pairs per triangle, for triangles smaller than a voxel (igea.ply at 256:
 /// 3.6 per triangle).
-pub const PAIRS_PER_TRIANGLE: f64 = 4.0;
+pub(crate) const PAIRS_PER_TRIANGLE: f64 = 4.0;
 /// Peak bytes per active voxel while encoding one level (keys, pivots, signs, token bytes).
 /// Measured 73 per voxel for spot.obj at 1024 (198 MB in all), against the bound on the voxels.
-pub const ENCODE_BYTES_PER_VOXEL: f64 = 60.0;
+pub(crate) const ENCODE_BYTES_PER_VOXEL: f64 = 60.0;
 /// Peak bytes per (voxel, triangle) pair while finding the active voxels (the pair list and
 /// its per-thread chunks, the triangle lists).
-pub const ENCODE_BYTES_PER_PAIR: f64 = 20.0;
+pub(crate) const ENCODE_BYTES_PER_PAIR: f64 = 20.0;
 /// Bytes per triangle of the encoder's per-mesh structures: the normalized copy, pseudonormals
 /// (84), closest-point BVH (84 + nodes), winding-number tree (72 + nodes), their builds and the
 /// readers' temporaries.
-pub const MESH_BYTES_PER_TRIANGLE: f64 = 420.0;
+pub(crate) const MESH_BYTES_PER_TRIANGLE: f64 = 420.0;
 /// Peak bytes per decode cell: lifted planes, field with its corner table and crack-closing
 /// growth, marching cubes buffers and the output mesh with its input-frame copy. Measured 190
 /// (spot.obj, pivot-512 decoded at 1024), 222 (spot.obj at 1024) and 255 (igea.ply at 512).
-pub const DECODE_BYTES_PER_CELL: f64 = 300.0;
+pub(crate) const DECODE_BYTES_PER_CELL: f64 = 300.0;
 /// Peak bytes per active voxel of a watertight conversion: its active voxels, the distance
 /// probe, the field on the cells around the near vertices (about two per active voxel) and
 /// marching cubes with the output mesh. Measured 380 (spot.obj at 1024) and 400 (igea.ply at
@@ -110,7 +110,7 @@ pub fn available_memory() -> Option<u64> {
 
 /// Upper bound on the active voxels of a mesh of `triangles` triangles and area `unit_area`
 /// (normalized frame) on a grid of resolution `res`.
-pub fn active_voxels_bound(unit_area: f64, triangles: usize, res: u32) -> f64 {
+pub(crate) fn active_voxels_bound(unit_area: f64, triangles: usize, res: u32) -> f64 {
     let r = f64::from(res);
     VOXELS_PER_AREA * unit_area * r * r + triangles as f64
 }
@@ -139,15 +139,15 @@ pub fn encode_bytes(unit_area: f64, triangles: usize, levels: &[u32]) -> f64 {
 /// Peak bytes per crossing cell of the crossing decode ([`crate::decode::crossing`]): the cell with its
 /// corner values, its field, marching cubes and the output mesh. Measured about 210 (igea.ply,
 /// pyramid-512 and pyramid-1024, where the crossing cells were `m²` per token of factor `m`).
-pub const CROSSING_BYTES_PER_CELL: f64 = 250.0;
+pub(crate) const CROSSING_BYTES_PER_CELL: f64 = 250.0;
 
 /// Crossing cells per token of factor `m`, in units of `m²`: a plane across a voxel of `m³`
 /// cells crosses up to `√3 m²` of them (measured 1.0 on average on igea.ply).
-pub const CROSSING_CELLS_PER_M2: f64 = 1.8;
+pub(crate) const CROSSING_CELLS_PER_M2: f64 = 1.8;
 
 /// Bytes per covered cell of the crossing decode: the plane value at its centre and its share
 /// of the token slots.
-pub const COVERED_BYTES_PER_CELL: f64 = 8.0;
+pub(crate) const COVERED_BYTES_PER_CELL: f64 = 8.0;
 
 /// Estimated peak bytes of decoding `tokens_per_level` tokens of the grid `levels` on a grid of
 /// resolution `res` (each token of level `r` covers `m³` cells, `m = res / r`): every covered

@@ -1,8 +1,9 @@
 //! One preset on one mesh: encode, decode, compare with the input (normalized frame), time each
 //! step.
 //!
-//! Pivot presets go through [`p2v_core::pipeline`]; `grid-sdf-R` computes exact signed distances
-//! on the active cells of `pivot-R` ([`grid_sdf_field`]) and runs the same marching cubes. Its
+//! Pivot presets go through [`p2v_core::encode::encode_with`] and
+//! [`p2v_core::decode::decode_with`]; `grid-sdf-R` computes exact signed distances on the
+//! active cells of `pivot-R` ([`grid_sdf_field`]) and runs the same marching cubes. Its
 //! "encode" is active voxels + BVH + winding tree + corner distances, its "decode" the marching
 //! cubes: the split a tokenizer would have if it stored the corner values.
 

@@ -31,7 +31,7 @@
 //!   halo, welded on the host by grid-edge id.
 //!
 //! ```no_run
-//! use p2v_core::{TokenSet, pipeline::{DecodeOptions, Stages}};
+//! use p2v_core::{DecodeOptions, Stages, TokenSet};
 //! use p2v_gpu::{Decoder, DeviceChoice};
 //! # fn main() -> p2v_core::Result<()> {
 //! let tokens = TokenSet::read("bunny.p2v".as_ref())?;

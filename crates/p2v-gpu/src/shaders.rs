@@ -263,7 +263,10 @@ mod tests {
         }
     }
 
-    /// A Rust mirror's size and its fields' names and offsets, in declaration order.
+    /// A struct's size and its members' names and offsets, in declaration order.
+    type Layout = (usize, Vec<(String, usize)>);
+
+    /// A Rust mirror's [`Layout`].
     macro_rules! layout {
         ($t:ty { $($field:ident),* $(,)? }) => {
             (
@@ -278,7 +281,7 @@ mod tests {
     /// struct; naga computes the WGSL layouts.
     #[test]
     fn every_shared_struct_matches_its_rust_mirror() {
-        let mirrors: Vec<(&str, (usize, Vec<(String, usize)>))> = vec![
+        let mirrors: Vec<(&str, Layout)> = vec![
             (
                 "Params",
                 layout!(Params {

@@ -121,7 +121,7 @@ pub const MAX_TRIANGLES_PER_CELL: usize = max_triangles_per_case();
 
 /// The outward triangles (edge-index triples) for a case: bit `c` of `case` set when corner `c`
 /// is inside (value `< 0`).
-pub fn case_triangles(case: u8) -> &'static [[u8; 3]] {
+pub(crate) fn case_triangles(case: u8) -> &'static [[u8; 3]] {
     let case = usize::from(case);
     let start = TABLE.offsets[case] as usize / 3;
     let end = TABLE.offsets[case + 1] as usize / 3;

@@ -149,7 +149,7 @@ impl Pivots {
 
 /// The pivots of every active voxel of `mesh` (normalized frame), signed as `opts.sign` says:
 /// by pseudonormals, repaired where they contradict the neighbouring planes
-/// ([`repair_signs`]), or by the winding number throughout.
+/// (`repair_signs`), or by the winding number throughout.
 pub fn compute_pivots(
     mesh: &TriMesh,
     active: &ActiveVoxels,
@@ -189,7 +189,7 @@ impl<'a> MeshQueries<'a> {
 }
 
 /// [`compute_pivots`] with the mesh's queries built by the caller.
-pub fn compute_pivots_with(
+pub(crate) fn compute_pivots_with(
     queries: &MeshQueries<'_>,
     active: &ActiveVoxels,
     normals: &Pseudonormals,
@@ -260,14 +260,14 @@ fn pivot_of(
 /// [`PlaneRule::PatchFit`] fits a plane only where the patch's mean unit normal is at least this
 /// long (1 for a flat patch): across a sharp edge or a thin part one plane fits no side, and
 /// the closest point's plane is kept.
-pub const PATCH_COHERENCE: f64 = 0.5;
+pub(crate) const PATCH_COHERENCE: f64 = 0.5;
 
 /// [`patch_plane`] leaves out the part of the patch within this fraction of `h` of the voxel's
 /// walls. A face lying on a wall, or within rounding of one (common on CAD meshes, whose faces
 /// meet the grid planes), belongs to the patches of both voxels and pulls the plane of the one
 /// it only touches. Measured on ADIS16480's pyramid-512: p2s 0.0220 without, 0.0157 with it (1/16 did as
 /// well there but worse on igea, 1/64 and less did worse on ADIS16480).
-pub const PATCH_INSET: f64 = 1.0 / 32.0;
+pub(crate) const PATCH_INSET: f64 = 1.0 / 32.0;
 
 /// [`patch_plane`] weighs the patch outside the voxel's core (its inner half, `[h/4, 3h/4]³`)
 /// by this much against the core. Lifted to `r_max`, a coarse voxel's own plane is the field
@@ -275,7 +275,7 @@ pub const PATCH_INSET: f64 = 1.0 / 32.0;
 /// its plane should fit the core first. Measured on pyramid-512, against the unweighted fit
 /// inset by 1/16: p2s spot 0.0273 → 0.0267, rocker-arm 0.0442 → 0.0428, igea 0.0349 → 0.0340
 /// (weight 0.5, with the 1/16 inset: 0.0269, 0.0432, 0.0350).
-pub const PATCH_RIM_WEIGHT: f64 = 0.3;
+pub(crate) const PATCH_RIM_WEIGHT: f64 = 0.3;
 
 /// The token of active voxel `v` (sign `s`) for the plane that fits its surface patch
 /// ([`PlaneRule::PatchFit`]), or `None` where the rule falls back to the closest point.
@@ -315,7 +315,12 @@ fn fitted_pivot(
 /// [`PATCH_RIM_WEIGHT`]; `None` when the patch has no area or its normals spread (mean normal
 /// shorter than [`PATCH_COHERENCE`]). Each triangle is clipped to the boxes
 /// (Sutherland–Hodgman).
-pub fn patch_plane(mesh: &TriMesh, tris: &[u32], lo: DVec3, h: f64) -> Option<(DVec3, DVec3)> {
+pub(crate) fn patch_plane(
+    mesh: &TriMesh,
+    tris: &[u32],
+    lo: DVec3,
+    h: f64,
+) -> Option<(DVec3, DVec3)> {
     let inset = PATCH_INSET * h;
     let (core_lo, core_hi) = (lo + 0.25 * h, lo + 0.75 * h);
     let mut whole = Moments::default();

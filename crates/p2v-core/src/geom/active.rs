@@ -153,7 +153,7 @@ impl ActiveVoxels {
 
 /// Calls `emit` for every voxel (grid of resolution `res`) that `keep` accepts and whose closed
 /// cube intersects the triangle `tri`, given in grid units (voxel `i` spans `[i, i + 1]`).
-pub fn overlapping_voxels(
+pub(crate) fn overlapping_voxels(
     tri: [DVec3; 3],
     res: u32,
     keep: impl Fn(UVec3) -> bool,

@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 pub const MAX_RESOLUTION: u32 = 2048;
 
 /// Bits per axis in a packed key.
-pub const KEY_BITS: u32 = 21;
+pub(crate) const KEY_BITS: u32 = 21;
 const KEY_MASK: u64 = (1 << KEY_BITS) - 1;
 
 /// A cubic voxel grid of resolution `res` over `[-0.5, 0.5]^3`.

@@ -232,7 +232,7 @@ const P2S_LAST_REACH: f32 = 4.0;
 /// Exact distances from `samples` to the nearest point of the triangles behind `bvh`
 /// (normalized units). Cost `O(n log T)`, parallel.
 ///
-/// The queries go in passes of growing reach ([`P2S_FIRST_REACH`], ×[`P2S_REACH_GROWTH`], …,
+/// The queries go in passes of growing reach (`P2S_FIRST_REACH`, ×`P2S_REACH_GROWTH`, …,
 /// then unbounded), each pass asking only the samples the previous one found nothing for. A
 /// capped query returns exactly what an unbounded one would whenever the nearest point lies
 /// within the cap, so the distances are the same; but where the query lies in the plane of
