@@ -1,7 +1,7 @@
 //! The crossing decode (`p2v_core::decode::crossing`) against lifting every covered cell: the same
 //! field where marching cubes reads it, the same statistics and the same mesh, to the bit, on
 //! pyramids (factors 4, 2 and 1 in one decode, CAD seams included; factors 6 and 3), and on
-//! uniform tokens lifted to a finer grid, under every crack rule and averaging.
+//! uniform tokens lifted to a finer grid, under every crack rule (labels included) and averaging.
 
 use p2v_core::decode::crossing::{TokenGrid, crossing_cells};
 use p2v_core::decode::cube::cell_case;
@@ -9,8 +9,9 @@ use p2v_core::decode::field::{
     Averaging, CrackRule, FieldOptions, LiftedPlanes, Planes, average_field, crack_candidates,
     crossing_field, vertex_field,
 };
+use p2v_core::decode::label::CoveredRuns;
 use p2v_core::decode::lift::{LiftedCells, TokenPlane, lift_cells, lift_tokens};
-use p2v_core::decode::mc::{drop_unsupported, sparse_mc};
+use p2v_core::decode::mc::sparse_mc;
 use p2v_core::format::TokenSet;
 use p2v_core::geom::grid::{Grid, unpack};
 use p2v_core::{EncodeOptions, Preset, Stages, encode::encode_with};
@@ -103,6 +104,8 @@ fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
             let cracked = crack_candidates(&expected, grid, |c| index.plane(c).is_some());
             assert!(!cracked.is_empty(), "{what}: no cracks to close");
             assert_eq!(crossing.cracked, cracked, "{what} {averaging:?}: cracked cells");
+            let runs = CoveredRuns::from_cells(grid.res(), &case.lifted.keys);
+            assert!(crossing.covered == runs, "{what}: covered runs differ");
         }
     }
 }
@@ -111,7 +114,7 @@ fn crossing_cells_are_the_sign_changing_cells_of_the_averaged_field() {
 fn the_crossing_decode_is_the_decode_of_every_lifted_cell() {
     for case in cases().into_iter().map(Case::new) {
         let (cells, grid) = (case.token_grid(), case.grid);
-        for cracks in [CrackRule::FixSigns, CrackRule::Grow, CrackRule::Off] {
+        for cracks in [CrackRule::Label, CrackRule::FixSigns, CrackRule::Grow, CrackRule::Off] {
             for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
                 let opts = FieldOptions { averaging, cracks, ..FieldOptions::default() };
                 let full = vertex_field(&case.lifted, grid, &opts);
@@ -119,9 +122,7 @@ fn the_crossing_decode_is_the_decode_of_every_lifted_cell() {
                 let sparse = crossing_field(crossing, &cells, cells.covered_cells(), grid, &opts);
                 let what = format!("{}, {cracks:?}, {averaging:?}", case.what);
                 assert_eq!(sparse.stats, full.stats, "{what}: statistics");
-                let (a, dropped_a) = drop_unsupported(&sparse_mc(&sparse), &sparse);
-                let (b, dropped_b) = drop_unsupported(&sparse_mc(&full), &full);
-                assert_eq!(dropped_a, dropped_b, "{what}: dropped components");
+                let (a, b) = (sparse_mc(&sparse).mesh, sparse_mc(&full).mesh);
                 assert!(a.triangles.len() > 10_000, "{what}: {} triangles", a.triangles.len());
                 assert!(a.triangles == b.triangles, "{what}: triangles differ");
                 assert!(a.positions == b.positions, "{what}: positions differ");

@@ -4,9 +4,9 @@
 //! ```text
 //! upload → lift_tokens (+ host re-check of uncertain tokens) → per slab:
 //!   phase 1: lift_cells → average_field (+ host values of uncertain vertices) → crack_candidates
-//! → crack closing on the host (few cells): the sign fixes, then growth rounds
+//! → labels on the host (the border of the covered cells): value fixes, cells at conflicts
 //! → per slab, phase 2: lift_cells (+ grown cells) → average_field → mc_classify → mc_emit
-//!   → mc_vertices → read back → weld slabs → prune → input frame
+//!   → mc_vertices → read back → weld slabs → input frame
 //! ```
 //!
 //! **Slabs.** The grid is cut into ranges of x-planes whose buffers each fit one storage
@@ -22,14 +22,16 @@
 //! moved or not, and the snap of a vertex value (the only thing that decides a sign). So cells,
 //! signs, connectivity and vertex order equal the CPU's; positions differ by `f32` rounding.
 //!
-//! **Crack closing** runs on the host with the CPU's functions, by `FieldOptions::cracks`: the
-//! unmeshed cells across sign-changing faces come from the device (every cell); with the
-//! default `CrackRule::FixSigns` the host makes the one sign-fixing pass
-//! (`field::crack_sign_fixes`) over them and grows (`field::grow_cracks`) from the covered
-//! cells that touch a fixed vertex; with `Grow` it grows from the device's candidates. Both
-//! touch a few thousand cells, reading the covered cells read back from the device and the CPU
-//! planes of their tokens. The fixed and the grown vertex values go to phase 2 in the host
-//! table, which `average_field.wgsl` prefers over its own mean.
+//! **Crack closing** runs on the host with the CPU's functions, by `FieldOptions::cracks`. With
+//! the default `CrackRule::Label` the host labels the grid from the covered cells read back
+//! from the device (`label::label_fixes` over their runs, the field at the border of the
+//! covered cells from the CPU planes of their tokens): the same labels, fixes and grown cells
+//! as the CPU, so the mesh is closed by the same argument (`p2v_core::decode::label`), and no
+//! step deletes triangles afterwards. With `FixSigns` and `Grow` the unmeshed cells across
+//! sign-changing faces come from the device (every cell), and the host makes the one
+//! sign-fixing pass (`field::crack_sign_fixes`) and grows (`field::grow_cracks`). The fixed
+//! and the grown vertex values go to phase 2 in the host table, which `average_field.wgsl`
+//! prefers over its own mean.
 
 use std::ops::Range;
 
@@ -38,8 +40,8 @@ use p2v_core::decode::field::{
     Averaging, CrackField, CrackRule, FieldStats, Growth, ZERO_SNAP, crack_candidates,
     crack_sign_fixes, fixed_cells, grow_cracks, ring_value,
 };
+use p2v_core::decode::label::{CoveredRuns, label_fixes};
 use p2v_core::decode::lift::{check_levels, lift};
-use p2v_core::decode::mc::drop_unsupported_triangles;
 use p2v_core::geom::grid::{Grid, pack};
 use p2v_core::glam::Vec3;
 use p2v_core::{DecodeOptions, Decoded, Stages};
@@ -119,8 +121,10 @@ pub fn decode(
             else {
                 return Ok(None);
             };
-            if opts.field.cracks != CrackRule::Off {
+            if matches!(opts.field.cracks, CrackRule::Grow | CrackRule::FixSigns) {
                 candidates.extend(d.candidates_slab(&slab, &cells, &field)?);
+            }
+            if opts.field.cracks != CrackRule::Off {
                 let own = cells.own.clone();
                 keys.extend(read_u64(gpu, &cells.key, own.clone())?);
                 infos.extend(read_u32(gpu, &cells.info, own)?);
@@ -137,19 +141,28 @@ pub fn decode(
         }
     }
 
-    // Crack closing on the host: the sign fixes and the growth rounds.
+    // Crack closing on the host: the labels, or the sign fixes and the growth rounds.
+    let mut labelled = (0, 0);
     let (fixes, growth) = stages.run("crack closing", || -> (Vec<(u64, f32)>, Growth) {
         candidates.sort_unstable();
         candidates.dedup();
+        let runs = match opts.field.cracks {
+            CrackRule::Label => Some(CoveredRuns::from_cells(res, &keys)),
+            _ => None,
+        };
         let host = HostCells::new(tokens, grid, opts.field.averaging, keys, infos);
         let cells = host.len();
         let ring = |v| ring_value(&host, grid, v, &opts.field);
-        match opts.field.cracks {
-            CrackRule::Off => (Vec::new(), Growth::default()),
-            CrackRule::Grow => {
+        match (opts.field.cracks, runs) {
+            (CrackRule::Label, Some(runs)) => {
+                let labels = label_fixes(&runs, grid, |v| host.vertex_value(v));
+                labelled = (labels.regions, labels.conflict_vertices);
+                (labels.fixes, Growth::from(labels.growth))
+            }
+            (CrackRule::Grow, _) => {
                 (Vec::new(), grow_cracks(&host, grid, cells, candidates, &opts.field, ring))
             }
-            CrackRule::FixSigns => {
+            (CrackRule::FixSigns, _) => {
                 let fixes = crack_sign_fixes(&candidates, &host, grid);
                 let fixed = FixedCells::new(&host, &fixes);
                 let from = frontier(&fixed_cells(&fixes, &fixed), &fixed);
@@ -157,6 +170,7 @@ pub fn decode(
                 let growth = grow_cracks(&fixed, grid, cells, first, &opts.field, ring);
                 (fixes, growth)
             }
+            _ => (Vec::new(), Growth::default()),
         }
     });
     table.add(&fixes);
@@ -193,9 +207,7 @@ pub fn decode(
         }
     }
     stats.slabs = meshes.len();
-    let (mc, covered) = stages.run("marching cubes", || weld(meshes));
-    let (unit, dropped_components) =
-        stages.run("prune", || drop_unsupported_triangles(&mc, |t| covered[t]));
+    let unit = stages.run("marching cubes", || weld(meshes));
     if unit.triangles.is_empty() {
         return Err(Error::token("the tokens decode to an empty surface"));
     }
@@ -211,8 +223,10 @@ pub fn decode(
         cracks_left: growth.capped,
         fixed_vertices: fixes.len(),
         unvalued_cells: growth.unvalued,
+        regions: labelled.0,
+        conflict_vertices: labelled.1,
     };
-    Ok((Decoded { mesh, res, field, dropped_components, degenerate_tokens }, stats))
+    Ok((Decoded { mesh, res, field, degenerate_tokens }, stats))
 }
 
 /// The token planes as the device computes them, uncertain ones flagged and not re-made: for
@@ -522,7 +536,6 @@ struct SlabMesh {
     /// Slab edge id `3 · v + axis` of every vertex, ascending.
     edges: Vec<u32>,
     triangles: Vec<[u32; 3]>,
-    covered: Vec<bool>,
     /// Vertex keys of the slab's first vertex plane (slab vertices `0..len`).
     first_plane: Vec<u64>,
     /// First slab vertex of the last vertex plane, and the keys from there on.
@@ -797,7 +810,6 @@ impl Decoder<'_> {
         }
         let t = u64::from(triangles);
         let tri_edges = gpu.buffer("triangle edges", t * 12)?;
-        let tri_covered = gpu.buffer("triangle covered", t * 4)?;
         let edge_index = gpu.buffer("edge index", u64::from(edge_slots) * 4)?;
         let mut encoder = gpu.encoder();
         let mut binds = view.clone();
@@ -806,7 +818,6 @@ impl Decoder<'_> {
             Bind::whole(10, &counts),
             Bind::whole(11, &tri_edges),
             Bind::whole(12, &edge_index),
-            Bind::whole(13, &tri_covered),
         ]);
         gpu.dispatch(&mut encoder, Stage::McEmit, "mc_emit", params, own_n, &binds)?;
         gpu.exclusive_scan(&mut encoder, &edge_index, edge_slots)?;
@@ -838,7 +849,6 @@ impl Decoder<'_> {
         let positions: Vec<f32> =
             read_u32(gpu, &positions, 0..3 * vertices)?.into_iter().map(f32::from_bits).collect();
         let tris = read_u32(gpu, &tri_edges, 0..3 * triangles)?;
-        let covered = read_u32(gpu, &tri_covered, 0..triangles)?;
         let edges = read_u32(gpu, &vertex_edges, 0..vertices)?;
         // Slab vertices of the first and last vertex planes, for welding to the neighbours.
         let res = self.grid.res();
@@ -859,7 +869,6 @@ impl Decoder<'_> {
             positions: positions.chunks_exact(3).map(Vec3::from_slice).collect(),
             edges,
             triangles: tris.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(),
-            covered: covered.into_iter().map(|c| c != 0).collect(),
             first_plane: seam.0,
             last_plane: seam.1,
         }))
@@ -891,11 +900,11 @@ fn read_u64(gpu: &Gpu, buffer: &wgpu::Buffer, range: Range<u32>) -> Result<Vec<u
 type EdgeKey = (u64, u32);
 
 /// Welds the slab meshes (in x order) into one mesh: vertices in global grid-edge order, as the
-/// CPU orders them, seam vertices shared; and whether each triangle's cell is covered.
-fn weld(mut meshes: Vec<SlabMesh>) -> (TriMesh, Vec<bool>) {
+/// CPU orders them, seam vertices shared.
+fn weld(mut meshes: Vec<SlabMesh>) -> TriMesh {
     if meshes.len() == 1 {
         let m = meshes.remove(0);
-        return (TriMesh { positions: m.positions, triangles: m.triangles }, m.covered);
+        return TriMesh { positions: m.positions, triangles: m.triangles };
     }
     let mut positions = Vec::new();
     let mut global: Vec<Vec<u32>> = Vec::with_capacity(meshes.len());
@@ -964,10 +973,8 @@ fn weld(mut meshes: Vec<SlabMesh>) -> (TriMesh, Vec<bool>) {
         global.push(map);
     }
     let mut triangles = Vec::new();
-    let mut covered = Vec::new();
     for (m, map) in meshes.iter().zip(&global) {
         triangles.extend(m.triangles.iter().map(|t| t.map(|v| map[v as usize])));
-        covered.extend_from_slice(&m.covered);
     }
-    (TriMesh { positions, triangles }, covered)
+    TriMesh { positions, triangles }
 }

@@ -206,6 +206,7 @@ impl EncodeArgs {
 /// Crack-closing rules, as named on the command line.
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum Cracks {
+    Label,
     FixSigns,
     Grow,
     Off,
@@ -223,10 +224,11 @@ pub struct DecodeArgs {
     /// Average every plane at a vertex, as the paper does (default: prefer unmoved pivots).
     #[arg(long)]
     plain_average: bool,
-    /// How to close cracks: fix-signs (surface stays in the token cells), grow (extend planes
-    /// into neighbouring cells, the SPEC prototype's rule), off (the paper's literal decoder,
-    /// which leaves holes).
-    #[arg(long, value_enum, default_value_t = Cracks::FixSigns)]
+    /// How to close cracks: label (inside/outside labels for the whole grid first: closed for
+    /// every token set), fix-signs (local sign fixes, then growth: can leave holes), grow
+    /// (extend planes into neighbouring cells, the SPEC prototype's rule), off (the paper's
+    /// literal decoder, which leaves holes).
+    #[arg(long, value_enum, default_value_t = Cracks::Label)]
     cracks: Cracks,
     /// Where to decode: auto (a hardware GPU if there is one, else the CPU), cpu, or gpu (any
     /// Vulkan adapter, lavapipe included). P2V_ADAPTER=NAME picks an adapter by name.
@@ -247,6 +249,7 @@ impl DecodeArgs {
                     Averaging::PreferUnmoved
                 },
                 cracks: match self.cracks {
+                    Cracks::Label => CrackRule::Label,
                     Cracks::FixSigns => CrackRule::FixSigns,
                     Cracks::Grow => CrackRule::Grow,
                     Cracks::Off => CrackRule::Off,

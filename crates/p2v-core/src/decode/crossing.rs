@@ -22,6 +22,7 @@ use rayon::prelude::*;
 
 use crate::decode::cube::CORNER_OFFSETS;
 use crate::decode::field::{Averaging, Crossing, FACES, Mean, Planes, snap_zero};
+use crate::decode::label::CoveredRuns;
 use crate::decode::lift::{CellPlane, TokenPlane, corner_offset, fine_cell_value};
 use crate::error::{Error, Result};
 use crate::format::BlockMap;
@@ -233,6 +234,13 @@ impl<'a> TokenGrid<'a> {
     pub fn covered_cells(&self) -> usize {
         self.covered
     }
+
+    /// The decode cells the tokens cover, as runs: each token's `m³` block of cells.
+    pub fn covered_runs(&self) -> CoveredRuns {
+        let blocks: Vec<(UVec3, u32)> =
+            self.planes.iter().flatten().map(|p| (p.cell * p.factor, p.factor)).collect();
+        CoveredRuns::from_blocks(self.grid.res(), &blocks)
+    }
 }
 
 /// A token's voxel on the decode grid: its lowest cell, its edge, and where its cells' values
@@ -354,7 +362,7 @@ pub fn crossing_cells(cells: &TokenGrid<'_>, averaging: Averaging) -> Crossing {
     for s in &slabs {
         found.extend_from_slice(&s.found);
     }
-    Crossing { cells: found, cracked }
+    Crossing { cells: found, cracked, covered: cells.covered_runs() }
 }
 
 /// The cells `cells` of the slab of `width` decode slabs from `x0` sorted by key: counted

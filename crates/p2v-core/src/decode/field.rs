@@ -38,6 +38,7 @@ use rustc_hash::{FxHashMap, FxHashSet};
 use serde::{Deserialize, Serialize};
 
 use crate::decode::cube::CORNER_OFFSETS;
+use crate::decode::label::{CoveredRuns, FIXED_MAGNITUDE, Grown, VOTE_SATURATION, label_fixes};
 use crate::decode::lift::{CellPlane, LiftedCells};
 use crate::geom::grid::CellIndex;
 use crate::geom::grid::{Grid, pack, unpack};
@@ -77,8 +78,12 @@ pub enum CrackRule {
     /// Make the border vertices agree with the side of the uncovered cells they touch
     /// ([`fix_crack_signs`]), so the surface stays in the covered cells; where that cannot be
     /// made consistent, grow ([`close_cracks`]) for what is left.
-    #[default]
     FixSigns,
+    /// Label every grid vertex inside or outside first, regions of uncovered cells as a whole
+    /// ([`crate::decode::label`]), and make the field follow the labels: closed, manifold and
+    /// oriented for every token set.
+    #[default]
+    Label,
 }
 
 /// Options of the field and crack-closing step.
@@ -123,6 +128,10 @@ pub struct FieldStats {
     pub fixed_vertices: usize,
     /// Cells that crack closing wanted but could not value (no plane within `max_ring`).
     pub unvalued_cells: usize,
+    /// Regions of uncovered cells, the outside of the grid included ([`CrackRule::Label`]).
+    pub regions: usize,
+    /// Vertices that touch regions of both labels ([`CrackRule::Label`]): where cells grow.
+    pub conflict_vertices: usize,
 }
 
 /// A scalar field on the vertices of a sparse set of cells: the input of sparse marching cubes.
@@ -364,8 +373,33 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
             let touched = fix_crack_signs(&mut field);
             close_cracks(&mut field, opts, Some(&touched), ring);
         }
+        CrackRule::Label => label_field(&mut field),
     }
     field
+}
+
+/// [`CrackRule::Label`] on a field of every covered cell: the values follow the labels of
+/// [`label_fixes`] and the cells it grows are added.
+fn label_field(field: &mut Field) {
+    let grid = field.grid;
+    let runs = CoveredRuns::from_cells(grid.res(), &field.cells);
+    let labels = label_fixes(&runs, grid, |v| field.vertex(v).map(|i| field.values[i]));
+    for &(v, value) in &labels.fixes {
+        if let Some(i) = field.vertex(unpack(v)) {
+            field.values[i] = value;
+        }
+    }
+    field.stats = FieldStats {
+        fixed_vertices: labels.fixes.len(),
+        grown_cells: labels.growth.cells.len(),
+        regions: labels.regions,
+        conflict_vertices: labels.conflict_vertices,
+        ..field.stats
+    };
+    if !labels.growth.cells.is_empty() {
+        let growth = Growth::from(labels.growth);
+        *field = insert_cells(field, &growth.cells, |v| growth_value(&growth, v));
+    }
 }
 
 /// The field of the lifted cells on `grid` before crack closing: per corner vertex, the mean
@@ -456,18 +490,14 @@ pub struct Growth {
     pub unvalued: usize,
 }
 
-/// Magnitude given to a border vertex whose sign [`fix_crack_signs`] sets, as a fraction of `h`:
-/// the vertex's planes disagreed with the side it must be on, so the surface is pulled onto it
-/// (within the [`ZERO_SNAP`] noise level) rather than guessed farther away.
-const FIXED_MAGNITUDE: f32 = ZERO_SNAP;
+impl From<Grown> for Growth {
+    fn from(grown: Grown) -> Self {
+        Growth { cells: grown.cells, new_values: grown.new_values, ..Growth::default() }
+    }
+}
 
-/// A corner's vote in [`crack_sign_fixes`] saturates at this fraction of `h`, so that a group's
-/// side is the majority of its corners' signs, values only weighing corners that sit on the
-/// surface. Votes proportional to the value up to `h` let a few far corners outvote many near
-/// ones, and far values are the least trustworthy: they come from planes extrapolated past a
-/// sharp edge (measured: a pyramid-512 of fandisk kept a 33-edge hole at a seam with votes
-/// clamped at `h`, none at `0.01 h`; ADIS16480 at 256 needed no growth instead of 84 cells).
-const VOTE_SATURATION: f32 = 0.01;
+// A fixed vertex must keep its sign through the snap of the values it is averaged with.
+const _: () = assert!(FIXED_MAGNITUDE >= ZERO_SNAP);
 
 /// Closes most cracks without leaving the covered cells. The surface lies inside the active
 /// voxels, so an uncovered cell is wholly inside or wholly outside, and so is every grid vertex
@@ -693,6 +723,8 @@ pub struct Crossing {
     /// The uncovered cells across their sign-changing faces, ascending keys: where cracks can
     /// open ([`crate::decode::field::crack_candidates`] of `cells`).
     pub cracked: Vec<u64>,
+    /// Every covered cell, as runs: what [`CrackRule::Label`] reads.
+    pub covered: CoveredRuns,
 }
 
 /// The field that [`vertex_field`] gives over every lifted cell, made from only the covered
@@ -710,32 +742,42 @@ pub fn crossing_field(
     grid: Grid,
     opts: &FieldOptions,
 ) -> Field {
-    let Crossing { cells: mut crossing, cracked } = crossing;
+    let Crossing { cells: mut crossing, cracked, covered: covered_runs } = crossing;
     let mut stats = FieldStats { covered_cells, ..FieldStats::default() };
     let mut grown = Vec::new();
     if opts.cracks != CrackRule::Off {
         let mut covered = CoveredCells { rest, grid, averaging: opts.averaging, fixed: None };
         let mut fixes = Vec::new();
-        // The first candidates: `cracked` for growth, the cells the sign fixes touch after them.
-        let (first, from) = match opts.cracks {
+        // The fixes, the covered cells they touch (with their new corner values), the growth.
+        let mut labelled = None;
+        let (from, growth) = match opts.cracks {
+            CrackRule::Label => {
+                let labels = label_fixes(&covered_runs, grid, |v| covered.vertex_value(v));
+                fixes = labels.fixes;
+                labelled = Some((labels.regions, labels.conflict_vertices));
+                (fixed_frontier(&fixes, &mut covered), Growth::from(labels.growth))
+            }
             CrackRule::FixSigns => {
                 fixes = crack_sign_fixes(&cracked, &covered, grid);
-                let touched = fixed_cells(&fixes, &covered);
-                covered.fixed = Some(fixes.iter().copied().collect());
-                let from: Vec<(u64, [f32; 8])> =
-                    touched.par_iter().map(|&c| (c, corner_values(&covered, c))).collect();
-                (crack_candidates(&from, grid, |n| covered.is_meshed(n)), from)
+                let from = fixed_frontier(&fixes, &mut covered);
+                let first = crack_candidates(&from, grid, |n| covered.is_meshed(n));
+                let ring = |v| ring_value(rest, grid, v, opts);
+                (from, grow_cracks(&covered, grid, covered_cells, first, opts, ring))
             }
-            _ => (cracked, Vec::new()),
+            _ => {
+                let ring = |v| ring_value(rest, grid, v, opts);
+                (Vec::new(), grow_cracks(&covered, grid, covered_cells, cracked, opts, ring))
+            }
         };
-        let ring = |v| ring_value(rest, grid, v, opts);
-        let growth = grow_cracks(&covered, grid, covered_cells, first, opts, ring);
+        let (regions, conflict_vertices) = labelled.unwrap_or_default();
         stats = FieldStats {
             fixed_vertices: fixes.len(),
             rounds: growth.rounds,
             cracks_left: growth.capped,
             grown_cells: growth.cells.len(),
             unvalued_cells: growth.unvalued,
+            regions,
+            conflict_vertices,
             ..stats
         };
         // The fixes in the crossing cells' corners, then the cells they make change sign.
@@ -792,6 +834,18 @@ pub fn crossing_field(
     );
     let covered = keys.iter().map(|c| grown.binary_search_by_key(c, |g| g.0).is_err()).collect();
     Field { grid, cells: keys, covered, cell_vertices, vertices, values, stats, vertex_index }
+}
+
+/// Sets the `fixes` in `covered` and returns the covered cells that touch a fixed vertex, with
+/// their corner values after the fixes.
+fn fixed_frontier<P: Planes>(
+    fixes: &[(u64, f32)],
+    covered: &mut CoveredCells<'_, P>,
+) -> Vec<(u64, [f32; 8])> {
+    let touched = fixed_cells(fixes, &*covered);
+    covered.fixed = Some(fixes.iter().copied().collect());
+    let covered = &*covered;
+    touched.par_iter().map(|&c| (c, corner_values(covered, c))).collect()
 }
 
 /// Merges `b` into `a`, each ascending by key, in place: from the back, so that only the

@@ -1,15 +1,20 @@
 //! The decoder: tokens → a mesh, as a plain sequence of named stages.
 //!
 //! ```text
-//! lift → field (+ crack closing) → marching cubes → prune → input frame
+//! lift → field (+ labels / crack closing) → marching cubes → input frame
 //! (tokens spanning several decode cells: the field of the crossing cells only)
 //! ```
 //!
 //! One module per step, each importing only those before it: [`cube`] (the cube's corners,
 //! edges and the face-consistent case table), [`lift`] (tokens → planes → decode cells),
-//! [`field`] (the vertex-consistent field and crack closing), [`crossing`] (only the cells the
+//! [`label`] (a binary label for every grid vertex), [`field`] (the vertex-consistent field,
+//! made to follow the labels, and the older crack rules), [`crossing`] (only the cells the
 //! surface crosses, with the same field), [`mc`] (sparse marching cubes). This layer may use
 //! `geom`, `io` and `format`, never the encoder.
+//!
+//! With the default [`field::CrackRule::Label`] the mesh is closed, manifold and consistently
+//! oriented for every token set the reader accepts ([`label`] states the argument), and no
+//! stage deletes triangles after marching cubes.
 //!
 //! Cost: about linear in the decode cells; [`crate::limits`] estimates the memory before the
 //! work starts.
@@ -17,6 +22,7 @@
 pub mod crossing;
 pub mod cube;
 pub mod field;
+pub mod label;
 pub mod lift;
 pub mod mc;
 
@@ -29,7 +35,7 @@ use crate::stages::Stages;
 use crossing::{TokenGrid, crossing_cells, serves};
 use field::{FieldOptions, FieldStats, crossing_field, vertex_field};
 use lift::{lift_cells, lift_tokens};
-use mc::{drop_unsupported, sparse_mc};
+use mc::sparse_mc;
 
 /// Options of [`decode_with`] and [`crate::decode()`].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -53,8 +59,6 @@ pub struct Decoded {
     pub res: u32,
     /// Field and crack-closing statistics.
     pub field: FieldStats,
-    /// Surface pieces dropped for lying wholly in cells added by crack closing.
-    pub dropped_components: usize,
     /// Tokens dropped for having no normal (pivot on its voxel centre).
     pub degenerate_tokens: usize,
 }
@@ -91,8 +95,7 @@ pub fn decode_with(
             stages.run("field", || vertex_field(&lifted, grid, &opts.field))
         }
     };
-    let mc = stages.run("marching cubes", || sparse_mc(&field));
-    let (unit, dropped_components) = stages.run("prune", || drop_unsupported(&mc, &field));
+    let unit = stages.run("marching cubes", || sparse_mc(&field).mesh);
     if unit.triangles.is_empty() {
         return Err(Error::token("the tokens decode to an empty surface"));
     }
@@ -101,5 +104,5 @@ pub fn decode_with(
     } else {
         stages.run("input frame", || tokens.meta.normalization.unapply(&unit))
     };
-    Ok(Decoded { mesh, res, field: field.stats, dropped_components, degenerate_tokens })
+    Ok(Decoded { mesh, res, field: field.stats, degenerate_tokens })
 }

@@ -1,0 +1,490 @@
+//! Labels (SPEC §3, "closure by construction"): a binary inside/outside label for every grid
+//! vertex, fixed before any geometry, so that marching cubes on the labels is closed for every
+//! token set.
+//!
+//! **Construction.** The cells that hold a token's plane are *covered*; the other cells of the
+//! grid split into face-connected *regions*, and the outside of the grid is one more region,
+//! forced outside, that every region touching the grid's border joins.
+//!
+//! 1. A region's label is the vote of the averaged field at the covered-cell vertices that
+//!    touch it (a vertex touches a region when one of its 8 cells is an uncovered cell of it),
+//!    each vote saturated at [`VOTE_SATURATION`]` · h`; a tie is outside.
+//! 2. A covered-cell vertex on the grid's border is outside; one that touches regions of one
+//!    label takes it; one that touches both labels (a *conflict* vertex) or none keeps the sign
+//!    of its averaged value. A vertex of uncovered cells only has its region's label (its 8
+//!    cells are face-connected, so they lie in one region).
+//! 3. Values follow labels: a covered-cell vertex whose averaged value has the other sign gets
+//!    [`FIXED_MAGNITUDE`]` · h` on its label's side ([`Labels::fixes`]).
+//! 4. An uncovered cell whose corners have both labels has a conflict vertex as a corner (every
+//!    other corner of it has its region's label); those cells are added to the meshed cells
+//!    ([`Labels::growth`]), their uncovered corners valued [`GROWN_MAGNITUDE`]` · h` on their
+//!    region's side: geometry, never topology. At most 8 cells per conflict vertex, in one step:
+//!    there is no bound to hit.
+//!
+//! **Invariant.** Every grid vertex has one binary label, a function of the vertex alone; the
+//! border of the grid is outside; every cell whose corners have both labels is meshed, with
+//! corner values whose signs are the labels. Marching cubes with the face-consistent table of
+//! [`crate::decode::cube`] cuts each cell face by its 4 corner labels alone, so each triangle
+//! edge on a cell face is shared by the two cells of that face (both meshed, since the face has
+//! both labels), and each interior diagonal by two triangles of its own cell: every mesh edge
+//! has exactly two triangles, wound oppositely, and no cell on the grid's border has a
+//! crossing there. The output is closed, manifold along edges and consistently oriented, and no
+//! later step deletes triangles. The averaged planes decide where the surface is, never whether
+//! it is closed.
+//!
+//! **Cost.** Regions by runs: per row `(i, j)` of the grid the uncovered cells form runs along
+//! `k`, and union-find unites the overlapping runs of face-adjacent rows: `O(r² + S)` for `S`
+//! runs of covered cells. Votes and labels read the field at the covered-cell vertices that
+//! touch an uncovered cell (the border of the covered set), once each; columns of vertices in
+//! parallel, sums in column order, so the result does not depend on the thread count.
+
+use glam::UVec3;
+use rayon::prelude::*;
+
+use crate::decode::cube::CORNER_OFFSETS;
+use crate::geom::grid::{Grid, pack, unpack};
+
+/// A vertex's vote for the label of a region saturates at this fraction of `h`, so that a
+/// region's label is the majority of its vertices' signs, values only weighing vertices that sit
+/// on the surface. Votes proportional to the value up to `h` let a few far vertices outvote many
+/// near ones, and far values are the least trustworthy: they come from planes extrapolated past
+/// a sharp edge (measured with the sign fixes of `field::crack_sign_fixes`: a pyramid-512 of
+/// fandisk kept a 33-edge hole at a seam with votes clamped at `h`, none at `0.01 h`).
+pub const VOTE_SATURATION: f32 = 0.01;
+
+/// Magnitude, as a fraction of `h`, given to a vertex whose averaged value has the other sign
+/// than its label: the planes disagreed with the side the vertex must be on, so the surface is
+/// pulled onto it (at the `field::ZERO_SNAP` noise level, which it survives) rather than guessed
+/// farther away.
+pub const FIXED_MAGNITUDE: f32 = 1e-4;
+
+/// Magnitude, as a fraction of `h`, of the value of an uncovered corner of a grown cell: no
+/// plane says where the surface is there, and half a cell keeps the vertices of the cell's
+/// crossing edges near the covered side without touching the corner.
+pub const GROWN_MAGNITUDE: f32 = 0.5;
+
+/// The covered cells of a grid as runs along `k`: per row `(i, j)`, the disjoint, ascending
+/// half-open intervals `[a, b)` of covered `k`, adjacent ones merged.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct CoveredRuns {
+    res: u32,
+    /// Per row `i · res + j`, where its runs start in `runs`; one more entry at the end.
+    starts: Vec<u32>,
+    runs: Vec<[u32; 2]>,
+}
+
+impl CoveredRuns {
+    /// The runs of the cells `keys` (ascending packed keys on a grid of resolution `res`).
+    /// Cost `O(r² + C)`.
+    pub fn from_cells(res: u32, keys: &[u64]) -> Self {
+        let rows = (res as usize).pow(2);
+        let mut starts = Vec::with_capacity(rows + 1);
+        let mut runs: Vec<[u32; 2]> = Vec::new();
+        for &key in keys {
+            let c = unpack(key);
+            let row = (c.x * res + c.y) as usize;
+            let same_row = starts.len() == row + 1;
+            while starts.len() <= row {
+                starts.push(runs.len() as u32);
+            }
+            match runs.last_mut() {
+                Some(last) if same_row && last[1] == c.z => last[1] = c.z + 1,
+                _ => runs.push([c.z, c.z + 1]),
+            }
+        }
+        starts.resize(rows + 1, runs.len() as u32);
+        CoveredRuns { res, starts, runs }
+    }
+
+    /// The runs of the blocks `blocks` (lowest cell, edge in cells; disjoint, inside the grid
+    /// of resolution `res`), in any order: a token of factor `m` covers an `m³` block of
+    /// decode cells, `m²` rows of one interval each. Cost `O(r² + N m² log m)` for `N` blocks.
+    pub fn from_blocks(res: u32, blocks: &[(UVec3, u32)]) -> Self {
+        let rows = (res as usize).pow(2);
+        let mut counts = vec![0u32; rows + 1];
+        for &(lo, m) in blocks {
+            for i in lo.x..lo.x + m {
+                for j in lo.y..lo.y + m {
+                    counts[(i * res + j) as usize + 1] += 1;
+                }
+            }
+        }
+        for r in 0..rows {
+            counts[r + 1] += counts[r];
+        }
+        let mut next = counts.clone();
+        let mut intervals = vec![[0u32; 2]; counts[rows] as usize];
+        for &(lo, m) in blocks {
+            for i in lo.x..lo.x + m {
+                for j in lo.y..lo.y + m {
+                    let row = (i * res + j) as usize;
+                    intervals[next[row] as usize] = [lo.z, lo.z + m];
+                    next[row] += 1;
+                }
+            }
+        }
+        let mut starts = Vec::with_capacity(rows + 1);
+        let mut runs: Vec<[u32; 2]> = Vec::with_capacity(intervals.len());
+        for r in 0..rows {
+            starts.push(runs.len() as u32);
+            let row = &mut intervals[counts[r] as usize..counts[r + 1] as usize];
+            row.sort_unstable();
+            let first = runs.len();
+            for &[a, b] in row.iter() {
+                let in_row = runs.len() > first;
+                match runs.last_mut() {
+                    Some(last) if in_row && last[1] == a => last[1] = b,
+                    _ => runs.push([a, b]),
+                }
+            }
+        }
+        starts.push(runs.len() as u32);
+        CoveredRuns { res, starts, runs }
+    }
+
+    /// The runs of row `(i, j)`.
+    #[inline]
+    fn row(&self, i: u32, j: u32) -> &[[u32; 2]] {
+        let r = (i * self.res + j) as usize;
+        &self.runs[self.starts[r] as usize..self.starts[r + 1] as usize]
+    }
+
+    /// Whether cell `c` (on the grid) is covered.
+    pub fn covers(&self, c: UVec3) -> bool {
+        let row = self.row(c.x, c.y);
+        let i = row.partition_point(|run| run[1] <= c.z);
+        row.get(i).is_some_and(|run| run[0] <= c.z)
+    }
+}
+
+/// What [`label_fixes`] decides: the values that make the field follow the labels, the cells to
+/// add, and counts for the reports.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Labels {
+    /// The new value of every covered-cell vertex whose averaged value disagrees with its label,
+    /// by packed vertex key, ascending.
+    pub fixes: Vec<(u64, f32)>,
+    /// The uncovered cells whose corners have both labels (ascending keys) and the values of
+    /// their corners that no covered cell has (ascending keys); never capped.
+    pub growth: Grown,
+    /// Regions of uncovered cells, the outside of the grid included.
+    pub regions: usize,
+    /// Covered-cell vertices that touch regions of both labels.
+    pub conflict_vertices: usize,
+}
+
+/// The cells that labelling adds, and the values of the vertices they bring.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Grown {
+    /// Packed keys of the added cells, ascending.
+    pub cells: Vec<u64>,
+    /// The value of every corner of an added cell that no covered cell has, by packed vertex
+    /// key, ascending.
+    pub new_values: Vec<(u64, f32)>,
+}
+
+/// Union-find over runs, node 0 the outside of the grid; the smaller root wins, so the outside
+/// stays root 0 and the result does not depend on the order of unions.
+struct Forest(Vec<u32>);
+
+impl Forest {
+    fn root(&mut self, mut x: u32) -> u32 {
+        while self.0[x as usize] != x {
+            let up = self.0[self.0[x as usize] as usize];
+            self.0[x as usize] = up;
+            x = up;
+        }
+        x
+    }
+
+    fn unite(&mut self, a: u32, b: u32) {
+        let (a, b) = (self.root(a), self.root(b));
+        if a != b {
+            self.0[a.max(b) as usize] = a.min(b);
+        }
+    }
+}
+
+/// The regions of uncovered cells: per row, its uncovered runs, and each run's region.
+struct Regions {
+    res: u32,
+    /// Per row, where its uncovered runs start in `runs`; one more entry at the end.
+    starts: Vec<u32>,
+    runs: Vec<[u32; 2]>,
+    /// Per uncovered run, its region: the root run's node (0 the outside).
+    region: Vec<u32>,
+    count: usize,
+}
+
+impl Regions {
+    fn new(covered: &CoveredRuns) -> Self {
+        let res = covered.res;
+        let rows = (res as usize).pow(2);
+        let mut starts = Vec::with_capacity(rows + 1);
+        let mut runs = Vec::with_capacity(rows + covered.runs.len());
+        for i in 0..res {
+            for j in 0..res {
+                starts.push(runs.len() as u32);
+                let mut k = 0;
+                for &[a, b] in covered.row(i, j) {
+                    if a > k {
+                        runs.push([k, a]);
+                    }
+                    k = b;
+                }
+                if k < res {
+                    runs.push([k, res]);
+                }
+            }
+        }
+        starts.push(runs.len() as u32);
+        // Node `n + 1` is run `n`.
+        let mut forest = Forest((0..=runs.len() as u32).collect());
+        let row_runs = |i: u32, j: u32| {
+            let r = (i * res + j) as usize;
+            starts[r] as usize..starts[r + 1] as usize
+        };
+        for i in 0..res {
+            for j in 0..res {
+                let own = row_runs(i, j);
+                let on_border = i == 0 || j == 0 || i == res - 1 || j == res - 1;
+                for n in own.clone() {
+                    if on_border || runs[n][0] == 0 || runs[n][1] == res {
+                        forest.unite(0, n as u32 + 1);
+                    }
+                }
+                for (ni, nj) in [(i + 1, j), (i, j + 1)] {
+                    if ni >= res || nj >= res {
+                        continue;
+                    }
+                    let other = row_runs(ni, nj);
+                    let (mut a, mut b) = (own.start, other.start);
+                    while a < own.end && b < other.end {
+                        let (ra, rb) = (runs[a], runs[b]);
+                        if ra[0].max(rb[0]) < ra[1].min(rb[1]) {
+                            forest.unite(a as u32 + 1, b as u32 + 1);
+                        }
+                        if ra[1] <= rb[1] {
+                            a += 1;
+                        } else {
+                            b += 1;
+                        }
+                    }
+                }
+            }
+        }
+        let region: Vec<u32> = (1..=runs.len() as u32).map(|n| forest.root(n)).collect();
+        let mut roots: Vec<u32> = region.iter().copied().chain([0]).collect();
+        roots.sort_unstable();
+        roots.dedup();
+        Regions { res, starts, runs, region, count: roots.len() }
+    }
+
+    /// The uncovered runs of row `(i, j)` and the index of its first one.
+    #[inline]
+    fn row(&self, i: u32, j: u32) -> (usize, &[[u32; 2]]) {
+        let r = (i * self.res + j) as usize;
+        let first = self.starts[r] as usize;
+        (first, &self.runs[first..self.starts[r + 1] as usize])
+    }
+
+    /// The region of cell `c` (signed coordinates: outside the grid is region 0), or `None`
+    /// when it is covered.
+    #[inline]
+    fn of(&self, c: glam::IVec3) -> Option<u32> {
+        let res = self.res as i32;
+        if c.min_element() < 0 || c.max_element() >= res {
+            return Some(0);
+        }
+        let c = c.as_uvec3();
+        let (first, row) = self.row(c.x, c.y);
+        let i = row.partition_point(|run| run[1] <= c.z);
+        row.get(i).filter(|run| run[0] <= c.z).map(|_| self.region[first + i])
+    }
+}
+
+/// A covered-cell vertex that touches a region (or the outside of the grid).
+struct Touching {
+    key: u64,
+    value: f32,
+    /// Its up to 8 distinct regions, ascending, padded with `u32::MAX`.
+    regions: [u32; 8],
+}
+
+/// The labels of the grid of `covered` (module docs): the fixes that make the field follow
+/// them and the cells to add. `value` gives the averaged field at a covered-cell vertex (as
+/// marching cubes would read it, snapped); it is called once per covered-cell vertex that
+/// touches an uncovered cell or the grid's border, from several threads.
+pub fn label_fixes(
+    covered: &CoveredRuns,
+    grid: Grid,
+    value: impl Fn(UVec3) -> Option<f32> + Sync,
+) -> Labels {
+    let res = grid.res();
+    let h = grid.h() as f32;
+    let regions = Regions::new(covered);
+    // The touching vertices, column by column (`x`, then `y`, then `z`: ascending keys).
+    let touching: Vec<Touching> = (0..=res)
+        .into_par_iter()
+        .flat_map_iter(|x| {
+            let regions = &regions;
+            let value = &value;
+            (0..=res).flat_map(move |y| {
+                column_touching(covered, regions, x, y).into_iter().map(move |z| {
+                    let v = UVec3::new(x, y, z);
+                    let mut found = [u32::MAX; 8];
+                    for (slot, o) in found.iter_mut().zip(CORNER_OFFSETS.iter()) {
+                        let c = v.as_ivec3() - glam::IVec3::from(o.map(i32::from));
+                        *slot = regions.of(c).unwrap_or(u32::MAX);
+                    }
+                    found.sort_unstable();
+                    let mut distinct = [u32::MAX; 8];
+                    let mut n = 0;
+                    for r in found {
+                        if r != u32::MAX && (n == 0 || distinct[n - 1] != r) {
+                            distinct[n] = r;
+                            n += 1;
+                        }
+                    }
+                    Touching { key: pack(v), value: value(v).unwrap_or(0.0), regions: distinct }
+                })
+            })
+        })
+        .collect();
+    // Votes in key order: deterministic sums.
+    let mut votes = vec![0.0f64; regions.runs.len() + 1];
+    let clamp = VOTE_SATURATION * h;
+    for t in &touching {
+        let v = unpack(t.key);
+        if v.min_element() == 0 || v.max_element() == res {
+            continue;
+        }
+        for &r in t.regions.iter().take_while(|&&r| r != u32::MAX) {
+            votes[r as usize] += f64::from(t.value.clamp(-clamp, clamp));
+        }
+    }
+    let inside = |r: u32| r != 0 && votes[r as usize] < 0.0;
+    // Each touching vertex's label, and whether it is a conflict vertex.
+    let labelled: Vec<(bool, bool)> = touching
+        .par_iter()
+        .map(|t| {
+            let v = unpack(t.key);
+            if v.min_element() == 0 || v.max_element() == res {
+                return (false, false);
+            }
+            let mut labels = t.regions.iter().take_while(|&&r| r != u32::MAX).map(|&r| inside(r));
+            let first = labels.next().unwrap_or(t.value < 0.0);
+            if labels.all(|l| l == first) { (first, false) } else { (t.value < 0.0, true) }
+        })
+        .collect();
+    let fixes: Vec<(u64, f32)> = touching
+        .iter()
+        .zip(&labelled)
+        .filter(|(t, (label, _))| (t.value < 0.0) != *label)
+        .map(|(t, &(label, _))| {
+            (t.key, if label { -FIXED_MAGNITUDE * h } else { FIXED_MAGNITUDE * h })
+        })
+        .collect();
+    let label_of =
+        |key: u64| touching.binary_search_by_key(&key, |t| t.key).ok().map(|i| labelled[i].0);
+    // The uncovered cells at conflict vertices whose corners have both labels.
+    let mut cells: Vec<(u64, bool)> = touching
+        .par_iter()
+        .zip(&labelled)
+        .filter(|(_, (_, conflict))| *conflict)
+        .flat_map_iter(|(t, _)| {
+            let v = unpack(t.key).as_ivec3();
+            let regions = &regions;
+            CORNER_OFFSETS.iter().filter_map(move |o| {
+                let c = v - glam::IVec3::from(o.map(i32::from));
+                if c.min_element() < 0 || c.max_element() >= res as i32 {
+                    return None;
+                }
+                let side = inside(regions.of(c)?);
+                let c = c.as_uvec3();
+                let mut corners = CORNER_OFFSETS
+                    .iter()
+                    .map(|d| label_of(pack(c + UVec3::from(d.map(u32::from)))).unwrap_or(side));
+                let first = corners.next()?;
+                corners.any(|l| l != first).then_some((pack(c), side))
+            })
+        })
+        .collect();
+    cells.par_sort_unstable();
+    cells.dedup();
+    let mut new_values: Vec<(u64, f32)> = cells
+        .iter()
+        .flat_map(|&(c, side)| {
+            let c = unpack(c);
+            CORNER_OFFSETS.iter().filter_map(move |d| {
+                let w = pack(c + UVec3::from(d.map(u32::from)));
+                let x = if side { -GROWN_MAGNITUDE * h } else { GROWN_MAGNITUDE * h };
+                label_of(w).is_none().then_some((w, x))
+            })
+        })
+        .collect();
+    new_values.sort_unstable_by_key(|e| e.0);
+    new_values.dedup_by_key(|e| e.0);
+    Labels {
+        fixes,
+        growth: Grown { cells: cells.into_iter().map(|c| c.0).collect(), new_values },
+        regions: regions.count,
+        conflict_vertices: labelled.iter().filter(|l| l.1).count(),
+    }
+}
+
+/// The `z` of the vertices of column `(x, y)` that are corners of a covered cell and of an
+/// uncovered cell or the outside of the grid: the intersection of the two unions of vertex
+/// ranges that the 4 cell rows around the column give. Ascending.
+fn column_touching(covered: &CoveredRuns, regions: &Regions, x: u32, y: u32) -> Vec<u32> {
+    let res = covered.res;
+    let mut of_covered: Vec<[u32; 2]> = Vec::new();
+    let mut of_uncovered: Vec<[u32; 2]> = vec![[0, 0], [res, res]];
+    for (i, j) in [
+        (x.wrapping_sub(1), y.wrapping_sub(1)),
+        (x.wrapping_sub(1), y),
+        (x, y.wrapping_sub(1)),
+        (x, y),
+    ] {
+        if i >= res || j >= res {
+            of_uncovered.push([0, res]);
+            continue;
+        }
+        // A cell `[a, b)` of runs has the vertices `a..=b`.
+        of_covered.extend(covered.row(i, j).iter().map(|&[a, b]| [a, b]));
+        of_uncovered.extend(regions.row(i, j).1.iter().map(|&[a, b]| [a, b]));
+    }
+    if of_covered.is_empty() {
+        return Vec::new();
+    }
+    let a = merge_closed(of_covered);
+    let b = merge_closed(of_uncovered);
+    let mut out = Vec::new();
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        let lo = a[i][0].max(b[j][0]);
+        let hi = a[i][1].min(b[j][1]);
+        if lo <= hi {
+            out.extend(lo..=hi);
+        }
+        if a[i][1] <= b[j][1] {
+            i += 1;
+        } else {
+            j += 1;
+        }
+    }
+    out
+}
+
+/// The union of the closed integer ranges `ranges`, as disjoint ascending closed ranges.
+fn merge_closed(mut ranges: Vec<[u32; 2]>) -> Vec<[u32; 2]> {
+    ranges.sort_unstable();
+    let mut out: Vec<[u32; 2]> = Vec::with_capacity(ranges.len());
+    for r in ranges {
+        match out.last_mut() {
+            Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
+            _ => out.push(r),
+        }
+    }
+    out
+}
