@@ -488,3 +488,221 @@ fn merge_closed(mut ranges: Vec<[u32; 2]>) -> Vec<[u32; 2]> {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use glam::DVec3;
+    use rand::{Rng, SeedableRng};
+    use rand_pcg::Pcg64;
+
+    use super::*;
+    use crate::decode::{DecodeOptions, decode_with};
+    use crate::format::{BlockMap, FORMAT_VERSION, PivotRecord, TokenMeta, TokenSet};
+    use crate::geom::normalize::Normalization;
+    use crate::stages::Stages;
+
+    #[test]
+    fn runs_from_cells_and_from_blocks_agree_and_answer_covers() {
+        let res = 12;
+        let blocks = [(UVec3::new(0, 0, 0), 2), (UVec3::new(0, 0, 2), 2), (UVec3::new(6, 3, 9), 3)];
+        let mut keys: Vec<u64> = blocks
+            .iter()
+            .flat_map(|&(lo, m)| {
+                (0..m * m * m).map(move |i| pack(lo + UVec3::new(i / (m * m), i / m % m, i % m)))
+            })
+            .collect();
+        keys.sort_unstable();
+        let a = CoveredRuns::from_cells(res, &keys);
+        assert_eq!(a, CoveredRuns::from_blocks(res, &blocks));
+        // The two blocks of the first rows merge into one run.
+        assert_eq!(a.row(0, 0), &[[0, 4]]);
+        for i in 0..res * res * res {
+            let c = UVec3::new(i / (res * res), i / res % res, i % res);
+            assert_eq!(a.covers(c), keys.binary_search(&pack(c)).is_ok(), "{c}");
+        }
+    }
+
+    #[test]
+    fn a_covered_shell_splits_the_grid_into_its_inside_and_the_outside() {
+        let res = 10;
+        let shell = |c: UVec3| c.min_element() >= 2 && c.max_element() <= 7;
+        let wall = |c: UVec3| shell(c) && (c.min_element() == 2 || c.max_element() == 7);
+        let keys: Vec<u64> = (0..res * res * res)
+            .map(|i| UVec3::new(i / (res * res), i / res % res, i % res))
+            .filter(|&c| wall(c))
+            .map(pack)
+            .collect();
+        let runs = CoveredRuns::from_cells(res, &keys);
+        let regions = Regions::new(&runs);
+        assert_eq!(regions.count, 2);
+        let grid = Grid::new(res).expect("grid");
+        // The planes say inside everywhere but at one wall vertex: the inside votes inside, the
+        // outside is outside whatever the votes, and nothing conflicts.
+        let labels =
+            label_fixes(&runs, grid, |v| Some(if v == UVec3::new(4, 4, 3) { 0.5 } else { -0.5 }));
+        assert_eq!(labels.conflict_vertices, 0);
+        assert!(labels.growth.cells.is_empty());
+        // Every vertex of the outer face of the wall is fixed to outside, the one inner vertex
+        // to inside.
+        let outer = 7usize.pow(3) - 5usize.pow(3);
+        assert_eq!(labels.fixes.len(), outer + 1);
+        assert!(labels.fixes.contains(&(pack(UVec3::new(4, 4, 3)), -FIXED_MAGNITUDE * 0.1)));
+    }
+
+    /// A random token set: single level or a two-level pyramid with a random block map; voxels
+    /// on the surfaces of random spheres and thin plates (overlapping) or scattered; pivots
+    /// near the surface or anywhere in the voxel; signs from the surface with noise, or random;
+    /// some tokens dropped.
+    fn random_tokens(rng: &mut Pcg64) -> TokenSet {
+        let fine = [8u32, 12, 16, 20, 24][rng.random_range(0..5)];
+        let pyramid = rng.random_bool(0.3);
+        let (levels, blocks) = if pyramid {
+            let b = if fine % 8 == 0 { 4 } else { 2 };
+            (vec![fine / 2, fine], Some(b))
+        } else {
+            (vec![fine], None)
+        };
+        let map = blocks.map(|b| {
+            let cells: Vec<u8> = (0..b * b * b)
+                .map(|_| match rng.random_range(0..5) {
+                    0 => BlockMap::INACTIVE,
+                    1 | 2 => 0,
+                    _ => 1,
+                })
+                .collect();
+            BlockMap::new(b, cells).expect("map")
+        });
+        // Union of spheres and plates, as a signed distance.
+        let mut shapes: Vec<(bool, DVec3, DVec3, f64)> = Vec::new();
+        for _ in 0..rng.random_range(1..4) {
+            let c = DVec3::new(rng.random(), rng.random(), rng.random()) * 0.6 - 0.3;
+            if rng.random_bool(0.5) {
+                shapes.push((true, c, DVec3::ZERO, rng.random_range(0.08..0.35)));
+            } else {
+                let n = (DVec3::new(rng.random(), rng.random(), rng.random()) - 0.5)
+                    .try_normalize()
+                    .unwrap_or(DVec3::X);
+                shapes.push((false, c, n, rng.random_range(0.005..0.12)));
+            }
+        }
+        let sdf = |p: DVec3| -> (f64, DVec3) {
+            shapes
+                .iter()
+                .map(|&(sphere, c, n, r)| {
+                    if sphere {
+                        let d = p - c;
+                        (d.length() - r, d.try_normalize().unwrap_or(DVec3::X))
+                    } else {
+                        // A plate of half-thickness r, bounded by a sphere of radius 0.3.
+                        let t = (p - c).dot(n);
+                        let plate = (t.abs() - r, n * t.signum());
+                        let rim = ((p - c).length() - 0.3, (p - c).try_normalize().unwrap_or(n));
+                        if plate.0 > rim.0 { plate } else { rim }
+                    }
+                })
+                .fold((f64::MAX, DVec3::X), |a, b| if b.0 < a.0 { b } else { a })
+        };
+        let scattered = rng.random_bool(0.2);
+        let random_signs = rng.random_bool(0.15);
+        let flip = [0.0, 0.0, 0.05, 0.2][rng.random_range(0..4)];
+        let drop = [0.0, 0.0, 0.1, 0.3][rng.random_range(0..4)];
+        let near = rng.random_bool(0.7);
+        let mut pivots = Vec::new();
+        let mut signs = Vec::new();
+        let mut token_levels = Vec::new();
+        for (l, &r) in levels.iter().enumerate() {
+            let grid = Grid::new(r).expect("grid");
+            let h = grid.h();
+            for i in 0..r * r * r {
+                let idx = UVec3::new(i / (r * r), i / r % r, i % r);
+                if let Some(map) = &map
+                    && map.level_of_voxel(idx, r) != Some(l as u8)
+                {
+                    continue;
+                }
+                let center = grid.cell_center(idx);
+                let (d, n) = sdf(center);
+                let active = if scattered { rng.random_bool(0.08) } else { d.abs() < 0.87 * h };
+                if !active || rng.random_bool(drop) {
+                    continue;
+                }
+                let lo = center - 0.5 * h;
+                let inside = |p: DVec3| p.clamp(lo + 0.02 * h, lo + 0.98 * h);
+                let random = lo + DVec3::new(rng.random(), rng.random(), rng.random()) * h;
+                let p = if near && !scattered { inside(center - n * d) } else { inside(random) };
+                let along = (center - p).dot(n);
+                let mut s: i8 = if along >= 0.0 { 1 } else { -1 };
+                if random_signs || rng.random_bool(flip) {
+                    s = if rng.random_bool(0.5) { 1 } else { -1 };
+                }
+                pivots.push(p.as_vec3());
+                signs.push(s);
+                token_levels.push(l as u8);
+            }
+        }
+        if pivots.is_empty() {
+            return random_tokens(rng);
+        }
+        TokenSet {
+            meta: TokenMeta {
+                format: "p2v".into(),
+                version: FORMAT_VERSION,
+                preset: "random".into(),
+                r_max: fine,
+                block_voxels: blocks.map(|b| fine / b),
+                levels,
+                ratios: vec![],
+                margin: 1.0 / 64.0,
+                normalization: Normalization::identity(),
+                pivot: PivotRecord {
+                    wall_eps: 1e-3,
+                    center_eps: 1e-2,
+                    pocs_iterations: 8,
+                    sign: crate::format::SignMode::Pseudonormal,
+                    plane: crate::format::PlaneRule::Closest,
+                },
+                watertight: None,
+                allocation: None,
+                source: None,
+                tool_version: "test".into(),
+            },
+            pivots,
+            signs,
+            levels: token_levels,
+            block_map: map,
+        }
+    }
+
+    /// Decodes random token sets on their own grid and on finer ones (the crossing decode)
+    /// with the default rule: every mesh is closed, manifold along edges and oriented.
+    #[test]
+    fn every_random_token_set_decodes_closed_manifold_and_oriented() {
+        let mut rng = Pcg64::seed_from_u64(0x6c61_6265_6c73);
+        let mut decoded = 0;
+        let mut failures = Vec::new();
+        for case in 0..400 {
+            let tokens = random_tokens(&mut rng);
+            tokens.validate().unwrap_or_else(|e| panic!("case {case}: {e}"));
+            for factor in [1, 2, 3] {
+                let res = tokens.meta.r_max * factor;
+                let opts = DecodeOptions { res: Some(res), normalized: true, ..Default::default() };
+                let Ok(d) = decode_with(&tokens, &opts, &mut Stages::default()) else { continue };
+                decoded += 1;
+                let t = d.mesh.topology();
+                if (t.boundary_edges, t.non_manifold_edges, t.misoriented_edges) != (0, 0, 0) {
+                    failures.push(format!(
+                        "case {case} ({} tokens, levels {:?}, block map {}) at {res}: {} boundary, {} non-manifold, {} misoriented edges",
+                        tokens.len(),
+                        tokens.meta.levels,
+                        tokens.block_map.is_some(),
+                        t.boundary_edges,
+                        t.non_manifold_edges,
+                        t.misoriented_edges
+                    ));
+                }
+            }
+        }
+        assert!(decoded > 1000, "only {decoded} decodes");
+        assert!(failures.is_empty(), "{} failures: {failures:#?}", failures.len());
+    }
+}
