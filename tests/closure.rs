@@ -1,0 +1,184 @@
+//! Closure by construction (SPEC §3): every closed file of `tests/data` (the watertight meshes
+//! and the corpus's files marked closed) decodes closed, manifold and oriented at pivot-128 and
+//! pivot-256, and so does a rotated plate with through-holes 1 to 3 voxels thick. A closed file
+//! whose triangles are not consistently oriented (the corpus's `multibody.stl`: two copies of
+//! a box, one inside out, that cleaning merges) has no inside for the signs to find: its tokens
+//! label every region outside and decode to nothing, so it is encoded as the CLI advises, after
+//! the watertight conversion.
+
+use std::path::PathBuf;
+
+use p2v_core::eval::grid_sdf::grid_sdf_mesh;
+use p2v_core::geom::active::ActiveVoxels;
+use p2v_core::geom::closest::MeshBvh;
+use p2v_core::geom::grid::Grid;
+use p2v_core::geom::normalize::Normalization;
+use p2v_core::geom::winding::WindingTree;
+use p2v_core::glam::{Quat, Vec3};
+use p2v_core::repair::watertight::WatertightOptions;
+use p2v_core::{
+    DecodeOptions, EncodeOptions, Preset, Stages, Topology, TriMesh, decode::decode_with,
+    encode::encode_with, io,
+};
+use p2v_tests::{WATERTIGHT, corpus_dir, meshes_dir, p2s};
+use rayon::prelude::*;
+
+/// The closed files: the watertight meshes and the corpus rows of MANIFEST.md marked closed.
+fn closed_files() -> Vec<PathBuf> {
+    let manifest =
+        std::fs::read_to_string(corpus_dir().join("MANIFEST.md")).expect("corpus manifest");
+    let corpus = manifest.lines().filter_map(|line| {
+        let cols: Vec<&str> = line.split('|').map(str::trim).collect();
+        (cols.len() > 4 && cols[4] == "yes").then(|| corpus_dir().join(cols[1]))
+    });
+    let mut files: Vec<PathBuf> = WATERTIGHT.iter().map(|n| meshes_dir().join(n)).collect();
+    files.extend(corpus);
+    files
+}
+
+/// Boundary, non-manifold and misoriented edges.
+fn open_edges(t: &Topology) -> (usize, usize, usize) {
+    (t.boundary_edges, t.non_manifold_edges, t.misoriented_edges)
+}
+
+/// Encodes `mesh` with pivot-`res` (after the watertight conversion when its triangles are not
+/// consistently oriented) and decodes it (normalized frame) with the default options.
+fn round_trip(mesh: &TriMesh, res: u32) -> p2v_core::Result<p2v_core::Decoded> {
+    let watertight =
+        (mesh.topology().misoriented_edges > 0).then(|| WatertightOptions::for_levels(&[res]));
+    let opts =
+        EncodeOptions { preset: Preset::Pivot { res }, watertight, ..EncodeOptions::default() };
+    let encoded = encode_with(mesh, &opts, None, &mut Stages::default())?;
+    let dopts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
+    decode_with(&encoded.tokens, &dopts, &mut Stages::default())
+}
+
+#[test]
+fn every_closed_file_decodes_closed_at_128_and_256() {
+    let files = closed_files();
+    assert!(files.len() > 50, "only {} closed files", files.len());
+    for res in [128, 256] {
+        let rows: Vec<(String, String, usize)> = files
+            .par_iter()
+            .map(|path| {
+                let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+                let name = name.unwrap_or_default();
+                let raw = io::read_mesh(path).unwrap_or_else(|e| panic!("{name}: {e}"));
+                let mesh = raw.clean().unwrap_or_else(|e| panic!("{name}: {e}")).0;
+                match round_trip(&mesh, res) {
+                    Ok(d) => (
+                        name,
+                        format!("{:?}", open_edges(&d.mesh.topology())),
+                        d.field.conflict_vertices,
+                    ),
+                    Err(e) => (name, e.to_string(), 0),
+                }
+            })
+            .collect();
+        println!(
+            "pivot-{res}: file, (boundary, non-manifold, misoriented) edges, conflict vertices"
+        );
+        for (name, open, conflicts) in &rows {
+            println!("  {name:<32} {open} {conflicts}");
+        }
+        let failures: Vec<&(String, String, usize)> =
+            rows.iter().filter(|r| r.1 != "(0, 0, 0)").collect();
+        assert!(failures.is_empty(), "pivot-{res}: {failures:#?}");
+    }
+}
+
+/// A square plate, 5 × 5 unit squares with 4 square through-holes, `thickness` thick, as a
+/// closed mesh, turned off the axes by `rotation`.
+fn holed_plate(thickness: f32, rotation: Quat) -> TriMesh {
+    const N: i32 = 5;
+    let present =
+        |a: i32, b: i32| (0..N).contains(&a) && (0..N).contains(&b) && !(a % 2 == 1 && b % 2 == 1);
+    let mut positions: Vec<Vec3> = Vec::new();
+    let mut index = std::collections::HashMap::new();
+    let mut vertex = |x: i32, y: i32, z: i32| -> u32 {
+        *index.entry((x, y, z)).or_insert_with(|| {
+            let p = Vec3::new(x as f32 / N as f32, y as f32 / N as f32, z as f32 * thickness);
+            positions.push(rotation * (p - Vec3::new(0.5, 0.5, 0.5 * thickness)));
+            positions.len() as u32 - 1
+        })
+    };
+    let mut triangles = Vec::new();
+    // A quad by its corners in order around `normal`, wound to face it.
+    let mut quad =
+        |c: [(i32, i32, i32); 4], normal: Vec3, vertex: &mut dyn FnMut(i32, i32, i32) -> u32| {
+            let p = c.map(|(x, y, z)| Vec3::new(x as f32, y as f32, z as f32));
+            let v = c.map(|(x, y, z)| vertex(x, y, z));
+            let (a, b, d) = if (p[1] - p[0]).cross(p[2] - p[0]).dot(normal) > 0.0 {
+                (v[1], v[2], v[3])
+            } else {
+                (v[3], v[2], v[1])
+            };
+            triangles.push([v[0], a, b]);
+            triangles.push([v[0], b, d]);
+        };
+    for a in 0..N {
+        for b in 0..N {
+            if !present(a, b) {
+                continue;
+            }
+            for z in [0, 1] {
+                let n = Vec3::Z * if z == 1 { 1.0 } else { -1.0 };
+                quad([(a, b, z), (a + 1, b, z), (a + 1, b + 1, z), (a, b + 1, z)], n, &mut vertex);
+            }
+            if !present(a - 1, b) {
+                quad([(a, b, 0), (a, b + 1, 0), (a, b + 1, 1), (a, b, 1)], -Vec3::X, &mut vertex);
+            }
+            if !present(a + 1, b) {
+                let x = a + 1;
+                quad([(x, b, 0), (x, b + 1, 0), (x, b + 1, 1), (x, b, 1)], Vec3::X, &mut vertex);
+            }
+            if !present(a, b - 1) {
+                quad([(a, b, 0), (a + 1, b, 0), (a + 1, b, 1), (a, b, 1)], -Vec3::Y, &mut vertex);
+            }
+            if !present(a, b + 1) {
+                let y = b + 1;
+                quad([(a, y, 0), (a + 1, y, 0), (a + 1, y, 1), (a, y, 1)], Vec3::Y, &mut vertex);
+            }
+        }
+    }
+    TriMesh { positions, triangles }
+}
+
+#[test]
+fn a_rotated_holed_plate_one_to_three_voxels_thick_decodes_closed() {
+    const RES: u32 = 128;
+    let rotation = Quat::from_axis_angle(Vec3::new(1.0, 2.0, 0.5).normalize(), 0.4);
+    let margin = EncodeOptions::default().margin;
+    println!(
+        "plate at pivot-{RES}: voxels thick, (boundary, non-manifold, misoriented) edges, components, p2s x1e3 pivot | exact SDF"
+    );
+    let mut failures = Vec::new();
+    for voxels in [1.0f32, 1.5, 2.0, 3.0] {
+        // The thickness in the normalized frame, where the plate's extent sets the scale.
+        let mut thickness = voxels / RES as f32;
+        for _ in 0..3 {
+            let scale = Normalization::fit(&holed_plate(thickness, rotation), margin)
+                .expect("fit")
+                .scale as f32;
+            thickness = voxels / RES as f32 / scale;
+        }
+        let plate = holed_plate(thickness, rotation);
+        assert_eq!(open_edges(&plate.topology()), (0, 0, 0), "the plate is closed");
+        let decoded = round_trip(&plate, RES).expect("decode");
+        let unit = Normalization::fit(&plate, margin).expect("fit").apply(&plate);
+        let active = ActiveVoxels::find(&unit, Grid::new(RES).expect("grid"));
+        let sdf = grid_sdf_mesh(&active, &MeshBvh::build(&unit), &WindingTree::build(&unit));
+        let topology = decoded.mesh.topology();
+        println!(
+            "  {voxels:.1} {:?} {} {:.4} | {:.4}",
+            open_edges(&topology),
+            topology.components,
+            p2s(&unit, &decoded.mesh, 20_000) * 1e3,
+            p2s(&unit, &sdf, 20_000) * 1e3
+        );
+        if open_edges(&topology) != (0, 0, 0) {
+            failures.push(format!("{voxels} voxels: {:?}", open_edges(&topology)));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
