@@ -12,9 +12,9 @@
 //! the same runs, and more runs are made when a benchmark asks for them.
 //!
 //! Stages, the same names on both devices: `lift`; `field` (on the GPU, `field` plus `crack
-//! closing`, which the CPU does inside its field stage); `marching cubes`; `prune`; and
-//! `decode`, their sum less `prune`: lifting + field + marching cubes, the speed
-//! target (excluding the upload of tokens, which only the GPU has and which is reported apart).
+//! closing`, which the CPU does inside its field stage); `marching cubes`; and `decode`, their
+//! sum: lifting + field + marching cubes, the speed target (excluding the upload of
+//! tokens, which only the GPU has and which is reported apart). No stage prunes the mesh.
 
 use std::cell::RefCell;
 use std::time::Duration;
@@ -27,12 +27,11 @@ use p2v_gpu::{AdapterKinds, Decoder, Gpu};
 use p2v_tests::load;
 
 /// Benchmarked stages: a name and the pipeline stages it sums.
-const STAGES: [(&str, &[&str]); 6] = [
+const STAGES: [(&str, &[&str]); 5] = [
     ("upload", &["upload"]),
     ("lift", &["lift"]),
     ("field", &["field", "crack closing"]),
     ("marching cubes", &["marching cubes"]),
-    ("prune", &["prune"]),
     ("decode", &["lift", "field", "crack closing", "marching cubes"]),
 ];
 
@@ -127,7 +126,7 @@ fn main() {
 }
 
 /// One resolution: its token count and, per device, the median seconds of every stage.
-type Row = (u32, usize, Vec<(String, [f64; 6])>);
+type Row = (u32, usize, Vec<(String, [f64; 5])>);
 
 fn print_table(name: &str, table: &[Row]) {
     println!("\nmedian seconds per stage, {name}, pivot-R tokens decoded at R");

@@ -273,12 +273,15 @@ mod tests {
         };
     }
 
+    /// A struct's size and its members' names and offsets.
+    type Layout = (usize, Vec<(String, usize)>);
+
     /// Every struct of `shared/structs.wgsl` has a `#[repr(C)]` mirror of the same size with
     /// the same members at the same offsets, or is one the host never reads or writes as a
     /// struct; naga computes the WGSL layouts.
     #[test]
     fn every_shared_struct_matches_its_rust_mirror() {
-        let mirrors: Vec<(&str, (usize, Vec<(String, usize)>))> = vec![
+        let mirrors: Vec<(&str, Layout)> = vec![
             (
                 "Params",
                 layout!(Params {

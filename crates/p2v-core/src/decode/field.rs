@@ -1,6 +1,7 @@
-//! The vertex-consistent field (SPEC §3) and crack closing: plane values averaged per grid
-//! vertex over the covered cells that touch it, then the set of meshed cells grown until the
-//! surface can no longer leave it.
+//! The vertex-consistent field (SPEC §3) and closure: plane values averaged per grid vertex
+//! over the covered cells that touch it, then made to follow a labelling of the whole grid
+//! (default) or, by the older rules, the set of meshed cells grown until the surface can no
+//! longer leave it.
 //!
 //! **Averaging.** `D(v)` is the mean of `(v - p_i)·n_i` over the covered cells incident to `v`.
 //! With [`Averaging::PreferUnmoved`] (default) a vertex that touches any cell whose pivot the
@@ -8,17 +9,33 @@
 //! planes, a moved pivot's plane is not (see [`crate::encode::pivot`]). A prototype measured this close
 //! to exact signed distances on the same cells.
 //!
-//! **Cracks.** Wherever the averaged field changes sign across a face between a meshed and an
-//! unmeshed cell, marching cubes would stop at that face and leave a hole. Each round adds every
+//! **Labels (default, [`CrackRule::Label`]).** Closure is fixed before geometry
+//! ([`crate::decode::label`]): every grid vertex gets a binary inside/outside label (regions of
+//! uncovered cells as a whole, by a vote of the averaged values around them; the outside of the
+//! grid outside; a covered-cell vertex takes the label of the regions it touches, or its own
+//! sign where they disagree), the values follow the labels (a vertex of the other sign gets
+//! [`crate::decode::label::FIXED_MAGNITUDE`]` · h` on its label's side), and the uncovered cells
+//! with corners of both labels, all at conflict vertices, are added. **Invariant:** the signs
+//! of the field's values are a binary labelling of the whole grid, outside on its border, and
+//! every cell with both labels is meshed; the face-consistent table of [`crate::decode::cube`]
+//! cuts each face by its corner labels alone, so each triangle edge on a cell face is shared by
+//! the two cells of that face and each interior diagonal by two triangles of one cell. Marching
+//! cubes on such a field is closed, manifold along edges and consistently oriented for every
+//! token set, with no bound to hit and no step that deletes triangles afterwards.
+//!
+//! **Older crack rules** (kept for comparison). Wherever the averaged field changes sign across
+//! a face between a meshed and an unmeshed cell, marching cubes would stop at that face and
+//! leave a hole. Each round adds every
 //! unmeshed cell across such a face; a corner of an added cell that no covered cell touches gets
 //! the mean plane value of the covered cells in the nearest ring around it (ring 1, 2, … up to
 //! [`FieldOptions::max_ring`]), a function of the vertex alone, so every cell reads the same
 //! value there. When a round adds nothing, no sign change faces an unmeshed cell and the marching
 //! cubes surface is closed. Growth is bounded (rounds and added cells): planes extrapolated past
 //! a sharp edge or a sign-inconsistent region can otherwise grow sheets without end; hitting a
-//! bound is reported in [`FieldStats::cracks_left`]. By default ([`CrackRule::FixSigns`]) the
-//! border vertices first take the sign of the uncovered cells they touch
-//! ([`fix_crack_signs`]), and growth closes what that leaves.
+//! bound is reported in [`FieldStats::cracks_left`]. With [`CrackRule::FixSigns`] the border
+//! vertices first take the sign of the uncovered cells they touch ([`fix_crack_signs`]), and
+//! growth closes what that leaves. Neither is closed for every token set (thin plates,
+//! overlapping bodies, noisy signs, dropped tokens leave holes).
 //!
 //! **Steps**, named for the GPU stages of `p2v-gpu` they are the CPU twins of:
 //! [`average_field`] (`shaders/average_field.wgsl`; one vertex: [`vertex_value`]), and crack
@@ -27,7 +44,9 @@
 //! runs on the host too). [`crossing_field`] makes the same field from the crossing cells alone
 //! ([`crate::decode::crossing`]). The planes of covered cells are read through [`Planes`] and the field
 //! being closed through [`CrackField`], so the GPU decoder runs the same code over cells it
-//! reads back from the device.
+//! reads back from the device; labels read the covered cells as runs
+//! ([`crate::decode::label::CoveredRuns`]), which each path makes from what it has (the lifted
+//! keys, the tokens' blocks, the keys read back from the device).
 //!
 //! Cost: `O(C log C)` for `C` cells (one sort of the corner keys), lookups through
 //! [`CellIndex`] rows; parallel and deterministic.

@@ -557,7 +557,7 @@ mod tests {
         let fine = [8u32, 12, 16, 20, 24][rng.random_range(0..5)];
         let pyramid = rng.random_bool(0.3);
         let (levels, blocks) = if pyramid {
-            let b = if fine % 8 == 0 { 4 } else { 2 };
+            let b = if fine.is_multiple_of(8) { 4 } else { 2 };
             (vec![fine / 2, fine], Some(b))
         } else {
             (vec![fine], None)

@@ -173,10 +173,12 @@ pub fn mc_vertices(field: &Field, edge_tris: &[[u32; 3]]) -> TriMesh {
 }
 
 /// Drops the connected components of `mc` that have no triangle in a covered cell of `field`:
-/// crack closing extrapolates planes into cells without data, and a surface piece that lies
-/// wholly in such cells (a speck beside a sharp edge) has nothing in the tokens behind it.
-/// Dropping whole closed components keeps the mesh closed. Returns the mesh and the number of
-/// components dropped. Cost `O(T α(T))`.
+/// crack growth extrapolates values into cells without data, and a surface piece that lies
+/// wholly in such cells (a speck beside a sharp edge) has nothing behind it. The decoder does
+/// not call it (no step deletes triangles after marching cubes there, see
+/// [`crate::decode::label`]); the exact-SDF baseline ([`crate::eval::grid_sdf`]) does, whose
+/// growth rounds can leave such pieces. Returns the mesh and the number of components dropped.
+/// Cost `O(T α(T))`.
 pub fn drop_unsupported(mc: &McMesh, field: &Field) -> (TriMesh, usize) {
     drop_unsupported_triangles(&mc.mesh, |t| field.covered[mc.triangle_cells[t] as usize])
 }
