@@ -3,6 +3,7 @@
 //! hole); a holed mesh encoded with winding signs decodes closed.
 
 use p2v_core::TriMesh;
+use p2v_core::decode::field::{CrackRule, FieldOptions};
 use p2v_core::encode::pivot::{PivotOptions, SignMode};
 use p2v_core::encode::sign::Pseudonormals;
 use p2v_core::eval::metrics::sample_surface;
@@ -135,8 +136,10 @@ fn winding_number_tells_inside_from_outside_on_a_box_with_a_hole() {
     assert!(tree.is_inside(Vec3::new(0.0, 0.0, 0.8)));
 }
 
-/// The decode of an open mesh with winding signs stays on its walls (with the hole's rim
-/// open: no token stands for the missing face); converted first, it decodes closed.
+/// An open mesh with winding signs: the default decode is closed, and the box's inside, which
+/// the hole joins to the outside, is outside, so nothing is left (an error); the sign fixes
+/// and growth of `CrackRule::FixSigns` keep its walls (with the hole's rim open: no token
+/// stands for the missing face). Converted first, it decodes closed around the walls.
 #[test]
 fn a_box_with_a_hole_decodes_on_its_walls_and_closed_once_converted() {
     let mesh = open_box();
@@ -156,8 +159,13 @@ fn a_box_with_a_hole_decodes_on_its_walls_and_closed_once_converted() {
         let c = grid.cell_center(grid.cell_of(*p)).as_vec3();
         assert_eq!(s == -1, tree.is_inside(c), "voxel at {c}");
     }
-    let decoded = decode_with(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default())
-        .expect("decode");
+    let empty = decode_with(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default());
+    assert!(empty.is_err(), "an open box decodes to {:?}", empty.map(|d| d.mesh.topology()));
+    let fix_signs = DecodeOptions {
+        field: FieldOptions { cracks: CrackRule::FixSigns, ..FieldOptions::default() },
+        ..DecodeOptions::default()
+    };
+    let decoded = decode_with(&encoded.tokens, &fix_signs, &mut Stages::default()).expect("decode");
     println!("open box at {res}, winding signs: {:?}", decoded.mesh.topology());
     let voxel = 1.0 / (f64::from(res) * encoded.tokens.meta.normalization.scale);
     let bvh = MeshBvh::build(&mesh);

@@ -19,8 +19,8 @@ impl std::fmt::Display for SignChoice {
         write!(
             f,
             "not watertight ({} boundary, {} non-manifold, {} misoriented edges): using \
-             winding-number signs (--sign winding); the decode keeps the mesh's holes, \
-             --watertight closes it first",
+             winding-number signs (--sign winding); the decode is closed, so parts whose \
+             inside a hole joins to the outside are lost, --watertight closes the mesh first",
             t.boundary_edges, t.non_manifold_edges, t.misoriented_edges
         )
     }
