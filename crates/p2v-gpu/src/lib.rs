@@ -24,14 +24,15 @@
 //!   ranking each within its row ([`shaders`], `shaders/lift_cells.wgsl`);
 //! - exact decisions: the few `f32` results that fall within a margin of a threshold are
 //!   re-made on the host with the CPU functions ([`decode`](mod@decode));
-//! - crack closing's growth rounds run on the host between the GPU passes: they touch a few
-//!   thousand cells and are data-dependent, and the first round's candidates come from the
-//!   device;
+//! - the labels (`p2v_core::decode::label`) are made on the host between the GPU passes, from
+//!   the covered cells read back, with the CPU's function: the same fixes and grown cells, so
+//!   the same closed mesh (the older crack rules' growth rounds run there too, from the
+//!   device's candidates);
 //! - inputs larger than one storage binding are cut into slabs of x-planes with a one-plane
 //!   halo, welded on the host by grid-edge id.
 //!
 //! ```no_run
-//! use p2v_core::{TokenSet, pipeline::{DecodeOptions, Stages}};
+//! use p2v_core::{DecodeOptions, Stages, TokenSet};
 //! use p2v_gpu::{Decoder, DeviceChoice};
 //! # fn main() -> p2v_core::Result<()> {
 //! let tokens = TokenSet::read("bunny.p2v".as_ref())?;
