@@ -276,9 +276,6 @@ mod tests {
         };
     }
 
-    /// A struct's size and its members' names and offsets.
-    type Layout = (usize, Vec<(String, usize)>);
-
     /// Every struct of `shared/structs.wgsl` has a `#[repr(C)]` mirror of the same size with
     /// the same members at the same offsets, or is one the host never reads or writes as a
     /// struct; naga computes the WGSL layouts.
