@@ -64,11 +64,15 @@ pub struct Args {
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     anyhow::ensure!((1..=256).contains(&args.jobs), "--jobs must be 1..=256, got {}", args.jobs);
     let encode = args.encode.options()?;
-    let listed = batch::plan(&args.input, &args.output, None)
-        .with_context(|| format!("cannot list the inputs of {}", args.input.display()))?
-        .len();
-    let items = batch::plan(&args.input, &args.output, args.shard)
+    let all = batch::plan(&args.input, &args.output, None)
         .with_context(|| format!("cannot list the inputs of {}", args.input.display()))?;
+    let listed = all.len();
+    let items: Vec<_> = all
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| args.shard.is_none_or(|s| s.holds(*i)))
+        .map(|(_, item)| item)
+        .collect();
     std::fs::create_dir_all(&args.output)
         .with_context(|| format!("cannot create {}", args.output.display()))?;
 
