@@ -22,9 +22,9 @@ fn every_shared_mesh_loads_and_the_watertight_ones_are_closed() {
 }
 
 /// Every file of the corpus (real files that exporters wrote, odd ones included) either loads
-/// and cleans or fails with an error; none panics the readers.
+/// and cleans or fails with a one-line error; none panics the readers.
 #[test]
-fn every_corpus_file_loads_or_fails_with_an_error() {
+fn every_corpus_file_loads_or_fails_with_a_one_line_error() {
     let mut names: Vec<String> = std::fs::read_dir(corpus_dir())
         .expect("corpus dir")
         .filter_map(|e| e.ok())
@@ -39,7 +39,10 @@ fn every_corpus_file_loads_or_fails_with_an_error() {
         let outcome = std::panic::catch_unwind(|| io::read_mesh(&path).and_then(|m| m.clean()));
         match outcome {
             Ok(Ok(_)) => loaded += 1,
-            Ok(Err(e)) => assert!(!e.to_string().is_empty(), "{name}: empty error"),
+            Ok(Err(e)) => {
+                let message = e.to_string();
+                assert!(!message.is_empty() && !message.contains('\n'), "{name}: {message:?}");
+            }
             Err(_) => panic!("{name}: the reader panicked"),
         }
     }

@@ -49,9 +49,9 @@ pub struct Shard {
 }
 
 impl Shard {
-    /// Whether the file at `position` of the sorted list belongs to this shard.
-    pub fn holds(&self, position: usize) -> bool {
-        position % self.count == self.index
+    /// The items of this shard: those at positions `index`, `index + count`, … of `items`.
+    pub fn select<T>(&self, items: Vec<T>) -> Vec<T> {
+        items.into_iter().skip(self.index).step_by(self.count).collect()
     }
 
     /// The name of this shard's failure report: `failures-K-of-N.jsonl`.
@@ -135,15 +135,10 @@ pub struct BatchOptions {
 
 /// The inputs of a folder (searched recursively for the mesh formats [`io`] reads, hidden
 /// entries skipped) or of a list file (one path a line, relative to the list's folder; blank
-/// lines and lines starting with `#` skipped), sorted and with their outputs under `out_dir`,
-/// restricted to `shard`.
-pub fn plan(input: &Path, out_dir: &Path, shard: Option<Shard>) -> Result<Vec<Item>> {
-    Ok(assign_outputs(list_inputs(input)?, out_dir)
-        .into_iter()
-        .enumerate()
-        .filter(|(i, _)| shard.is_none_or(|s| s.holds(*i)))
-        .map(|(_, item)| item)
-        .collect())
+/// lines and lines starting with `#` skipped), sorted, with their outputs under `out_dir`
+/// ([`Shard::select`] takes one shard of them).
+pub fn plan(input: &Path, out_dir: &Path) -> Result<Vec<Item>> {
+    Ok(assign_outputs(list_inputs(input)?, out_dir))
 }
 
 /// Encodes every item, `opts.jobs` at a time, and returns their outcomes in item order;
@@ -406,6 +401,11 @@ mod tests {
         for bad in ["8/8", "1/0", "x/2", "3", "-1/4"] {
             assert!(bad.parse::<Shard>().is_err(), "{bad}");
         }
+        let items: Vec<usize> = (0..10).collect();
+        assert_eq!(Shard { index: 2, count: 3 }.select(items.clone()), [2, 5, 8]);
+        let shards: Vec<Vec<usize>> =
+            (0..4).map(|index| Shard { index, count: 4 }.select(items.clone())).collect();
+        assert_eq!(shards.concat().len(), items.len(), "the shards partition the list");
     }
 
     #[test]

@@ -64,15 +64,13 @@ pub struct Args {
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     anyhow::ensure!((1..=256).contains(&args.jobs), "--jobs must be 1..=256, got {}", args.jobs);
     let encode = args.encode.options()?;
-    let all = batch::plan(&args.input, &args.output, None)
+    let all = batch::plan(&args.input, &args.output)
         .with_context(|| format!("cannot list the inputs of {}", args.input.display()))?;
     let listed = all.len();
-    let items: Vec<_> = all
-        .into_iter()
-        .enumerate()
-        .filter(|(i, _)| args.shard.is_none_or(|s| s.holds(*i)))
-        .map(|(_, item)| item)
-        .collect();
+    let items = match args.shard {
+        Some(shard) => shard.select(all),
+        None => all,
+    };
     std::fs::create_dir_all(&args.output)
         .with_context(|| format!("cannot create {}", args.output.display()))?;
 
