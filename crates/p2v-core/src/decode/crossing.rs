@@ -311,6 +311,30 @@ impl Planes for TokenGrid<'_> {
     fn covers(&self, cell: UVec3) -> bool {
         self.token(cell).is_some()
     }
+
+    /// As the trait's, with one lookup per voxel rather than per cell: a token spans several
+    /// cells around most vertices that it touches.
+    fn corner_planes(&self, v: UVec3, res: u32) -> [Option<CellPlane>; 8] {
+        let mut last: Option<Voxel> = None;
+        std::array::from_fn(|corner| {
+            let o = UVec3::from(CORNER_OFFSETS[corner].map(u32::from));
+            if v.cmplt(o).any() || (v - o).max_element() >= res {
+                return None;
+            }
+            let cell = v - o;
+            let voxel = match last {
+                Some(voxel) if voxel.contains(cell) => voxel,
+                _ => {
+                    let voxel = self.voxel(cell)?;
+                    last = Some(voxel);
+                    voxel
+                }
+            };
+            let plane = self.planes[voxel.token as usize].as_ref()?;
+            let center_value = self.cell_values[voxel.value_index(cell)];
+            Some(CellPlane { normal: plane.normal, center_value, moved: plane.moved })
+        })
+    }
 }
 
 /// The crossing cells of the tokens of `cells` and the cracks beside them ([`Crossing`]).

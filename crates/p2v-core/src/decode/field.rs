@@ -358,6 +358,19 @@ pub trait Planes: Sync {
     fn covers(&self, cell: UVec3) -> bool {
         self.plane(cell).is_some()
     }
+
+    /// The planes of the 8 cells that have grid vertex `v` as a corner, in [`CORNER_OFFSETS`]
+    /// order: cell `v - offset` has `v` as its corner of that index. `None` for cells off the
+    /// grid of resolution `res` or uncovered.
+    fn corner_planes(&self, v: UVec3, res: u32) -> [Option<CellPlane>; 8] {
+        std::array::from_fn(|corner| {
+            let o = UVec3::from(CORNER_OFFSETS[corner].map(u32::from));
+            if v.cmplt(o).any() || (v - o).max_element() >= res {
+                return None;
+            }
+            self.plane(v - o)
+        })
+    }
 }
 
 /// The planes of [`LiftedCells`], found through a [`CellIndex`].
@@ -457,12 +470,8 @@ pub fn vertex_value(
 ) -> Option<f32> {
     let h = grid.h() as f32;
     let mut mean = Mean::default();
-    for (corner, o) in CORNER_OFFSETS.iter().enumerate() {
-        let o = UVec3::from(o.map(u32::from));
-        if v.cmplt(o).any() || (v - o).max_element() >= grid.res() {
-            continue;
-        }
-        if let Some(plane) = planes.plane(v - o) {
+    for (corner, plane) in planes.corner_planes(v, grid.res()).iter().enumerate() {
+        if let Some(plane) = plane {
             mean.add(plane.corner_value(corner, h), plane.moved);
         }
     }

@@ -307,9 +307,16 @@ impl Regions {
 struct Touching {
     key: u64,
     value: f32,
-    /// Its up to 8 distinct regions, ascending, padded with `u32::MAX`.
-    regions: [u32; 8],
+    /// Its region set: an index into the sets [`touching_vertices`] returns.
+    set: u32,
 }
+
+/// Up to 8 distinct regions, ascending, padded with `u32::MAX`.
+type RegionSet = [u32; 8];
+
+/// What a cell is to the sweep of [`touching_vertices`]: covered, or the region it lies in
+/// (0 outside the grid).
+const COVERED: u32 = u32::MAX;
 
 /// The labels of the grid of `covered` (module docs): the fixes that make the field follow
 /// them and the cells to add. `value` gives the averaged field at a covered-cell vertex (as
@@ -323,34 +330,7 @@ pub fn label_fixes(
     let res = grid.res();
     let h = grid.h() as f32;
     let regions = Regions::new(covered);
-    // The touching vertices, column by column (`x`, then `y`, then `z`: ascending keys).
-    let touching: Vec<Touching> = (0..=res)
-        .into_par_iter()
-        .flat_map_iter(|x| {
-            let regions = &regions;
-            let value = &value;
-            (0..=res).flat_map(move |y| {
-                column_touching(covered, regions, x, y).into_iter().map(move |z| {
-                    let v = UVec3::new(x, y, z);
-                    let mut found = [u32::MAX; 8];
-                    for (slot, o) in found.iter_mut().zip(CORNER_OFFSETS.iter()) {
-                        let c = v.as_ivec3() - glam::IVec3::from(o.map(i32::from));
-                        *slot = regions.of(c).unwrap_or(u32::MAX);
-                    }
-                    found.sort_unstable();
-                    let mut distinct = [u32::MAX; 8];
-                    let mut n = 0;
-                    for r in found {
-                        if r != u32::MAX && (n == 0 || distinct[n - 1] != r) {
-                            distinct[n] = r;
-                            n += 1;
-                        }
-                    }
-                    Touching { key: pack(v), value: value(v).unwrap_or(0.0), regions: distinct }
-                })
-            })
-        })
-        .collect();
+    let (touching, sets) = touching_vertices(covered, &regions, &value);
     // Votes in key order: deterministic sums.
     let mut votes = vec![0.0f64; regions.runs.len() + 1];
     let clamp = VOTE_SATURATION * h;
@@ -359,7 +339,7 @@ pub fn label_fixes(
         if v.min_element() == 0 || v.max_element() == res {
             continue;
         }
-        for &r in t.regions.iter().take_while(|&&r| r != u32::MAX) {
+        for &r in sets[t.set as usize].iter().take_while(|&&r| r != u32::MAX) {
             votes[r as usize] += f64::from(t.value.clamp(-clamp, clamp));
         }
     }
@@ -372,7 +352,8 @@ pub fn label_fixes(
             if v.min_element() == 0 || v.max_element() == res {
                 return (false, false);
             }
-            let mut labels = t.regions.iter().take_while(|&&r| r != u32::MAX).map(|&r| inside(r));
+            let mut labels =
+                sets[t.set as usize].iter().take_while(|&&r| r != u32::MAX).map(|&r| inside(r));
             let first = labels.next().unwrap_or(t.value < 0.0);
             if labels.all(|l| l == first) { (first, false) } else { (t.value < 0.0, true) }
         })
@@ -433,60 +414,134 @@ pub fn label_fixes(
     }
 }
 
-/// The `z` of the vertices of column `(x, y)` that are corners of a covered cell and of an
-/// uncovered cell or the outside of the grid: the intersection of the two unions of vertex
-/// ranges that the 4 cell rows around the column give. Ascending.
-fn column_touching(covered: &CoveredRuns, regions: &Regions, x: u32, y: u32) -> Vec<u32> {
+/// The covered-cell vertices that touch an uncovered cell or the outside of the grid, in key
+/// order, with their values and region sets (indices into the second list).
+///
+/// Columns of vertices in parallel by `x` slab. Along a column `(x, y)` the 8 cells of vertex
+/// `z` are those of the 4 cell rows around it at `z - 1` and `z`; a sweep over the rows'
+/// segments (covered runs and uncovered runs with their regions) finds each vertex's cells
+/// without a search, and between two segment ends every vertex has the same cells, so the
+/// touching test and the region set are made once per stretch. Cost `O(r² + S + T)` for `S`
+/// segments and `T` touching vertices, plus `T` calls of `value`.
+fn touching_vertices(
+    covered: &CoveredRuns,
+    regions: &Regions,
+    value: &(impl Fn(UVec3) -> Option<f32> + Sync),
+) -> (Vec<Touching>, Vec<RegionSet>) {
     let res = covered.res;
-    let mut of_covered: Vec<[u32; 2]> = Vec::new();
-    let mut of_uncovered: Vec<[u32; 2]> = vec![[0, 0], [res, res]];
-    for (i, j) in [
+    let slabs: Vec<(Vec<Touching>, Vec<RegionSet>)> = (0..=res)
+        .into_par_iter()
+        .map(|x| {
+            let mut out = (Vec::new(), Vec::new());
+            let mut rows: [Vec<[u32; 3]>; 4] = Default::default();
+            for y in 0..=res {
+                column_touching(covered, regions, x, y, &mut rows, value, &mut out);
+            }
+            out
+        })
+        .collect();
+    let mut touching = Vec::with_capacity(slabs.iter().map(|s| s.0.len()).sum());
+    let mut sets = Vec::new();
+    for (slab, slab_sets) in slabs {
+        let offset = sets.len() as u32;
+        touching.extend(slab.into_iter().map(|t| Touching { set: t.set + offset, ..t }));
+        sets.extend(slab_sets);
+    }
+    (touching, sets)
+}
+
+/// [`touching_vertices`] of column `(x, y)`, appended to `out`; `rows` is scratch space.
+fn column_touching(
+    covered: &CoveredRuns,
+    regions: &Regions,
+    x: u32,
+    y: u32,
+    rows: &mut [Vec<[u32; 3]>; 4],
+    value: &impl Fn(UVec3) -> Option<f32>,
+    out: &mut (Vec<Touching>, Vec<RegionSet>),
+) {
+    let res = covered.res;
+    let around = [
         (x.wrapping_sub(1), y.wrapping_sub(1)),
         (x.wrapping_sub(1), y),
         (x, y.wrapping_sub(1)),
         (x, y),
-    ] {
-        if i >= res || j >= res {
-            of_uncovered.push([0, res]);
+    ];
+    let inside = |&(i, j): &(u32, u32)| i < res && j < res;
+    if !around.iter().filter(|r| inside(r)).any(|&(i, j)| !covered.row(i, j).is_empty()) {
+        return;
+    }
+    // Each row's segments `[a, b, what]`, ascending and tiling `0..res`.
+    for (segments, &(i, j)) in rows.iter_mut().zip(&around) {
+        segments.clear();
+        if !inside(&(i, j)) {
+            segments.push([0, res, 0]);
             continue;
         }
-        // A cell `[a, b)` of runs has the vertices `a..=b`.
-        of_covered.extend(covered.row(i, j).iter().map(|&[a, b]| [a, b]));
-        of_uncovered.extend(regions.row(i, j).1.iter().map(|&[a, b]| [a, b]));
-    }
-    if of_covered.is_empty() {
-        return Vec::new();
-    }
-    let a = merge_closed(of_covered);
-    let b = merge_closed(of_uncovered);
-    let mut out = Vec::new();
-    let (mut i, mut j) = (0, 0);
-    while i < a.len() && j < b.len() {
-        let lo = a[i][0].max(b[j][0]);
-        let hi = a[i][1].min(b[j][1]);
-        if lo <= hi {
-            out.extend(lo..=hi);
+        let (first, uncovered) = regions.row(i, j);
+        let mut covered = covered.row(i, j).iter().peekable();
+        for (n, &[a, b]) in uncovered.iter().enumerate() {
+            while let Some(&[c, d]) = covered.next_if(|run| run[0] < a) {
+                segments.push([c, d, COVERED]);
+            }
+            segments.push([a, b, regions.region[first + n]]);
         }
-        if a[i][1] <= b[j][1] {
-            i += 1;
-        } else {
-            j += 1;
+        segments.extend(covered.map(|&[c, d]| [c, d, COVERED]));
+    }
+    // The vertices where some row's segment begins, and the grid's last one.
+    let mut ends: Vec<u32> = rows.iter().flatten().map(|s| s[0]).chain([res]).collect();
+    ends.sort_unstable();
+    ends.dedup();
+    let mut cursor = [0usize; 4];
+    let (touching, sets) = out;
+    let mut emit = |cells: [u32; 8], zs: std::ops::Range<u32>| {
+        if !cells.contains(&COVERED) || cells.iter().all(|&c| c == COVERED) {
+            return;
+        }
+        let mut set = cells.map(|c| if c == COVERED { u32::MAX } else { c });
+        set.sort_unstable();
+        let mut n = 0;
+        for k in 0..8 {
+            if set[k] != u32::MAX && (n == 0 || set[n - 1] != set[k]) {
+                set[n] = set[k];
+                n += 1;
+            }
+        }
+        set[n..].fill(u32::MAX);
+        if sets.last() != Some(&set) {
+            sets.push(set);
+        }
+        let index = sets.len() as u32 - 1;
+        for z in zs {
+            let v = UVec3::new(x, y, z);
+            touching.push(Touching { key: pack(v), value: value(v).unwrap_or(0.0), set: index });
+        }
+    };
+    for (e, &z) in ends.iter().enumerate() {
+        // Vertex `z`: cells `z - 1` (the outside for 0) and `z` (the outside for `res`).
+        let mut cells = [0u32; 8];
+        for (r, segments) in rows.iter().enumerate() {
+            let below = if z == 0 { 0 } else { segments[cursor[r]][2] };
+            while cursor[r] < segments.len() && segments[cursor[r]][1] <= z {
+                cursor[r] += 1;
+            }
+            let above = segments.get(cursor[r]).map_or(0, |s| s[2]);
+            cells[2 * r] = below;
+            cells[2 * r + 1] = above;
+        }
+        emit(cells, z..z + 1);
+        // The vertices up to the next end: both cells of each row in the row's segment at `z`.
+        if let Some(&next) = ends.get(e + 1) {
+            if next > z + 1 {
+                let mut cells = [0u32; 8];
+                for (r, segments) in rows.iter().enumerate() {
+                    cells[2 * r] = segments[cursor[r]][2];
+                    cells[2 * r + 1] = segments[cursor[r]][2];
+                }
+                emit(cells, z + 1..next);
+            }
         }
     }
-    out
-}
-
-/// The union of the closed integer ranges `ranges`, as disjoint ascending closed ranges.
-fn merge_closed(mut ranges: Vec<[u32; 2]>) -> Vec<[u32; 2]> {
-    ranges.sort_unstable();
-    let mut out: Vec<[u32; 2]> = Vec::with_capacity(ranges.len());
-    for r in ranges {
-        match out.last_mut() {
-            Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
-            _ => out.push(r),
-        }
-    }
-    out
 }
 
 #[cfg(test)]
@@ -519,6 +574,46 @@ mod tests {
         for i in 0..res * res * res {
             let c = UVec3::new(i / (res * res), i / res % res, i % res);
             assert_eq!(a.covers(c), keys.binary_search(&pack(c)).is_ok(), "{c}");
+        }
+    }
+
+    #[test]
+    fn the_sweep_finds_the_touching_vertices_and_regions_a_per_vertex_search_finds() {
+        let mut rng = Pcg64::seed_from_u64(11);
+        for case in 0..60 {
+            let res = rng.random_range(1..10u32);
+            let density = rng.random_range(0.05..0.95);
+            let keys: Vec<u64> = (0..res.pow(3))
+                .map(|i| UVec3::new(i / (res * res), i / res % res, i % res))
+                .filter(|_| rng.random_bool(density))
+                .map(pack)
+                .collect();
+            let runs = CoveredRuns::from_cells(res, &keys);
+            let regions = Regions::new(&runs);
+            let value = |v: UVec3| Some((v.x * 100 + v.y * 10 + v.z) as f32);
+            let (touching, sets) = touching_vertices(&runs, &regions, &value);
+            let mut expected = Vec::new();
+            for i in 0..(res + 1).pow(3) {
+                let v = UVec3::new(i / (res + 1).pow(2), i / (res + 1) % (res + 1), i % (res + 1));
+                let cells = CORNER_OFFSETS.map(|o| {
+                    regions.of(v.as_ivec3() - glam::IVec3::from(o.map(i32::from)))
+                });
+                if cells.iter().all(Option::is_some) || cells.iter().all(Option::is_none) {
+                    continue;
+                }
+                let mut set: Vec<u32> = cells.iter().flatten().copied().collect();
+                set.sort_unstable();
+                set.dedup();
+                expected.push((pack(v), value(v).unwrap(), set));
+            }
+            let found: Vec<(u64, f32, Vec<u32>)> = touching
+                .iter()
+                .map(|t| {
+                    let set = sets[t.set as usize].iter().copied().filter(|&r| r != u32::MAX);
+                    (t.key, t.value, set.collect())
+                })
+                .collect();
+            assert_eq!(found, expected, "case {case}, res {res}");
         }
     }
 

@@ -4,6 +4,7 @@
 use std::io::{BufRead, Write};
 
 use glam::Vec3;
+use rayon::prelude::*;
 use ply_rs_bw::parser::{Parser, Reader};
 use ply_rs_bw::ply::{
     ElementDef, Encoding, KeyMap, PropertyAccess, PropertyAccessResult, PropertyType, ScalarType,
@@ -306,18 +307,22 @@ pub(super) fn write(mesh: &TriMesh, w: &mut dyn Write) -> std::io::Result<()> {
         mesh.positions.len(),
         mesh.triangles.len()
     )?;
-    for p in &mesh.positions {
-        for x in p.to_array() {
-            w.write_all(&x.to_le_bytes())?;
+    // Encoded in memory and written at once: millions of small writes through `dyn Write`
+    // cost more than the encoding itself.
+    let mut body = vec![0u8; 12 * mesh.positions.len() + 13 * mesh.triangles.len()];
+    let (vertices, faces) = body.split_at_mut(12 * mesh.positions.len());
+    vertices.par_chunks_mut(12).zip(&mesh.positions).for_each(|(out, p)| {
+        for (o, x) in out.chunks_exact_mut(4).zip(p.to_array()) {
+            o.copy_from_slice(&x.to_le_bytes());
         }
-    }
-    for t in &mesh.triangles {
-        w.write_all(&[3])?;
-        for i in t {
-            w.write_all(&i.to_le_bytes())?;
+    });
+    faces.par_chunks_mut(13).zip(&mesh.triangles).for_each(|(out, t)| {
+        out[0] = 3;
+        for (o, i) in out[1..].chunks_exact_mut(4).zip(t) {
+            o.copy_from_slice(&i.to_le_bytes());
         }
-    }
-    Ok(())
+    });
+    w.write_all(&body)
 }
 
 #[cfg(test)]
