@@ -182,3 +182,44 @@ fn a_rotated_holed_plate_one_to_three_voxels_thick_decodes_closed() {
     }
     assert!(failures.is_empty(), "{failures:#?}");
 }
+
+/// An outward box `[lo, hi]` turned by `rotation` about the origin, as 12 triangles appended
+/// to `mesh`.
+fn push_box(mesh: &mut TriMesh, lo: Vec3, hi: Vec3, rotation: Quat) {
+    let first = mesh.positions.len() as u32;
+    for i in 0..8 {
+        let pick = |bit: u32, a: f32, b: f32| if i & bit == 0 { a } else { b };
+        let p = Vec3::new(pick(1, lo.x, hi.x), pick(2, lo.y, hi.y), pick(4, lo.z, hi.z));
+        mesh.positions.push(rotation * p);
+    }
+    let quads =
+        [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+    for q in quads.map(|q| q.map(|i| i + first)) {
+        mesh.triangles.push([q[0], q[1], q[2]]);
+        mesh.triangles.push([q[0], q[2], q[3]]);
+    }
+}
+
+#[test]
+fn overlapping_and_nested_bodies_decode_as_their_union() {
+    const RES: u32 = 64;
+    let rotation = Quat::from_axis_angle(Vec3::new(1.0, 2.0, 0.5).normalize(), 0.4);
+    let mut mesh = TriMesh { positions: Vec::new(), triangles: Vec::new() };
+    // Two unit boxes overlapping in a half-unit cube, and a small box inside the first.
+    push_box(&mut mesh, Vec3::ZERO, Vec3::ONE, rotation);
+    push_box(&mut mesh, Vec3::splat(0.5), Vec3::splat(1.5), rotation);
+    push_box(&mut mesh, Vec3::splat(0.1), Vec3::splat(0.3), rotation);
+    assert_eq!(open_edges(&mesh.topology()), (0, 0, 0), "three closed boxes");
+    let union_volume = 2.0 - 0.125;
+    let opts = EncodeOptions { preset: Preset::Pivot { res: RES }, ..EncodeOptions::default() };
+    let encoded = encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode");
+    assert!(encoded.pivot_stats.internal_dropped > 0, "the inner walls are dropped");
+    let decoded = decode_with(&encoded.tokens, &DecodeOptions::default(), &mut Stages::default())
+        .expect("decode");
+    let topology = decoded.mesh.topology();
+    assert_eq!(open_edges(&topology), (0, 0, 0));
+    // One sphere-like surface: no inner walls, no inner box.
+    assert_eq!((topology.components, topology.euler), (1, 2), "{topology:?}");
+    let volume = decoded.mesh.signed_volume();
+    assert!((volume / union_volume - 1.0).abs() < 0.03, "volume {volume} vs {union_volume}");
+}

@@ -595,9 +595,8 @@ mod tests {
             let mut expected = Vec::new();
             for i in 0..(res + 1).pow(3) {
                 let v = UVec3::new(i / (res + 1).pow(2), i / (res + 1) % (res + 1), i % (res + 1));
-                let cells = CORNER_OFFSETS.map(|o| {
-                    regions.of(v.as_ivec3() - glam::IVec3::from(o.map(i32::from)))
-                });
+                let cells = CORNER_OFFSETS
+                    .map(|o| regions.of(v.as_ivec3() - glam::IVec3::from(o.map(i32::from))));
                 if cells.iter().all(Option::is_some) || cells.iter().all(Option::is_none) {
                     continue;
                 }

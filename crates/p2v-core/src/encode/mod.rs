@@ -16,6 +16,7 @@
 //! Cost: about linear in the triangles and the active voxels; [`crate::limits`] estimates the
 //! memory before the work starts.
 
+pub mod overlap;
 pub mod pivot;
 pub mod policy;
 pub mod pyramid;
@@ -261,10 +262,7 @@ pub fn encode_with(
     };
     let mut pivot_stats = PivotStats::default();
     for p in &pivots {
-        pivot_stats.moved_outside += p.stats.moved_outside;
-        pivot_stats.moved_off_center += p.stats.moved_off_center;
-        pivot_stats.signs_checked += p.stats.signs_checked;
-        pivot_stats.signs_flipped += p.stats.signs_flipped;
+        pivot_stats += p.stats;
     }
     let active_voxels = pivots.iter().map(Pivots::len).collect();
     let pyramid = block_map.is_some();

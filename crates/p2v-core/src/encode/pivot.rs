@@ -23,12 +23,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use smallvec::SmallVec;
 
+use crate::encode::overlap::Overlaps;
 use crate::encode::sign::Pseudonormals;
 use crate::error::{Error, Result};
 use crate::format::PivotRecord;
 pub use crate::format::{PlaneRule, SignMode};
 use crate::geom::active::ActiveVoxels;
-use crate::geom::closest::PreparedTriangles;
+use crate::geom::closest::{Hit, PreparedTriangles};
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
 use crate::geom::winding::WindingTree;
@@ -102,6 +103,26 @@ pub struct PivotStats {
     pub signs_checked: usize,
     /// Of those, signs the winding number flipped (the pseudonormal was wrong).
     pub signs_flipped: usize,
+    /// Tokens dropped because their surface lies inside another part of the mesh, or has no
+    /// volume on either side ([`crate::encode::overlap`]).
+    pub internal_dropped: usize,
+}
+
+impl std::ops::AddAssign for PivotStats {
+    fn add_assign(&mut self, other: PivotStats) {
+        let PivotStats {
+            moved_outside,
+            moved_off_center,
+            signs_checked,
+            signs_flipped,
+            internal_dropped,
+        } = other;
+        self.moved_outside += moved_outside;
+        self.moved_off_center += moved_off_center;
+        self.signs_checked += signs_checked;
+        self.signs_flipped += signs_flipped;
+        self.internal_dropped += internal_dropped;
+    }
 }
 
 /// The pivot tokens of one grid, in voxel-key order.
@@ -122,9 +143,15 @@ pub struct Pivots {
 impl Pivots {
     /// Keeps the pivots whose voxel `keep` accepts, in order.
     pub fn retain(&mut self, keep: impl Fn(glam::UVec3) -> bool) {
+        let keep: Vec<bool> = self.keys.iter().map(|&k| keep(unpack(k))).collect();
+        self.retain_where(&keep);
+    }
+
+    /// Keeps the pivots `i` with `keep[i]`, in order.
+    fn retain_where(&mut self, keep: &[bool]) {
         let mut k = 0;
         for i in 0..self.keys.len() {
-            if keep(unpack(self.keys[i])) {
+            if keep[i] {
                 self.keys[k] = self.keys[i];
                 self.points[k] = self.points[i];
                 self.signs[k] = self.signs[i];
@@ -166,15 +193,21 @@ pub struct MeshQueries<'a> {
     mesh: &'a TriMesh,
     tris: PreparedTriangles,
     winding: std::sync::OnceLock<WindingTree>,
+    overlaps: Option<Overlaps>,
 }
 
 impl<'a> MeshQueries<'a> {
     /// The queries of `mesh` (normalized frame); the winding tree waits for its first use.
     pub fn new(mesh: &'a TriMesh) -> Self {
+        let (lo, hi) = mesh.bounds();
+        // Boxes grown by rounding only: a closest point on a face that another part's box
+        // touches must count as in that box.
+        let margin = OVERLAP_MARGIN * (hi - lo).length();
         MeshQueries {
             mesh,
             tris: PreparedTriangles::new(mesh),
             winding: std::sync::OnceLock::new(),
+            overlaps: Overlaps::find(mesh, margin),
         }
     }
 
@@ -188,6 +221,10 @@ impl<'a> MeshQueries<'a> {
     }
 }
 
+/// The growth of the parts' boxes in [`Overlaps::find`], as a fraction of the mesh's
+/// diagonal: a few `f32` roundings of the closest-point computation.
+const OVERLAP_MARGIN: f32 = 1e-5;
+
 /// [`compute_pivots`] with the mesh's queries built by the caller.
 pub(crate) fn compute_pivots_with(
     queries: &MeshQueries<'_>,
@@ -199,7 +236,7 @@ pub(crate) fn compute_pivots_with(
     let grid = active.grid;
     let tris = &queries.tris;
     let winding = (opts.sign == SignMode::Winding).then(|| queries.winding());
-    let results: Vec<(Vec3, i8, u8)> = (0..active.len())
+    let results: Vec<((Vec3, i8, u8), Hit)> = (0..active.len())
         .into_par_iter()
         .map(|v| {
             let hit = active.closest_hit(tris, v);
@@ -215,12 +252,14 @@ pub(crate) fn compute_pivots_with(
                 None => normals.sign(c, &hit),
             };
             let closest = pivot_of(active, normals, &hit, v, s, opts);
-            match opts.plane {
+            let token = match opts.plane {
                 PlaneRule::Closest => closest,
                 PlaneRule::PatchFit => fitted_pivot(mesh, active, v, s, opts).unwrap_or(closest),
-            }
+            };
+            (token, hit)
         })
         .collect();
+    let (results, hits): (Vec<_>, Vec<_>) = results.into_iter().unzip();
     let mut pivots = Pivots {
         grid,
         keys: active.keys.clone(),
@@ -231,6 +270,28 @@ pub(crate) fn compute_pivots_with(
     let mut moved: Vec<u8> = results.iter().map(|r| r.2).collect();
     if winding.is_none() {
         repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
+    }
+    // Closed inputs only: across an open sheet the winding number is about ±1/2 on both
+    // sides, and a test of both sides would drop it (measured at pivot-256 on the shared open
+    // meshes: cycloidal's decode lost 99 % of its triangles, p2s 3.2e-3 → 42e-3).
+    let overlaps = queries.overlaps.as_ref().filter(|_| winding.is_none());
+    if let Some(overlaps) = overlaps {
+        let h = grid.h() as f32;
+        let keep: Vec<bool> = hits
+            .par_iter()
+            .zip(&active.keys)
+            .map(|(hit, &key)| {
+                let lo = grid.vertex_pos(unpack(key)).as_vec3();
+                let tree = queries.winding();
+                !(hit.triangle != u32::MAX
+                    && overlaps.is_internal(tree, hit.triangle, hit.point, lo, h))
+            })
+            .collect();
+        pivots.stats.internal_dropped = keep.iter().filter(|&&k| !k).count();
+        if pivots.stats.internal_dropped > 0 {
+            pivots.retain_where(&keep);
+            moved = moved.iter().zip(&keep).filter(|e| *e.1).map(|e| *e.0).collect();
+        }
     }
     for &m in &moved {
         pivots.stats.moved_outside += usize::from(m & MOVED_OUTSIDE != 0);

@@ -4,11 +4,11 @@
 use std::io::{BufRead, Write};
 
 use glam::Vec3;
-use rayon::prelude::*;
 use ply_rs_bw::parser::{Parser, Reader};
 use ply_rs_bw::ply::{
     ElementDef, Encoding, KeyMap, PropertyAccess, PropertyAccessResult, PropertyType, ScalarType,
 };
+use rayon::prelude::*;
 
 use super::{finish, malformed, malformed_by, push_fan, push_strip, unsupported};
 use crate::error::Result;
