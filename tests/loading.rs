@@ -1,6 +1,8 @@
 //! Every shared mesh loads, or fails with a clear error.
 
-use p2v_core::io;
+use std::collections::BTreeMap;
+
+use p2v_core::{ErrorKind, io};
 use p2v_tests::{WATERTIGHT, corpus_dir, meshes_dir};
 
 #[test]
@@ -21,30 +23,91 @@ fn every_shared_mesh_loads_and_the_watertight_ones_are_closed() {
     }
 }
 
-/// Every file of the corpus (real files that exporters wrote, odd ones included) either loads
-/// and cleans or fails with a one-line error; none panics the readers.
+/// One row of the corpus MANIFEST: what trimesh reads in the file.
+enum Row {
+    /// Triangles as loaded, and whether the welded mesh is closed.
+    Mesh { triangles: usize, closed: bool },
+    /// The file holds no triangles.
+    NoFaces,
+}
+
+/// The rows of `tests/data/corpus/MANIFEST.md`, by file name.
+fn manifest() -> BTreeMap<String, Row> {
+    let text = std::fs::read_to_string(corpus_dir().join("MANIFEST.md")).expect("MANIFEST.md");
+    let mut rows = BTreeMap::new();
+    for line in text.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| file")) {
+        let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+        let row = match cells[3] {
+            "no faces" => Row::NoFaces,
+            n => Row::Mesh {
+                triangles: n.parse().unwrap_or_else(|_| panic!("triangles in {line}")),
+                closed: cells[4] == "yes",
+            },
+        };
+        rows.insert(cells[1].to_string(), row);
+    }
+    rows
+}
+
+/// Why each file of the corpus without faces holds none, as its error must say: nothing at all,
+/// vertices only, or lines (and points) only.
+const NO_FACES: [(&str, &str); 20] = [
+    ("empty.obj", "(empty)"),
+    ("empty.ply", "(empty)"),
+    ("empty.stl", "(empty)"),
+    ("empty_nodes.glb", "(empty)"),
+    ("face_in_group_name.obj", "(points only)"),
+    ("obj_empty.obj", "(empty)"),
+    ("obj_points.obj", "(points only)"),
+    ("obj_wireframe.obj", "(lines only)"),
+    ("ply_empty_ascii.ply", "(empty)"),
+    ("ply_empty_bin.ply", "(empty)"),
+    ("ply_empty_header.ply", "(empty)"),
+    ("ply_points_ascii.ply", "(points only)"),
+    ("ply_points_bin.ply", "(points only)"),
+    ("points_ascii.ply", "(points only)"),
+    ("points_ascii_with_lists.ply", "(points only)"),
+    ("points_bin.ply", "(points only)"),
+    ("points_emptyascii.ply", "(points only)"),
+    ("points_emptyface.ply", "(points only)"),
+    ("stl_empty_ascii.stl", "(empty)"),
+    ("stl_empty_bin.stl", "(empty)"),
+];
+
+/// Every file of the corpus (real files that exporters wrote, odd ones included) loads with
+/// the triangles its MANIFEST row counts, or, where the row says it has no faces, fails with a
+/// one-line error that says why (empty, points only, lines only); none panics the readers.
 #[test]
-fn every_corpus_file_loads_or_fails_with_a_one_line_error() {
-    let mut names: Vec<String> = std::fs::read_dir(corpus_dir())
-        .expect("corpus dir")
-        .filter_map(|e| e.ok())
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n != "MANIFEST.md" && n != "LICENSE")
-        .collect();
-    names.sort();
-    assert_eq!(names.len(), 99, "expected the corpus's 99 files, found {}", names.len());
+fn every_corpus_file_loads_as_its_manifest_says() {
+    let rows = manifest();
+    assert_eq!(rows.len(), 99, "expected the corpus's 99 MANIFEST rows, found {}", rows.len());
     let mut loaded = 0;
-    for name in &names {
+    for (name, row) in &rows {
         let path = corpus_dir().join(name);
-        let outcome = std::panic::catch_unwind(|| io::read_mesh(&path).and_then(|m| m.clean()));
-        match outcome {
-            Ok(Ok(_)) => loaded += 1,
-            Ok(Err(e)) => {
-                let message = e.to_string();
-                assert!(!message.is_empty() && !message.contains('\n'), "{name}: {message:?}");
+        let outcome = std::panic::catch_unwind(|| {
+            io::read_mesh(&path).and_then(|raw| Ok((raw.triangles.len(), raw.clean()?)))
+        });
+        let Ok(outcome) = outcome else { panic!("{name}: the reader panicked") };
+        match (row, outcome) {
+            (Row::Mesh { triangles, .. }, Ok((read, _))) => {
+                assert_eq!(read, *triangles, "{name}: triangles read");
+                loaded += 1;
             }
-            Err(_) => panic!("{name}: the reader panicked"),
+            (Row::Mesh { .. }, Err(e)) => panic!("{name}: has faces but fails: {e}"),
+            (Row::NoFaces, Ok(_)) => panic!("{name}: has no faces but loads"),
+            (Row::NoFaces, Err(e)) => {
+                let message = e.to_string();
+                assert!(!message.contains('\n'), "{name}: one line: {message:?}");
+                let why = NO_FACES.iter().find(|(n, _)| n == name).map(|(_, why)| *why);
+                let why = why.unwrap_or_else(|| panic!("{name}: not in NO_FACES"));
+                assert!(message.contains("no faces") && message.contains(why), "{name}: {message}");
+                assert!(
+                    matches!(e.kind(), ErrorKind::InvalidMesh | ErrorKind::Unsupported),
+                    "{name}: {:?}",
+                    e.kind()
+                );
+            }
         }
     }
-    println!("{loaded} of {} corpus files load", names.len());
+    assert_eq!(loaded, 79, "files with faces that load");
 }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use p2v_core::{TokenSet, io};
 
-use super::report_mesh;
+use super::{print_warnings, report_mesh};
 use crate::Global;
 use crate::report::Report;
 
@@ -25,9 +25,12 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
 }
 
 fn mesh_info(path: &Path) -> anyhow::Result<Report> {
-    let raw = io::read_mesh(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let (raw, read) = io::read_mesh_with_report(path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    print_warnings(path, &read);
     let mut report = Report::default();
     report.set("file", path.display().to_string());
+    report.set("read", &read);
     report_mesh(&mut report, "as_loaded", &raw);
     let (clean, clean_report) =
         raw.clean().with_context(|| format!("cannot use {}", path.display()))?;

@@ -312,15 +312,24 @@ impl MetricArgs {
     }
 }
 
-/// Reads and cleans the mesh at `path`.
+/// Reads and cleans the mesh at `path`; what the reader tolerated is printed on stderr, one
+/// `warning:` line each (also with `--quiet`: the input is not quite what it claims to be).
 pub fn load_mesh(path: &Path, stages: &mut Stages<'_>) -> anyhow::Result<(TriMesh, CleanReport)> {
-    let raw = stages
-        .run("read", || io::read_mesh(path))
+    let (raw, read) = stages
+        .run("read", || io::read_mesh_with_report(path))
         .with_context(|| format!("cannot read {}", path.display()))?;
+    print_warnings(path, &read);
     let cleaned = stages
         .run("clean", || raw.clean())
         .with_context(|| format!("cannot use {}", path.display()))?;
     Ok(cleaned)
+}
+
+/// Prints each warning of `read` as one `warning: path: ...` line on stderr.
+pub fn print_warnings(path: &Path, read: &io::ReadReport) {
+    for warning in &read.warnings {
+        eprintln!("warning: {}: {warning}", path.display());
+    }
 }
 
 /// Fails unless `path` has an extension the mesh writer supports, before any work is done.

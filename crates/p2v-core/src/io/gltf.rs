@@ -18,7 +18,7 @@ use ::gltf::scene::Transform;
 use ::gltf::{Accessor, Document, Gltf, Node, Primitive, Semantic};
 use glam::{DMat4, DQuat, DVec3, DVec4, Vec3};
 
-use super::{finish, malformed, malformed_by, push_fan, push_strip, unsupported};
+use super::{ReadReport, finish, malformed, malformed_by, push_fan, push_strip, unsupported};
 use crate::error::{Error, ErrorKind, Result};
 use crate::geom::mesh::TriMesh;
 
@@ -42,10 +42,20 @@ struct Geometry {
 /// `base`; without one, only embedded buffers can be read. Triangle lists, strips and fans of
 /// the default scene (else the first scene, else every root node) are merged, each instance
 /// transformed by its node's world matrix; mirroring transforms keep triangles outward.
-pub(super) fn read(bytes: &[u8], base: Option<&Path>, label: &str) -> Result<TriMesh> {
+pub(super) fn read(
+    bytes: &[u8],
+    base: Option<&Path>,
+    label: &str,
+    report: &mut ReadReport,
+) -> Result<TriMesh> {
     check_glb_length(bytes, label)?;
-    let Gltf { document, blob } = Gltf::from_slice_without_validation(bytes)
-        .map_err(|e| malformed_by(label, "not a valid glTF file", e))?;
+    let Gltf { document, blob } = Gltf::from_slice_without_validation(bytes).map_err(|e| {
+        if is_gltf_1(bytes) {
+            unsupported(label, "glTF 1.0 is not supported (only glTF 2.0); convert the file to 2.0")
+        } else {
+            malformed_by(label, "not a valid glTF file", e)
+        }
+    })?;
     let mut root = document.into_json();
     let required = |name: &str| root.extensions_required.iter().any(|e| e == name);
     if let Some(ext) = COMPRESSION.into_iter().chain([INSTANCING]).find(|&e| required(e)) {
@@ -97,9 +107,23 @@ pub(super) fn read(bytes: &[u8], base: Option<&Path>, label: &str) -> Result<Tri
         stack.extend(children.into_iter().rev().map(|c| (c, world)));
     }
     if geometry.triangles.is_empty() && geometry.other_primitives > 0 {
-        return Err(unsupported(label, "glTF scene has only point and line primitives"));
+        return Err(unsupported(
+            label,
+            "no faces: the glTF scene has only point and line primitives (points or lines only)",
+        ));
     }
-    finish(geometry.positions, geometry.triangles, label)
+    finish(geometry.positions, geometry.triangles, label, report)
+}
+
+/// Whether `bytes` are glTF 1.0: a GLB of container version 1, or JSON whose `asset.version`
+/// starts with 1 or whose `meshes` are an object keyed by id (1.0's layout; 2.0 has arrays).
+fn is_gltf_1(bytes: &[u8]) -> bool {
+    if bytes.starts_with(b"glTF") {
+        return bytes.get(4..8) == Some(&1u32.to_le_bytes()[..]);
+    }
+    let Ok(json) = serde_json::from_slice::<serde_json::Value>(bytes) else { return false };
+    let version = json.pointer("/asset/version").and_then(|v| v.as_str());
+    version.is_some_and(|v| v.starts_with('1')) || json.get("meshes").is_some_and(|m| m.is_object())
 }
 
 /// Rejects a GLB header whose declared length is below the header's own 12 bytes, which the
@@ -643,6 +667,23 @@ mod tests {
         let cycle = edited_cube(|root| root.nodes[0].children = Some(vec![json::Index::new(0)]));
         let e = read_no_panic(&cycle, MeshFormat::Glb).expect_err("cycle");
         assert_eq!(e.kind(), ErrorKind::MeshFormat);
+    }
+
+    #[test]
+    fn gltf_1_is_refused_with_its_version() {
+        let json = br#"{"asset":{"version":"1.0"},"meshes":{"m":{"primitives":[]}}}"#;
+        let mut glb = b"glTF".to_vec();
+        glb.extend_from_slice(&1u32.to_le_bytes());
+        glb.extend_from_slice(&40u32.to_le_bytes());
+        glb.extend_from_slice(&20u32.to_le_bytes());
+        glb.extend_from_slice(&0u32.to_le_bytes());
+        glb.extend_from_slice(b"{\"asset\":{}}        ");
+        for (bytes, format) in [(&json[..], MeshFormat::Gltf), (&glb[..], MeshFormat::Glb)] {
+            let e = read_no_panic(bytes, format).expect_err("glTF 1.0");
+            assert_eq!(e.kind(), ErrorKind::Unsupported, "{e}");
+            assert!(e.to_string().contains("glTF 1.0 is not supported"), "{e}");
+            assert!(!e.to_string().contains('\n'), "{e}");
+        }
     }
 
     #[test]

@@ -17,6 +17,7 @@ mod obj;
 mod ply;
 mod stl;
 
+use std::borrow::Cow;
 use std::fmt;
 use std::io::{BufWriter, Write};
 use std::path::Path;
@@ -87,12 +88,34 @@ impl fmt::Display for MeshFormat {
     }
 }
 
+/// What a reader tolerated in a file that it still read. Best value of every field: 0 / empty.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ReadReport {
+    /// Triangles dropped because a corner has a NaN or infinite coordinate.
+    pub non_finite_triangles: usize,
+    /// One line each: what was skipped or assumed, and where (line or byte), for people.
+    pub warnings: Vec<String>,
+}
+
+impl ReadReport {
+    fn warn(&mut self, warning: impl Into<String>) {
+        self.warnings.push(warning.into());
+    }
+}
+
 /// Reads the mesh file at `path`, its format chosen by extension (see [`MeshFormat::from_path`]).
 ///
 /// The mesh is validated ([`TriMesh::new`]) but not cleaned. Positions are in the file's frame
 /// and units; glTF node transforms are applied. A `.gltf` file's external buffers are resolved
-/// relative to the file's directory.
+/// relative to the file's directory. What the reader tolerated is dropped here; see
+/// [`read_mesh_with_report`].
 pub fn read_mesh(path: &Path) -> Result<TriMesh> {
+    read_mesh_with_report(path).map(|(mesh, _)| mesh)
+}
+
+/// [`read_mesh`], with what the reader tolerated (skipped header lines, missing material
+/// files, faces with non-finite corners, ...).
+pub fn read_mesh_with_report(path: &Path) -> Result<(TriMesh, ReadReport)> {
     let format = MeshFormat::from_path(path)?;
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let label = path.display().to_string();
@@ -105,6 +128,14 @@ pub fn read_mesh(path: &Path) -> Result<TriMesh> {
 /// buffers: external buffer files need [`read_mesh`] and fail here with
 /// [`ErrorKind::Unsupported`].
 pub fn read_mesh_bytes(bytes: &[u8], format: MeshFormat) -> Result<TriMesh> {
+    read_mesh_bytes_with_report(bytes, format).map(|(mesh, _)| mesh)
+}
+
+/// [`read_mesh_bytes`], with what the reader tolerated ([`read_mesh_with_report`]).
+pub fn read_mesh_bytes_with_report(
+    bytes: &[u8],
+    format: MeshFormat,
+) -> Result<(TriMesh, ReadReport)> {
     read_labeled(bytes, format, &format!("in-memory {format} data"), None)
 }
 
@@ -114,16 +145,63 @@ fn read_labeled(
     format: MeshFormat,
     label: &str,
     base: Option<&Path>,
-) -> Result<TriMesh> {
+) -> Result<(TriMesh, ReadReport)> {
     if bytes.is_empty() {
-        return Err(Error::new(ErrorKind::MeshFormat, format!("{label}: empty {format} file")));
+        return Err(Error::new(
+            ErrorKind::MeshFormat,
+            format!("{label}: empty {format} file (no faces)"),
+        ));
     }
-    match format {
-        MeshFormat::Obj => obj::read(bytes, label),
-        MeshFormat::Gltf | MeshFormat::Glb => gltf::read(bytes, base, label),
-        MeshFormat::Stl => stl::read(bytes, label),
-        MeshFormat::Ply => ply::read(bytes, label),
+    let mut report = ReadReport::default();
+    let mesh = match format {
+        MeshFormat::Obj => obj::read(bytes, label, base, &mut report),
+        MeshFormat::Gltf | MeshFormat::Glb => gltf::read(bytes, base, label, &mut report),
+        MeshFormat::Stl => stl::read(bytes, label, &mut report),
+        MeshFormat::Ply => ply::read(bytes, label, &mut report),
+    }?;
+    Ok((mesh, report))
+}
+
+/// `bytes` as UTF-8 text with `\n` line ends: a UTF-8 byte-order mark is dropped, UTF-16 with
+/// a byte-order mark (either endianness) is decoded, and CRLF and bare CR line ends become LF.
+/// Bytes that are not valid UTF-8 stay as they are, for the parser to reject where they are.
+fn normalize_text<'a>(bytes: &'a [u8], label: &str) -> Result<Cow<'a, [u8]>> {
+    let utf16 = match bytes {
+        [0xff, 0xfe, rest @ ..] => Some((rest, u16::from_le_bytes as fn([u8; 2]) -> u16)),
+        [0xfe, 0xff, rest @ ..] => Some((rest, u16::from_be_bytes as fn([u8; 2]) -> u16)),
+        _ => None,
+    };
+    let text: Cow<'a, [u8]> = match utf16 {
+        Some((rest, unit)) => {
+            if rest.len() % 2 != 0 {
+                return Err(malformed(label, "UTF-16 text has an odd number of bytes"));
+            }
+            let units = rest.chunks_exact(2).map(|c| unit([c[0], c[1]]));
+            let decoded: String = char::decode_utf16(units)
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|e| malformed(label, format!("UTF-16 text is invalid: {e}")))?;
+            Cow::Owned(decoded.into_bytes())
+        }
+        None => Cow::Borrowed(bytes.strip_prefix(b"\xef\xbb\xbf").unwrap_or(bytes)),
+    };
+    if !text.contains(&b'\r') {
+        return Ok(text);
     }
+    let mut out = Vec::with_capacity(text.len());
+    let mut i = 0;
+    while i < text.len() {
+        match text[i] {
+            b'\r' => {
+                out.push(b'\n');
+                if text.get(i + 1) == Some(&b'\n') {
+                    i += 1;
+                }
+            }
+            b => out.push(b),
+        }
+        i += 1;
+    }
+    Ok(Cow::Owned(out))
 }
 
 /// Writes `mesh` to `path` in the format of its extension: `.obj` (text), `.ply` (binary
@@ -266,9 +344,71 @@ fn unsupported(label: &str, what: impl fmt::Display) -> Error {
     Error::new(ErrorKind::Unsupported, format!("{label}: {what}"))
 }
 
-/// Builds the mesh, naming the source when validation fails.
-fn finish(positions: Vec<glam::Vec3>, triangles: Vec<[u32; 3]>, label: &str) -> Result<TriMesh> {
-    TriMesh::new(positions, triangles).map_err(|e| Error::new(e.kind(), format!("{label}: {e}")))
+/// Builds the mesh, naming the source when validation fails. Vertices with a NaN or infinite
+/// coordinate are removed with the triangles that use them (counted and warned about in
+/// `report`): one bad vertex should not cost the rest of an otherwise good file.
+fn finish(
+    positions: Vec<glam::Vec3>,
+    triangles: Vec<[u32; 3]>,
+    label: &str,
+    report: &mut ReadReport,
+) -> Result<TriMesh> {
+    let named = |e: Error| Error::new(e.kind(), format!("{label}: {e}"));
+    if triangles.is_empty() {
+        return Err(no_faces(label, positions.len()));
+    }
+    let Some(first_bad) = positions.iter().position(|p| !p.is_finite()) else {
+        return TriMesh::new(positions, triangles).map_err(named);
+    };
+    let n = positions.len() as u64;
+    if let Some(t) = triangles.iter().position(|t| t.iter().any(|&i| u64::from(i) >= n)) {
+        return Err(named(Error::mesh(format!(
+            "triangle {t} has a vertex index out of range ({:?}, {n} vertices)",
+            triangles[t]
+        ))));
+    }
+    let mut new_index = vec![u32::MAX; positions.len()];
+    let mut kept = Vec::with_capacity(positions.len());
+    for (i, p) in positions.iter().enumerate() {
+        if p.is_finite() {
+            new_index[i] = kept.len() as u32;
+            kept.push(*p);
+        }
+    }
+    let bad_vertices = positions.len() - kept.len();
+    let total = triangles.len();
+    let triangles: Vec<[u32; 3]> = triangles
+        .into_iter()
+        .filter_map(|t| {
+            let t = t.map(|i| new_index[i as usize]);
+            t.iter().all(|&i| i != u32::MAX).then_some(t)
+        })
+        .collect();
+    report.non_finite_triangles = total - triangles.len();
+    report.warn(format!(
+        "{bad_vertices} vertices have NaN or infinite coordinates (the first is vertex {first_bad}, \
+         0-based): dropped with the {} of {total} triangles that use them",
+        report.non_finite_triangles
+    ));
+    if triangles.is_empty() && total > 0 {
+        return Err(named(Error::mesh(format!(
+            "all {total} triangles use vertices with NaN or infinite coordinates"
+        ))));
+    }
+    TriMesh::new(kept, triangles).map_err(named)
+}
+
+/// The error for a file without faces: [`ErrorKind::InvalidMesh`] when it holds nothing at
+/// all (empty), [`ErrorKind::Unsupported`] when it holds `vertices` points only.
+fn no_faces(label: &str, vertices: usize) -> Error {
+    if vertices == 0 {
+        Error::mesh(format!("{label}: no faces: the file holds no vertices and no faces (empty)"))
+    } else {
+        unsupported(
+            label,
+            format!("no faces: the file holds {vertices} vertices and no faces (points only)"),
+        )
+    }
 }
 
 /// `e`'s message on one short line: parser messages quote whole input lines, tabs and all.
@@ -361,7 +501,12 @@ pub(crate) mod tests {
 
     /// Reads `bytes` as `format`, failing the test if the reader panics.
     pub(crate) fn read_no_panic(bytes: &[u8], format: MeshFormat) -> Result<TriMesh> {
-        catch_unwind(AssertUnwindSafe(|| read_mesh_bytes(bytes, format)))
+        read_reported(bytes, format).map(|(mesh, _)| mesh)
+    }
+
+    /// [`read_no_panic`] with the reader's report.
+    pub(crate) fn read_reported(bytes: &[u8], format: MeshFormat) -> Result<(TriMesh, ReadReport)> {
+        catch_unwind(AssertUnwindSafe(|| read_mesh_bytes_with_report(bytes, format)))
             .unwrap_or_else(|_| panic!("{format} reader panicked on {} bytes", bytes.len()))
     }
 

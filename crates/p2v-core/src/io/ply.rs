@@ -1,6 +1,7 @@
 //! Stanford PLY, ASCII and binary, through `ply-rs-bw`: `vertex` positions, `face` polygons and
 //! `tristrips` strips.
 
+use std::borrow::Cow;
 use std::io::{BufRead, Write};
 
 use glam::Vec3;
@@ -9,7 +10,10 @@ use ply_rs_bw::ply::{
     ElementDef, Encoding, KeyMap, PropertyAccess, PropertyAccessResult, PropertyType, ScalarType,
 };
 
-use super::{finish, malformed, malformed_by, push_fan, push_strip, unsupported};
+use super::{
+    ReadReport, finish, malformed, malformed_by, no_faces, normalize_text, push_fan, push_strip,
+    unsupported,
+};
 use crate::error::Result;
 use crate::geom::mesh::TriMesh;
 
@@ -19,13 +23,17 @@ const FACE_LISTS: [&str; 2] = ["vertex_indices", "vertex_index"];
 /// Reads PLY: `x y z` (float or double) of the `vertex` element, the `face` element's corner
 /// list (polygons fan-triangulated) and the `tristrips` element's strips (`-1` restarts a
 /// strip). Other elements and properties are read past and ignored.
-pub(super) fn read(bytes: &[u8], label: &str) -> Result<TriMesh> {
-    let mut reader = Reader::new(bytes);
+pub(super) fn read(bytes: &[u8], label: &str, report: &mut ReadReport) -> Result<TriMesh> {
+    let bytes = prepare(bytes, label, report)?;
+    let mut reader = Reader::new(&bytes[..]);
     let header = Parser::<Ignored>::new()
         .read_header(&mut reader)
         .map_err(|e| malformed_by(label, "not a valid PLY header", e))?;
     let mut payload: &[u8] = reader.into_inner();
     check_sizes(&header.elements, header.encoding, payload.len(), label)?;
+    if header.elements.is_empty() {
+        return Err(no_faces(label, 0));
+    }
     check_vertices(&header.elements, label)?;
     let has_faces = check_faces(&header.elements, label)?;
 
@@ -38,13 +46,13 @@ pub(super) fn read(bytes: &[u8], label: &str) -> Result<TriMesh> {
             "vertex" => {
                 // `check_sizes` bounds the count by the file's size.
                 positions.reserve_exact(def.count);
-                for_each(&mut payload, encoding, def, label, |v: Vertex| {
-                    positions.push(Vec3::from_array(v.0));
+                for_each(&mut payload, encoding, def, label, |v: Vertex, finite| {
+                    positions.push(if finite { Vec3::from_array(v.0) } else { Vec3::NAN });
                     Ok(())
                 })?
             }
             "face" => {
-                for_each(&mut payload, encoding, def, label, |list: CornerList| {
+                for_each(&mut payload, encoding, def, label, |list: CornerList, _| {
                     corners.clear();
                     for &i in &list.0 {
                         corners.push(u32::try_from(i).map_err(|_| {
@@ -55,7 +63,7 @@ pub(super) fn read(bytes: &[u8], label: &str) -> Result<TriMesh> {
                     Ok(())
                 })?
             }
-            "tristrips" => for_each(&mut payload, encoding, def, label, |list: CornerList| {
+            "tristrips" => for_each(&mut payload, encoding, def, label, |list: CornerList, _| {
                 corners.clear();
                 for &i in &list.0 {
                     // -1 ends a strip; u32::MAX can never be a vertex index here.
@@ -71,13 +79,89 @@ pub(super) fn read(bytes: &[u8], label: &str) -> Result<TriMesh> {
                     .for_each(|strip| push_strip(strip, &mut triangles));
                 Ok(())
             })?,
-            _ => for_each(&mut payload, encoding, def, label, |_: Ignored| Ok(()))?,
+            _ => for_each(&mut payload, encoding, def, label, |_: Ignored, _| Ok(()))?,
         }
     }
-    if !has_faces && !header.elements.contains_key("tristrips") {
-        return Err(unsupported(label, "PLY has no face or tristrips element (a point cloud?)"));
+    if !has_faces && !header.elements.contains_key("tristrips") && !positions.is_empty() {
+        let what = format!(
+            "no faces: PLY has {} vertices and no face or tristrips element (points only)",
+            positions.len()
+        );
+        return Err(unsupported(label, what));
     }
-    finish(positions, triangles, label)
+    finish(positions, triangles, label, report)
+}
+
+/// The header lines `ply-rs-bw` knows; it refuses a header with any other.
+const HEADER_KEYWORDS: [&str; 7] =
+    ["ply", "format", "comment", "obj_info", "element", "property", "end_header"];
+
+/// `bytes` as `ply-rs-bw` reads them: text decoded (BOM, UTF-16) and line ends made `\n` in the
+/// header and, for ASCII files, the body (a binary body is left byte for byte), and header
+/// lines of unknown keywords dropped with a warning.
+fn prepare<'a>(bytes: &'a [u8], label: &str, report: &mut ReadReport) -> Result<Cow<'a, [u8]>> {
+    let is_utf16 = bytes.starts_with(&[0xff, 0xfe]) || bytes.starts_with(&[0xfe, 0xff]);
+    let bytes: Cow<'a, [u8]> = if is_utf16 {
+        Cow::Owned(normalize_text(bytes, label)?.into_owned())
+    } else {
+        Cow::Borrowed(bytes)
+    };
+    let without_bom = bytes.strip_prefix(b"\xef\xbb\xbf").unwrap_or(&bytes);
+    let Some(end) = header_end(without_bom) else {
+        // No header end: let the parser say what is wrong with it.
+        return Ok(Cow::Owned(without_bom.to_vec()));
+    };
+    let header = normalize_text(&without_bom[..end], label)?;
+    let mut out = Vec::with_capacity(without_bom.len());
+    let mut ascii = false;
+    for (number, line) in header.split(|&b| b == b'\n').enumerate() {
+        let words = std::str::from_utf8(line).map(|s| s.split_whitespace().collect::<Vec<_>>());
+        match words.as_deref() {
+            Ok([]) => {}
+            Ok([keyword, rest @ ..]) if !HEADER_KEYWORDS.contains(keyword) => {
+                report.warn(format!(
+                    "line {}: unknown PLY header line '{keyword} {}' skipped",
+                    number + 1,
+                    rest.join(" ")
+                ));
+            }
+            Ok(words) => {
+                ascii |= words.first() == Some(&"format") && words.get(1) == Some(&"ascii");
+                out.extend_from_slice(words.join(" ").as_bytes());
+                out.push(b'\n');
+            }
+            Err(_) => {
+                out.extend_from_slice(line);
+                out.push(b'\n');
+            }
+        }
+    }
+    let body = &without_bom[end..];
+    if ascii {
+        out.extend_from_slice(&normalize_text(body, label)?);
+    } else {
+        out.extend_from_slice(body);
+    }
+    Ok(Cow::Owned(out))
+}
+
+/// Where the body of a PLY file starts: after the line end (CRLF, LF or CR) of `end_header`.
+fn header_end(bytes: &[u8]) -> Option<usize> {
+    const END: &[u8] = b"end_header";
+    let starts_line = |i: usize| i == 0 || matches!(bytes[i - 1], b'\n' | b'\r');
+    let at = (0..bytes.len().saturating_sub(END.len() - 1))
+        .find(|&i| bytes[i..].starts_with(END) && starts_line(i))?
+        + END.len();
+    let rest = &bytes[at..];
+    // Spaces some writers leave after the keyword belong to the header line.
+    let spaces = rest.iter().take_while(|&&b| b == b' ' || b == b'\t').count();
+    let rest = &rest[spaces..];
+    let line_end = match rest {
+        [b'\r', b'\n', ..] => 2,
+        [b'\n' | b'\r', ..] => 1,
+        _ => 0,
+    };
+    Some(at + spaces + line_end)
 }
 
 /// Rejects headers whose element counts the rest of the file cannot hold, before anything is
@@ -176,16 +260,28 @@ fn for_each<E: PropertyAccess>(
     encoding: Encoding,
     def: &ElementDef,
     label: &str,
-    mut f: impl FnMut(E) -> Result<()>,
+    mut f: impl FnMut(E, bool) -> Result<()>,
 ) -> Result<()> {
     let parser = Parser::<E>::new();
     let mut line = String::new();
     for i in 0..def.count {
+        let mut finite = true;
         let element = match encoding {
             Encoding::Ascii => {
                 line.clear();
                 match payload.read_line(&mut line) {
                     Ok(0) => return Err(truncated(label, def, i)),
+                    Ok(_) if def.name == "vertex" && has_non_finite(&line) => {
+                        // ply-rs-bw's number grammar has no `nan` or `inf`; the vertex is kept
+                        // as NaN so that `finish` drops its faces rather than the file.
+                        finite = false;
+                        let zeroed = line
+                            .split_whitespace()
+                            .map(|w| if is_non_finite(w) { "0" } else { w })
+                            .collect::<Vec<_>>()
+                            .join(" ");
+                        parser.read_ascii_element(&zeroed, def)
+                    }
                     Ok(_) => parser.read_ascii_element(&line, def),
                     Err(e) => return Err(malformed_by(label, "PLY data is not text", e)),
                 }
@@ -201,9 +297,20 @@ fn for_each<E: PropertyAccess>(
                 malformed_by(label, what, e)
             }
         })?;
-        f(element)?;
+        f(element, finite)?;
     }
     Ok(())
+}
+
+/// Whether an ASCII element line holds a `nan` or `inf` number.
+fn has_non_finite(line: &str) -> bool {
+    line.split_whitespace().any(is_non_finite)
+}
+
+/// Whether `word` is a number that Rust reads as NaN or infinite (`nan`, `-inf`, `Infinity`).
+fn is_non_finite(word: &str) -> bool {
+    word.bytes().any(|b| b.is_ascii_alphabetic())
+        && word.parse::<f64>().is_ok_and(|x| !x.is_finite())
 }
 
 /// The error for a file that ends inside element `i` of `def`.
@@ -323,7 +430,7 @@ pub(super) fn write(mesh: &TriMesh, w: &mut dyn Write) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::super::MeshFormat;
-    use super::super::tests::read_no_panic;
+    use super::super::tests::{read_no_panic, read_reported};
     use crate::error::ErrorKind;
 
     const HEAD: &str = "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty double z\n";
@@ -331,6 +438,81 @@ mod tests {
 
     fn ply(tail_header: &str, body: &str) -> Vec<u8> {
         format!("{HEAD}{tail_header}end_header\n{VERTICES}{body}").into_bytes()
+    }
+
+    const FACES: &str = "element face 2\nproperty list uchar int vertex_indices\n";
+    const BODY: &str = "3 0 1 2\n3 1 3 4\n";
+
+    #[test]
+    fn header_oddities_line_ends_and_encodings_read_the_same() {
+        let plain = ply(FACES, BODY);
+        let want = read_no_panic(&plain, MeshFormat::Ply).expect("plain");
+        let text = String::from_utf8(plain).expect("text");
+        let commented = text
+            .replace("property float y\n", "comment between\nproperty float y\nobj_info x\n")
+            .replace("end_header", "comment last\nend_header");
+        let utf16 = |be: bool| -> Vec<u8> {
+            let units = "\u{feff}".encode_utf16().chain(text.encode_utf16());
+            units.flat_map(|u| if be { u.to_be_bytes() } else { u.to_le_bytes() }).collect()
+        };
+        let extra = ply(
+            "element face 2\nproperty list uchar int vertex_indices\nproperty uchar red\nproperty float quality\n",
+            "3 0 1 2 255 0.5\n3 1 3 4 0 -1\n",
+        );
+        for bytes in [
+            commented.into_bytes(),
+            text.replace('\n', "\r\n").into_bytes(),
+            text.replace('\n', "\r").into_bytes(),
+            format!("\u{feff}{text}").into_bytes(),
+            utf16(false),
+            utf16(true),
+            extra,
+        ] {
+            let (mesh, report) = read_reported(&bytes, MeshFormat::Ply).expect("lenient PLY");
+            assert_eq!(mesh, want);
+            assert!(report.warnings.is_empty(), "{:?}", report.warnings);
+        }
+    }
+
+    #[test]
+    fn unknown_header_lines_are_skipped_with_a_warning() {
+        let bytes = ply(&format!("made_by some tool 1.0\n{FACES}"), BODY);
+        let (mesh, report) = read_reported(&bytes, MeshFormat::Ply).expect("loads");
+        assert_eq!(mesh.triangles.len(), 2);
+        assert_eq!(
+            report.warnings,
+            vec!["line 7: unknown PLY header line 'made_by some tool 1.0' skipped"]
+        );
+    }
+
+    #[test]
+    fn binary_body_after_a_crlf_header_is_left_byte_for_byte() {
+        let mut bytes = b"ply\r\nformat binary_little_endian 1.0\r\nelement vertex 3\r\nproperty float x\r\n\
+            property float y\r\nproperty float z\r\nelement face 1\r\nproperty list uchar int vertex_indices\r\nend_header\r\n"
+            .to_vec();
+        // A float whose bytes are LF CR LF CR: normalizing the body's line ends would change it.
+        for x in [0.0f32, 0.0, 0.0, f32::from_bits(0x0d0a_0d0a), 0.0, 0.0, 0.0, 13.0, 10.0] {
+            bytes.extend_from_slice(&x.to_le_bytes());
+        }
+        bytes.push(3);
+        for i in [0i32, 1, 2] {
+            bytes.extend_from_slice(&i.to_le_bytes());
+        }
+        let mesh = read_no_panic(&bytes, MeshFormat::Ply).expect("binary");
+        assert_eq!(mesh.positions[1].x.to_bits(), 0x0d0a_0d0a);
+        assert_eq!(mesh.positions[2], glam::Vec3::new(0.0, 13.0, 10.0));
+    }
+
+    #[test]
+    fn faces_on_non_finite_vertices_are_dropped_and_counted() {
+        let head = "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty double z\n";
+        let bytes = format!(
+            "{head}{FACES}end_header\n0 0 0\n1 0 0\n0 1 0\n1 -inf 0\nnan 2 0\n3 0 1 2\n3 1 3 4\n"
+        );
+        let (mesh, report) = read_reported(bytes.as_bytes(), MeshFormat::Ply).expect("loads");
+        assert_eq!(mesh.triangles, vec![[0, 1, 2]]);
+        assert_eq!(report.non_finite_triangles, 1);
+        assert_eq!(report.warnings.len(), 1);
     }
 
     #[test]
