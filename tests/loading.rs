@@ -2,7 +2,9 @@
 
 use std::collections::BTreeMap;
 
-use p2v_core::{ErrorKind, io};
+use p2v_core::encode::pivot::SignMode;
+use p2v_core::encode::policy::choose_sign;
+use p2v_core::{CleanOptions, EncodeOptions, ErrorKind, io};
 use p2v_tests::{WATERTIGHT, corpus_dir, meshes_dir};
 
 #[test]
@@ -75,7 +77,7 @@ const NO_FACES: [(&str, &str); 20] = [
 ];
 
 /// Every file of the corpus (real files that exporters wrote, odd ones included) loads with
-/// the triangles its MANIFEST row counts, or, where the row says it has no faces, fails with a
+/// the triangles its MANIFEST row counts and is closed after welding where the row says so, or, where the row says it has no faces, fails with a
 /// one-line error that says why (empty, points only, lines only); none panics the readers.
 #[test]
 fn every_corpus_file_loads_as_its_manifest_says() {
@@ -89,8 +91,12 @@ fn every_corpus_file_loads_as_its_manifest_says() {
         });
         let Ok(outcome) = outcome else { panic!("{name}: the reader panicked") };
         match (row, outcome) {
-            (Row::Mesh { triangles, .. }, Ok((read, _))) => {
+            (Row::Mesh { triangles, closed }, Ok((read, (mesh, _)))) => {
                 assert_eq!(read, *triangles, "{name}: triangles read");
+                // trimesh keeps capsule.obj's 200 repeated triangles, which make its edges
+                // non-manifold; clean drops them and the capsule is closed.
+                let closed = *closed || name == "capsule.obj";
+                assert_eq!(mesh.topology().is_watertight(), closed, "{name}: closed");
                 loaded += 1;
             }
             (Row::Mesh { .. }, Err(e)) => panic!("{name}: has faces but fails: {e}"),
@@ -110,4 +116,29 @@ fn every_corpus_file_loads_as_its_manifest_says() {
         }
     }
     assert_eq!(loaded, 79, "files with faces that load");
+}
+
+/// Issue 15: CAD parts whose copies of a corner differ by float noise are closed once the noise
+/// is welded (the default tolerance), so the encoder takes the exact pseudonormal sign path
+/// instead of winding numbers.
+#[test]
+fn issue_15_float_noise_cad_parts_close_and_take_pseudonormal_signs() {
+    for (name, exact_vertices, welded_vertices) in [
+        ("angle_block.STL", 398, 352),
+        ("idler_riser.STL", 803, 782),
+        ("octagonal_pocket.stl", 1658, 1631),
+    ] {
+        let raw = io::read_mesh(&corpus_dir().join(name)).expect(name);
+        let (exact, _) = raw.clone().clean_with(&CleanOptions::EXACT).expect(name);
+        assert_eq!(exact.positions.len(), exact_vertices, "{name}");
+        assert!(!exact.topology().is_watertight(), "{name}: open without the tolerance");
+        let (mesh, report) = raw.clean().expect(name);
+        assert_eq!(mesh.positions.len(), welded_vertices, "{name}");
+        assert_eq!(report.welded_near_vertices, exact_vertices - welded_vertices, "{name}");
+        let topo = mesh.topology();
+        assert!(topo.is_watertight() && topo.misoriented_edges == 0, "{name}: {topo:?}");
+        let mut opts = EncodeOptions::default();
+        assert_eq!(choose_sign(&mesh, &mut opts), None, "{name}: pseudonormal signs");
+        assert_eq!(opts.pivot.sign, SignMode::Pseudonormal, "{name}");
+    }
 }

@@ -8,6 +8,7 @@ mod report;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use p2v_core::CleanOptions;
 use p2v_core::limits::MemoryLimit;
 
 /// Pivot-voxel tokens: a triangle mesh in, compact tokens out, and a watertight mesh back.
@@ -49,9 +50,18 @@ pub struct Global {
     /// available when the work starts).
     #[arg(long, global = true, value_name = "SIZE", value_parser = parse_size)]
     max_memory: Option<u64>,
+    /// Weld mesh vertices closer than REL times the bounding-box diagonal (0: only equal
+    /// positions). The default closes the float noise of CAD exports.
+    #[arg(long, global = true, value_name = "REL", default_value_t = CleanOptions::DEFAULT_WELD_TOLERANCE)]
+    weld_tolerance: f64,
 }
 
 impl Global {
+    /// How input meshes are cleaned (`--weld-tolerance`).
+    pub fn clean_options(&self) -> CleanOptions {
+        CleanOptions { weld_tolerance: self.weld_tolerance }
+    }
+
     /// The memory limit of `--max-memory`.
     pub fn memory_limit(&self) -> MemoryLimit {
         self.max_memory.map_or(MemoryLimit::Available, MemoryLimit::Bytes)

@@ -60,7 +60,7 @@ pub use decode::{DecodeOptions, Decoded};
 pub use encode::{EncodeOptions, Encoded, Preset};
 pub use error::{Error, ErrorKind, Result};
 pub use format::TokenSet;
-pub use geom::mesh::{CleanReport, Topology, TriMesh};
+pub use geom::mesh::{CleanOptions, CleanReport, Topology, TriMesh};
 pub use geom::normalize::Normalization;
 pub use glam;
 pub use stages::{StageTime, Stages};

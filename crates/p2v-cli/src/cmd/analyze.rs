@@ -35,7 +35,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     opts.validate()?;
     let progress = Progress::new(global, "analyze");
     let mut stages = progress.stages();
-    let (mesh, _) = load_mesh(&args.input, &mut stages)?;
+    let (mesh, _) = load_mesh(&args.input, global, &mut stages)?;
     let unit = stages
         .run("normalize", || Normalization::fit(&mesh, DEFAULT_MARGIN).map(|n| n.apply(&mesh)))
         .with_context(|| format!("cannot normalize {}", args.input.display()))?;

@@ -39,7 +39,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     opts.memory_limit = global.memory_limit();
     let progress = Progress::new(global, "encode");
     let mut stages = progress.stages();
-    let (mesh, clean) = load_mesh(&args.input, &mut stages)?;
+    let (mesh, clean) = load_mesh(&args.input, global, &mut stages)?;
     if let Some(note) = args.encode.choose_sign(&mesh, &mut opts) {
         progress.note(global, &format!("{}: {note}", args.input.display()));
     }

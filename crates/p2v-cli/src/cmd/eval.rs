@@ -29,8 +29,8 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let opts = args.metrics.options()?;
     let progress = Progress::new(global, "eval");
     let mut stages = progress.stages();
-    let (reference, _) = load_mesh(&args.reference, &mut stages)?;
-    let (candidate, _) = load_mesh(&args.candidate, &mut stages)?;
+    let (reference, _) = load_mesh(&args.reference, global, &mut stages)?;
+    let (candidate, _) = load_mesh(&args.candidate, global, &mut stages)?;
     let eval = stages
         .run("metrics + floor", || evaluate_meshes(&reference, &candidate, &opts))
         .context("cannot compare the meshes")?;

@@ -19,12 +19,12 @@ pub struct Args {
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let is_tokens = args.file.extension().is_some_and(|e| e.eq_ignore_ascii_case("p2v"));
-    let report = if is_tokens { token_info(&args.file)? } else { mesh_info(&args.file)? };
+    let report = if is_tokens { token_info(&args.file)? } else { mesh_info(&args.file, global)? };
     report.print(global);
     Ok(())
 }
 
-fn mesh_info(path: &Path) -> anyhow::Result<Report> {
+fn mesh_info(path: &Path, global: &Global) -> anyhow::Result<Report> {
     let (raw, read) = io::read_mesh_with_report(path)
         .with_context(|| format!("cannot read {}", path.display()))?;
     print_warnings(path, &read);
@@ -32,8 +32,9 @@ fn mesh_info(path: &Path) -> anyhow::Result<Report> {
     report.set("file", path.display().to_string());
     report.set("read", &read);
     report_mesh(&mut report, "as_loaded", &raw);
-    let (clean, clean_report) =
-        raw.clean().with_context(|| format!("cannot use {}", path.display()))?;
+    let (clean, clean_report) = raw
+        .clean_with(&global.clean_options())
+        .with_context(|| format!("cannot use {}", path.display()))?;
     report.set("clean", clean_report);
     report_mesh(&mut report, "cleaned", &clean);
     Ok(report)

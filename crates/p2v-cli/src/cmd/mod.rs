@@ -314,13 +314,17 @@ impl MetricArgs {
 
 /// Reads and cleans the mesh at `path`; what the reader tolerated is printed on stderr, one
 /// `warning:` line each (also with `--quiet`: the input is not quite what it claims to be).
-pub fn load_mesh(path: &Path, stages: &mut Stages<'_>) -> anyhow::Result<(TriMesh, CleanReport)> {
+pub fn load_mesh(
+    path: &Path,
+    global: &Global,
+    stages: &mut Stages<'_>,
+) -> anyhow::Result<(TriMesh, CleanReport)> {
     let (raw, read) = stages
         .run("read", || io::read_mesh_with_report(path))
         .with_context(|| format!("cannot read {}", path.display()))?;
     print_warnings(path, &read);
     let cleaned = stages
-        .run("clean", || raw.clean())
+        .run("clean", || raw.clean_with(&global.clean_options()))
         .with_context(|| format!("cannot use {}", path.display()))?;
     Ok(cleaned)
 }

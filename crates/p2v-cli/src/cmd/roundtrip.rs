@@ -49,12 +49,12 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let mut stages = progress.stages();
     let (mesh, clean, source) = match &args.input {
         Some(path) => {
-            let (mesh, clean) = load_mesh(path, &mut stages)?;
+            let (mesh, clean) = load_mesh(path, global, &mut stages)?;
             (mesh, clean, SourceInfo::of_file(path)?)
         }
         None => {
             let raw = stages.run("read", || io::read_mesh_bytes(BUNDLED, MeshFormat::Obj))?;
-            let (mesh, clean) = stages.run("clean", || raw.clean())?;
+            let (mesh, clean) = stages.run("clean", || raw.clean_with(&global.clean_options()))?;
             (mesh, clean, SourceInfo::of_bytes(BUNDLED_NAME, BUNDLED))
         }
     };

@@ -227,7 +227,7 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
     let progress = Progress::new(global, "vae roundtrip");
     let mut stages = progress.stages();
     let (mut model, name) = stages.run("load model", || a.model.open())?;
-    let (mesh, _) = load_mesh(&a.input, &mut stages)?;
+    let (mesh, _) = load_mesh(&a.input, global, &mut stages)?;
     let source = SourceInfo::of_file(&a.input)?;
     let encoded = encode_with(&mesh, &opts, Some(source), &mut stages)
         .with_context(|| format!("cannot encode {}", a.input.display()))?;

@@ -44,7 +44,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     opts.validate()?;
     let progress = Progress::new(global, "watertight");
     let mut stages = progress.stages();
-    let (mesh, clean) = load_mesh(&args.input, &mut stages)?;
+    let (mesh, clean) = load_mesh(&args.input, global, &mut stages)?;
     let out = stages
         .run("watertight", || make_watertight(&mesh, &opts, global.memory_limit()))
         .with_context(|| format!("cannot convert {}", args.input.display()))?;

@@ -30,11 +30,57 @@ pub struct HalfEdge {
     pub slot: u8,
 }
 
+/// How [`TriMesh::clean_with`] cleans.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CleanOptions {
+    /// Vertices closer than this fraction of the bounding-box diagonal are welded, besides
+    /// those with bitwise-equal positions; 0 welds only the latter. Must be finite, in `[0, 1)`.
+    pub weld_tolerance: f64,
+}
+
+impl CleanOptions {
+    /// The default [`CleanOptions::weld_tolerance`]: 1e-7 of the diagonal.
+    ///
+    /// CAD exporters write the corner of two faces from two computations in double precision,
+    /// rounded to `f32`: the copies differ by float noise, `-2.7e-16` against `0.0` near zero,
+    /// or a unit in the last place of the coordinate (`2^-23`, 1.2e-7 of it) elsewhere. On the
+    /// corpus's CAD parts (angle_block, idler_riser, octagonal_pocket) every such pair lies
+    /// within 1e-9 of the diagonal, and 1e-7 also catches a last-place split of coordinates up
+    /// to 0.8 diagonals from the corner. Real features are far larger: no mesh of
+    /// `tests/data` has two vertices within 1e-7 (at 1e-6 cycloidal.ply and boolean.glb weld
+    /// one vertex each, at 1e-5 counter.unitsmm.STL 95), and a voxel at the finest resolution
+    /// (2048) spans 2.8e-4 of the diagonal.
+    pub const DEFAULT_WELD_TOLERANCE: f64 = 1e-7;
+
+    /// Only bitwise-equal positions are welded (`-0.0 == 0.0`).
+    pub const EXACT: CleanOptions = CleanOptions { weld_tolerance: 0.0 };
+
+    /// Checks the tolerance.
+    pub fn validate(&self) -> Result<()> {
+        if !(0.0..1.0).contains(&self.weld_tolerance) {
+            return Err(Error::options(format!(
+                "weld tolerance {} is not in [0, 1) (a fraction of the bounding-box diagonal)",
+                self.weld_tolerance
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl Default for CleanOptions {
+    fn default() -> Self {
+        CleanOptions { weld_tolerance: CleanOptions::DEFAULT_WELD_TOLERANCE }
+    }
+}
+
 /// What [`TriMesh::clean`] changed. Best value of every field: 0.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct CleanReport {
     /// Vertices removed because another vertex had the exact same position.
     pub welded_vertices: usize,
+    /// Vertices removed because another vertex lay within the weld tolerance
+    /// ([`CleanOptions::weld_tolerance`]) without the same position.
+    pub welded_near_vertices: usize,
     /// Triangles dropped for repeating a vertex or having zero area.
     pub degenerate_triangles: usize,
     /// Triangles dropped for using the same three vertices as an earlier one (any order).
@@ -104,12 +150,23 @@ impl TriMesh {
         Ok(())
     }
 
-    /// Welds vertices with bitwise-equal positions (`-0.0 == 0.0`), drops degenerate
-    /// (repeated-index or zero-area) and duplicate triangles and unused vertices, and flips a
-    /// closed mesh whose signed volume is negative. Order is kept: first occurrences win.
-    ///
-    /// Fails when nothing is left. Cost `O(V log V + T log T)`, parallel.
+    /// [`TriMesh::clean_with`] the default options: vertices within 1e-7 of the bounding-box
+    /// diagonal are welded ([`CleanOptions::DEFAULT_WELD_TOLERANCE`]).
     pub fn clean(self) -> Result<(TriMesh, CleanReport)> {
+        self.clean_with(&CleanOptions::default())
+    }
+
+    /// Welds vertices with bitwise-equal positions (`-0.0 == 0.0`) and vertices within
+    /// `opts.weld_tolerance` of the bounding-box diagonal of each other, drops degenerate
+    /// (repeated-index or zero-area) and duplicate triangles and unused vertices, and flips a
+    /// closed mesh whose signed volume is negative. Order is kept: first occurrences win, and
+    /// a welded vertex takes the position of the first vertex of its cluster (so a mesh with
+    /// nothing to weld keeps its positions bit for bit).
+    ///
+    /// Fails when nothing is left or the options are invalid. Cost `O(V log V + T log T)`,
+    /// parallel.
+    pub fn clean_with(self, opts: &CleanOptions) -> Result<(TriMesh, CleanReport)> {
+        opts.validate()?;
         let mut report = CleanReport::default();
         // First occurrences by sorting (key, index) pairs: the same result as a hash map
         // filled in order, in parallel.
@@ -126,6 +183,19 @@ impl TriMesh {
             }
         }
         report.welded_vertices = self.positions.len() - unique;
+        let (lo, hi) = self.bounds();
+        let eps = opts.weld_tolerance * (hi - lo).as_dvec3().length();
+        if eps > 0.0 {
+            let firsts: Vec<u32> =
+                by_position.chunk_by(|a, b| a.0 == b.0).map(|g| g[0].1).collect();
+            let near = weld_near(&self.positions, firsts, lo, eps);
+            for r in remap.iter_mut() {
+                *r = near[*r as usize];
+            }
+            let merged = near.iter().enumerate().filter(|&(i, &to)| i as u32 != to).count();
+            report.welded_near_vertices = merged;
+            unique -= merged;
+        }
 
         let kept: Vec<Option<[u32; 3]>> = self
             .triangles
@@ -301,6 +371,54 @@ impl TriMesh {
     }
 }
 
+/// For each vertex of `firsts` (one per distinct position), the vertex it is welded to: the
+/// first (lowest-index) vertex of `firsts` within `eps` of it that is not itself welded to an
+/// earlier one, or itself. Entries of other vertices are left as their own index.
+///
+/// Grid hashing made deterministic: the vertices are sorted by their cell of side `eps`, each
+/// finds its candidates in the 27 cells around it by binary search (in parallel), and the
+/// choice runs in index order, so the result depends on neither the thread count nor any hash
+/// order. Welding to a cluster's first vertex, never through a chain of welds, keeps every
+/// vertex within `eps` of where it was. Cost `O(V log V)`.
+fn weld_near(positions: &[Vec3], mut firsts: Vec<u32>, lo: Vec3, eps: f64) -> Vec<u32> {
+    // Cells count from the corner `lo`, so that a part far from the origin keeps small cell
+    // numbers; unused vertices far outside saturate, and the distance test still decides.
+    let cell =
+        |p: Vec3| ((p.as_dvec3() - lo.as_dvec3()) / eps).floor().to_array().map(|c| c as i64);
+    let mut by_cell: Vec<([i64; 3], u32)> =
+        firsts.par_iter().map(|&i| (cell(positions[i as usize]), i)).collect();
+    by_cell.par_sort_unstable();
+    firsts.par_sort_unstable();
+    let candidates: Vec<Vec<u32>> = firsts
+        .par_iter()
+        .map(|&i| {
+            let p = positions[i as usize].as_dvec3();
+            let c = cell(positions[i as usize]);
+            let mut found = Vec::new();
+            for d in 0..27 {
+                let step = [d % 3 - 1, (d / 3) % 3 - 1, d / 9 - 1];
+                let key = [0, 1, 2].map(|a| c[a].saturating_add(step[a]));
+                let start = by_cell.partition_point(|e| e.0 < key);
+                for &(k, j) in by_cell[start..].iter().take_while(|e| e.0 == key) {
+                    let close = positions[j as usize].as_dvec3().distance(p) <= eps;
+                    if k == key && j < i && close {
+                        found.push(j);
+                    }
+                }
+            }
+            found.sort_unstable();
+            found
+        })
+        .collect();
+    let mut to: Vec<u32> = (0..positions.len() as u32).collect();
+    for (&i, near) in firsts.iter().zip(&candidates) {
+        if let Some(&j) = near.iter().find(|&&j| to[j as usize] == j) {
+            to[i as usize] = j;
+        }
+    }
+    to
+}
+
 /// Disjoint sets with path halving and union by index (deterministic roots).
 pub(crate) struct UnionFind(Vec<u32>);
 
@@ -430,6 +548,66 @@ mod tests {
         assert!(report.flipped_inside_out);
         assert_eq!(clean.triangles.len(), 12);
         assert!(clean.signed_volume() > 0.0);
+    }
+
+    #[test]
+    fn float_noise_welds_and_closes_but_features_stay() {
+        let mut m = cube();
+        // Vertex 0 again, as a CAD exporter writes it for a second face: float noise away.
+        m.positions.push(Vec3::new(-2.7e-16, 0.0, f32::from_bits(1)));
+        m.triangles[0][0] = 8;
+        let (exact, report) = m.clone().clean_with(&CleanOptions::EXACT).expect("exact");
+        assert_eq!(report.welded_near_vertices, 0);
+        assert!(!exact.topology().is_watertight());
+        let (clean, report) = m.clone().clean().expect("tolerant");
+        assert_eq!((report.welded_vertices, report.welded_near_vertices), (0, 1));
+        assert!(clean.topology().is_watertight());
+        assert_eq!(clean.positions[0], Vec3::ZERO, "the first vertex keeps its position");
+
+        // A feature 1e-5 of the diagonal wide is real: nothing welds at the default.
+        let mut m = cube();
+        m.positions.push(Vec3::new(1e-5, 0.0, 0.0));
+        m.triangles[0][0] = 8;
+        let (_, report) = m.clean().expect("feature");
+        assert_eq!(report.welded_near_vertices, 0);
+        let bad = CleanOptions { weld_tolerance: f64::NAN };
+        assert_eq!(
+            cube().clean_with(&bad).expect_err("NaN").kind(),
+            crate::ErrorKind::InvalidOptions
+        );
+    }
+
+    /// The grid weld against the rule it implements, checked pair by pair: in index order, a
+    /// vertex joins the first earlier vertex within the tolerance that joined no other; and
+    /// the result is the same on one thread as on four.
+    #[test]
+    fn tolerant_weld_matches_a_brute_force_greedy_and_ignores_threads() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let eps = 0.01;
+        let positions: Vec<Vec3> = (0..600)
+            .map(|_| {
+                // Clusters on a coarse lattice, jittered across cell borders.
+                let base = Vec3::new(0.0, 0.0, 0.0).map(|_| rng.random_range(0..6) as f32 * 0.013);
+                base + Vec3::new(0.0, 0.0, 0.0).map(|_| rng.random_range(-0.006..0.006))
+            })
+            .collect();
+        let firsts: Vec<u32> = (0..positions.len() as u32).collect();
+        let mut want: Vec<u32> = firsts.clone();
+        for i in 0..positions.len() {
+            let p = positions[i].as_dvec3();
+            let near =
+                (0..i).find(|&j| want[j] == j as u32 && positions[j].as_dvec3().distance(p) <= eps);
+            if let Some(j) = near {
+                want[i] = j as u32;
+            }
+        }
+        assert!(want.iter().enumerate().filter(|&(i, &w)| i as u32 != w).count() > 100);
+        let lo = Vec3::splat(-0.006);
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+        let four = rayon::ThreadPoolBuilder::new().num_threads(4).build().expect("pool");
+        assert_eq!(one.install(|| weld_near(&positions, firsts.clone(), lo, eps)), want);
+        assert_eq!(four.install(|| weld_near(&positions, firsts.clone(), lo, eps)), want);
     }
 
     #[test]
