@@ -112,9 +112,10 @@ pub struct ConversionArgs {
     /// (default 1.5 voxels of the coarsest token level: thinner parts would not decode closed).
     #[arg(long, value_name = "VOXELS")]
     watertight_offset: Option<f64>,
-    /// Keep every component of the converted surface, not only the largest.
+    /// Keep only the largest component of the converted surface (the paper's rule; by
+    /// default every outer part is kept).
     #[arg(long)]
-    all_components: bool,
+    largest_only: bool,
 }
 
 impl ConversionArgs {
@@ -124,7 +125,7 @@ impl ConversionArgs {
         let opts = WatertightOptions {
             res: self.watertight_res.unwrap_or(base.res),
             offset: self.watertight_offset.unwrap_or(base.offset),
-            components: if self.all_components { Components::All } else { Components::Largest },
+            components: if self.largest_only { Components::Largest } else { Components::All },
         };
         opts.validate()?;
         Ok(opts)

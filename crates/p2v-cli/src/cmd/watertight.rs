@@ -15,7 +15,7 @@ use crate::report::{Progress, Report};
 /// surface at a small offset around it, from a grid of resolution R.
 #[derive(Debug, clap::Args)]
 #[command(
-    after_help = "Examples:\n  p2v watertight teapot.obj -o teapot.closed.glb\n  p2v watertight scan.ply -o scan.closed.ply --res 1024 --all-components"
+    after_help = "Examples:\n  p2v watertight teapot.obj -o teapot.closed.glb\n  p2v watertight scan.ply -o scan.closed.ply --res 1024 --largest-only"
 )]
 pub struct Args {
     /// Input mesh.
@@ -29,9 +29,10 @@ pub struct Args {
     /// Distance of the surface from the input, in voxels (more than 0.5, at most 4).
     #[arg(long, value_name = "VOXELS", default_value_t = WatertightOptions::default().offset)]
     offset: f64,
-    /// Keep every component, not only the largest.
+    /// Keep only the largest component of the converted surface (the paper's rule; by
+    /// default every outer part is kept).
     #[arg(long)]
-    all_components: bool,
+    largest_only: bool,
 }
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
@@ -39,7 +40,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let opts = WatertightOptions {
         res: args.res,
         offset: args.offset,
-        components: if args.all_components { Components::All } else { Components::Largest },
+        components: if args.largest_only { Components::Largest } else { Components::All },
     };
     opts.validate()?;
     let progress = Progress::new(global, "watertight");

@@ -66,9 +66,10 @@ impl Score {
 #[serde(rename_all = "snake_case")]
 pub enum Components {
     /// The component with the most triangles (ties: the first in grid order), as the paper.
-    #[default]
     Largest,
-    /// Every component.
+    /// Every component: each is the outer surface of a part (the conversion never meshes the
+    /// inside of a part), so separate parts stay, inner ones do not.
+    #[default]
     All,
 }
 

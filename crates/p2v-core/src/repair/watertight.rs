@@ -1,7 +1,8 @@
 //! Watertight conversion: any triangle mesh or soup → a closed, consistently oriented surface
 //! that encloses it, by unsigned distance, a flood fill of the outside and sparse marching
 //! cubes on a grid of resolution `R` (the preprocessing of the paper's §4, after Dora, Chen et
-//! al. 2025: UDF → flood fill → SDF → marching cubes → largest component).
+//! al. 2025: UDF → flood fill → SDF → marching cubes; the paper then keeps the largest
+//! component, we keep every outer one by default).
 //!
 //! Input: a mesh in any frame (cleaned or not; holes, open parts, duplicated faces, flipped or
 //! inconsistent winding and self-intersections are all fine). Output: a mesh in the same frame.
@@ -43,8 +44,11 @@
 //! - Open surfaces (a sheet, a Möbius strip) become closed slabs of thickness about `2τ`.
 //! - Thin parts: anything thinner than `2τ` becomes a solid of thickness about `2τ`; parts closer
 //!   to each other than `2τ` merge; features finer than `h` are lost, as in any grid method.
-//! - Separate parts give separate components: [`Components::Largest`] (default, as the paper)
-//!   keeps the one with the most triangles, [`Components::All`] keeps them all.
+//! - Separate parts give separate components: [`Components::All`] (default) keeps them all,
+//!   [`Components::Largest`] (the paper's rule) the one with the most triangles. Every
+//!   component is an outer surface, since only the boundary of the flooded outside is meshed:
+//!   an asset of several parts (wheels beside a body) loses none, and parts inside another
+//!   part are gone either way.
 //!
 //! Cost: one active-voxel pass, `O(V)` capped closest-point queries for `V` band vertices (BVH),
 //! sorts of the band, sparse marching cubes; parallel and deterministic.
@@ -90,7 +94,7 @@ pub struct WatertightOptions {
 
 impl Default for WatertightOptions {
     fn default() -> Self {
-        WatertightOptions { res: 512, offset: 0.75, components: Components::Largest }
+        WatertightOptions { res: 512, offset: 0.75, components: Components::All }
     }
 }
 
@@ -115,7 +119,7 @@ impl WatertightOptions {
         WatertightOptions {
             res: r_max.clamp(MIN_RESOLUTION, MAX_RESOLUTION),
             offset: TOKEN_OFFSET,
-            components: Components::Largest,
+            components: Components::All,
         }
     }
 
@@ -577,10 +581,118 @@ mod tests {
         )
         .expect("all");
         assert_eq!((all.mesh.topology().components, all.stats.dropped_components), (2, 0));
-        let largest = make_watertight(&apart, &opts(64), MemoryLimit::Unlimited).expect("largest");
+        let largest = make_watertight(
+            &apart,
+            &WatertightOptions { components: Components::Largest, ..opts(64) },
+            MemoryLimit::Unlimited,
+        )
+        .expect("largest");
         assert_eq!(largest.mesh.topology().components, 1);
         assert_eq!(largest.stats.dropped_components, 1);
         assert!(largest.mesh.triangles.len() > largest.stats.dropped_triangles);
+    }
+
+    /// `parts` merged into one mesh, each moved by its offset.
+    fn merged(parts: &[(TriMesh, Vec3)]) -> TriMesh {
+        let mut out = TriMesh::default();
+        for (part, at) in parts {
+            let base = out.positions.len() as u32;
+            out.positions.extend(part.positions.iter().map(|&p| p + *at));
+            out.triangles.extend(part.triangles.iter().map(|t| t.map(|i| i + base)));
+        }
+        out
+    }
+
+    /// One voxel of a conversion at `res` of a mesh whose largest extent is `extent`, in the
+    /// mesh's units: the grid spans the extent plus `offset + 2` voxels of margin on each side.
+    fn voxel(extent: f64, res: u32, offset: f64) -> f64 {
+        extent / (f64::from(res) - 2.0 * (offset + 2.0))
+    }
+
+    /// How far the conversion may lie from its input: the offset (0.75 voxels), plus marching
+    /// cubes' facets and the rounding of the band's distances, which stay well under a voxel.
+    const NEAR_INPUT_VOXELS: f64 = 2.5;
+
+    #[test]
+    fn every_outer_part_is_kept_by_default() {
+        let open_box = cube_without(&[5]);
+        let at = [Vec3::ZERO, Vec3::new(3.0, 0.0, 0.0), Vec3::new(0.0, 0.0, 3.0)];
+        let input = merged(&at.map(|a| (open_box.clone(), a)));
+        let res = 64;
+        let out = make_watertight(&input, &opts(res), MemoryLimit::Unlimited).expect("convert");
+        let topo = out.mesh.topology();
+        assert!(topo.is_watertight(), "{topo:?}");
+        assert_eq!((topo.components, out.stats.dropped_components), (3, 0));
+        let h = voxel(4.0, res, 0.75);
+        let tolerance = (NEAR_INPUT_VOXELS * h) as f32;
+        let input_bvh = crate::geom::closest::MeshBvh::build(&input);
+        for &p in &out.mesh.positions {
+            let hit = input_bvh.closest(p, f32::INFINITY).expect("a closest point");
+            assert!(
+                hit.dist_sq.sqrt() <= tolerance,
+                "{p} is {} from the boxes",
+                hit.dist_sq.sqrt()
+            );
+        }
+        // Each box has its own component, around it: every corner of the box within reach.
+        for a in at {
+            let box_near = |p: Vec3| {
+                let lo = a - Vec3::splat(tolerance);
+                let hi = a + Vec3::splat(1.0 + tolerance);
+                p.cmpge(lo).all() && p.cmple(hi).all()
+            };
+            let around = out.mesh.positions.iter().filter(|&&p| box_near(p)).count();
+            assert!(around > 0, "box at {a} has no surface");
+            let (lo, hi) = (a, a + Vec3::ONE);
+            for corner in [lo, hi, Vec3::new(lo.x, hi.y, lo.z), Vec3::new(hi.x, lo.y, hi.z)] {
+                let d =
+                    out.mesh.positions.iter().map(|p| p.distance(corner)).fold(f32::MAX, f32::min);
+                assert!(
+                    d <= tolerance,
+                    "corner {corner} of the box at {a} is {d} from the surface"
+                );
+            }
+        }
+        let largest = WatertightOptions { components: Components::Largest, ..opts(res) };
+        let one = make_watertight(&input, &largest, MemoryLimit::Unlimited).expect("largest");
+        assert_eq!((one.mesh.topology().components, one.stats.dropped_components), (1, 2));
+    }
+
+    #[test]
+    fn a_thin_open_sheet_becomes_a_closed_slab() {
+        let sheet = TriMesh::new(
+            vec![Vec3::ZERO, Vec3::X, Vec3::new(1.0, 1.0, 0.0), Vec3::Y],
+            vec![[0, 1, 2], [0, 2, 3]],
+        )
+        .expect("sheet");
+        let res = 64;
+        let out = make_watertight(&sheet, &opts(res), MemoryLimit::Unlimited).expect("convert");
+        let topo = out.mesh.topology();
+        assert!(topo.is_watertight() && topo.misoriented_edges == 0, "{topo:?}");
+        assert_eq!((topo.components, topo.euler), (1, 2), "one slab, genus 0");
+        let (lo, hi) = out.mesh.bounds();
+        let h = voxel(1.0, res, 0.75);
+        // A slab 2τ thick around the sheet, τ = 0.75 voxels, up to the facets' rounding.
+        let thickness = f64::from(hi.z - lo.z) / h;
+        assert!((1.0..=2.0 * NEAR_INPUT_VOXELS).contains(&thickness), "{thickness} voxels thick");
+        assert!(out.mesh.signed_volume() > 0.0);
+    }
+
+    #[test]
+    fn inner_parts_go_and_the_outer_surface_stays() {
+        let small = TriMesh {
+            positions: cube_without(&[]).positions.iter().map(|&p| p * 0.2).collect(),
+            triangles: cube_without(&[]).triangles,
+        };
+        let input = merged(&[(cube_without(&[]), Vec3::ZERO), (small, Vec3::splat(0.4))]);
+        let res = 64;
+        let alone = make_watertight(&cube_without(&[]), &opts(res), MemoryLimit::Unlimited)
+            .expect("cube alone");
+        let out = make_watertight(&input, &opts(res), MemoryLimit::Unlimited).expect("convert");
+        assert_eq!(out.mesh.topology().components, 1, "the inner cube leaves no surface");
+        assert_eq!(out.stats.dropped_components, 0);
+        assert!(out.stats.enclosed_vertices > 0);
+        assert_eq!(out.mesh, alone.mesh, "the outer surface is the cube's own conversion");
     }
 
     #[test]
