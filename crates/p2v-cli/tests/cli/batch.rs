@@ -325,6 +325,44 @@ fn encode_picks_winding_signs_for_open_meshes_and_says_so() {
     assert!(!String::from_utf8_lossy(&res.stderr).contains("note:"), "watertight input");
 }
 
+/// Issue 15: what a reader tolerated reaches the user as `warning:` lines, the weld tolerance
+/// is a flag, and `watertight` keeps every part unless `--largest-only`.
+#[test]
+fn warnings_weld_tolerance_and_components_reach_the_command_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let obj = dir.path().join("two.obj");
+    // Two closed tetrahedra apart; one corner of the first repeated with float noise, and a
+    // material file that is not there.
+    let mut text = String::from("mtllib gone.mtl\n");
+    for x in [0.0, 3.0] {
+        text += &format!("v {x} 0 0\nv {} 0 0\nv {x} 1 0\nv {x} 0 1\n", x + 1.0);
+    }
+    text += "v -2.7e-16 0 0\nf 9 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n";
+    text += "f 5 7 6\nf 5 6 8\nf 5 8 7\nf 6 7 8\n";
+    std::fs::write(&obj, text).expect("write obj");
+    let info = |extra: &[&str]| {
+        let res = p2v(&[&["info", s(&obj), "--json"], extra].concat());
+        assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+        (report(&res), String::from_utf8_lossy(&res.stderr).into_owned())
+    };
+    let (r, stderr) = info(&[]);
+    assert!(stderr.starts_with("warning: ") && stderr.contains("mtllib gone.mtl"), "{stderr}");
+    assert_eq!(r["read"]["warnings"].as_array().map(Vec::len), Some(1), "{r}");
+    assert_eq!(r["clean"]["welded_near_vertices"], 1, "{r}");
+    assert_eq!(r["cleaned"]["watertight"], true, "{r}");
+    let (r, _) = info(&["--weld-tolerance", "0"]);
+    assert_eq!(r["cleaned"]["watertight"], false, "{r}");
+
+    let out = dir.path().join("two.ply");
+    for (flags, components) in [(&[][..], 2), (&["--largest-only"][..], 1)] {
+        let res =
+            p2v(&[&["watertight", s(&obj), "-o", s(&out), "--res", "64", "--json"][..], flags]
+                .concat());
+        assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+        assert_eq!(report(&res)["mesh"]["components"], components, "{flags:?}");
+    }
+}
+
 #[test]
 fn watertight_command_closes_an_open_mesh() {
     let dir = tempfile::tempdir().expect("tempdir");
