@@ -75,6 +75,12 @@ impl Progress {
         }
     }
 
+    /// Prints `warning` as one `warning:` line on stderr above the progress display (also
+    /// with `--quiet`: it is about the input, not the progress).
+    pub fn warn(&self, warning: &str) {
+        self.bar.suspend(|| eprintln!("warning: {warning}"));
+    }
+
     /// Removes the spinner.
     pub fn finish(&self) {
         self.bar.finish_and_clear();

@@ -35,6 +35,7 @@ use crate::encode::policy::choose_sign;
 use crate::encode::{EncodeOptions, encode_with};
 use crate::error::{Error, Result};
 use crate::format::{SourceInfo, TokenSet};
+use crate::geom::mesh::CleanOptions;
 use crate::io::{self, MeshFormat};
 use crate::stages::Stages;
 
@@ -105,6 +106,8 @@ pub enum Outcome {
         tokens: usize,
         /// Whether [`choose_sign`] chose winding-number signs for the mesh.
         winding_chosen: bool,
+        /// What the reader tolerated in the file ([`io::ReadReport::warnings`]).
+        warnings: Vec<String>,
     },
     /// A valid output of the same input and options was there already.
     UpToDate,
@@ -131,6 +134,9 @@ pub struct BatchOptions {
     pub check: bool,
     /// Files encoded at the same time, at least 1.
     pub jobs: usize,
+    /// How each mesh is cleaned. Token files do not record it, so a kept output may have been
+    /// made with another weld tolerance.
+    pub clean: CleanOptions,
 }
 
 /// The inputs of a folder (searched recursively for the mesh formats [`io`] reads, hidden
@@ -221,8 +227,9 @@ fn try_encode_item(item: &Item, opts: &BatchOptions) -> std::result::Result<Outc
         return Ok(Outcome::UpToDate);
     }
     let within = |what: &str, e: Error| e.context(format!("{what} {}", item.input.display()));
-    let raw = io::read_mesh(&item.input).map_err(|e| within("cannot read", e))?;
-    let (mesh, _) = raw.clean().map_err(|e| within("cannot use", e))?;
+    let (raw, read) =
+        io::read_mesh_with_report(&item.input).map_err(|e| within("cannot read", e))?;
+    let (mesh, _) = raw.clean_with(&opts.clean).map_err(|e| within("cannot use", e))?;
     let mut encode = opts.encode.clone();
     let winding_chosen = !opts.sign_given && choose_sign(&mesh, &mut encode).is_some();
     let source = SourceInfo::of_file(&item.input)?;
@@ -245,7 +252,7 @@ fn try_encode_item(item: &Item, opts: &BatchOptions) -> std::result::Result<Outc
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
     encoded.tokens.write(&item.output)?;
-    Ok(Outcome::Encoded { tokens: encoded.tokens.len(), winding_chosen })
+    Ok(Outcome::Encoded { tokens: encoded.tokens.len(), winding_chosen, warnings: read.warnings })
 }
 
 /// Whether `item.output` is a valid token file made from the current bytes of `item.input`

@@ -81,11 +81,17 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         sign_given: args.encode.sign_given(),
         check: args.check,
         jobs: args.jobs,
+        clean: global.clean_options(),
     };
     let start = Instant::now();
     let progress = Progress::counter(global, "batch", items.len());
     let failed = AtomicUsize::new(0);
-    let outcomes = batch::run(&items, &opts, |_, outcome| {
+    let outcomes = batch::run(&items, &opts, |i, outcome| {
+        if let Outcome::Encoded { warnings, .. } = outcome {
+            for warning in warnings {
+                progress.warn(&format!("{}: {warning}", items[i].input.display()));
+            }
+        }
         if matches!(outcome, Outcome::Failed { .. }) {
             failed.fetch_add(1, Ordering::Relaxed);
         }
@@ -99,7 +105,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let (mut encoded, mut up_to_date, mut tokens, mut winding) = (0, 0, 0, 0);
     for outcome in &outcomes {
         match outcome {
-            Outcome::Encoded { tokens: n, winding_chosen } => {
+            Outcome::Encoded { tokens: n, winding_chosen, .. } => {
                 encoded += 1;
                 tokens += n;
                 winding += usize::from(*winding_chosen);
