@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use p2v_core::{TokenSet, io};
 
-use super::report_mesh;
+use super::{print_warnings, report_mesh};
 use crate::Global;
 use crate::report::Report;
 
@@ -19,18 +19,22 @@ pub struct Args {
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let is_tokens = args.file.extension().is_some_and(|e| e.eq_ignore_ascii_case("p2v"));
-    let report = if is_tokens { token_info(&args.file)? } else { mesh_info(&args.file)? };
+    let report = if is_tokens { token_info(&args.file)? } else { mesh_info(&args.file, global)? };
     report.print(global);
     Ok(())
 }
 
-fn mesh_info(path: &Path) -> anyhow::Result<Report> {
-    let raw = io::read_mesh(path).with_context(|| format!("cannot read {}", path.display()))?;
+fn mesh_info(path: &Path, global: &Global) -> anyhow::Result<Report> {
+    let (raw, read) = io::read_mesh_with_report(path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    print_warnings(path, &read);
     let mut report = Report::default();
     report.set("file", path.display().to_string());
+    report.set("read", &read);
     report_mesh(&mut report, "as_loaded", &raw);
-    let (clean, clean_report) =
-        raw.clean().with_context(|| format!("cannot use {}", path.display()))?;
+    let (clean, clean_report) = raw
+        .clean_with(&global.clean_options())
+        .with_context(|| format!("cannot use {}", path.display()))?;
     report.set("clean", clean_report);
     report_mesh(&mut report, "cleaned", &clean);
     Ok(report)

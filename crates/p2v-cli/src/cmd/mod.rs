@@ -112,9 +112,10 @@ pub struct ConversionArgs {
     /// (default 1.5 voxels of the coarsest token level: thinner parts would not decode closed).
     #[arg(long, value_name = "VOXELS")]
     watertight_offset: Option<f64>,
-    /// Keep every component of the converted surface, not only the largest.
+    /// Keep only the largest component of the converted surface (the paper's rule; by
+    /// default every outer part is kept).
     #[arg(long)]
-    all_components: bool,
+    largest_only: bool,
 }
 
 impl ConversionArgs {
@@ -124,7 +125,7 @@ impl ConversionArgs {
         let opts = WatertightOptions {
             res: self.watertight_res.unwrap_or(base.res),
             offset: self.watertight_offset.unwrap_or(base.offset),
-            components: if self.all_components { Components::All } else { Components::Largest },
+            components: if self.largest_only { Components::Largest } else { Components::All },
         };
         opts.validate()?;
         Ok(opts)
@@ -312,15 +313,28 @@ impl MetricArgs {
     }
 }
 
-/// Reads and cleans the mesh at `path`.
-pub fn load_mesh(path: &Path, stages: &mut Stages<'_>) -> anyhow::Result<(TriMesh, CleanReport)> {
-    let raw = stages
-        .run("read", || io::read_mesh(path))
+/// Reads and cleans the mesh at `path`; what the reader tolerated is printed on stderr, one
+/// `warning:` line each (also with `--quiet`: the input is not quite what it claims to be).
+pub fn load_mesh(
+    path: &Path,
+    global: &Global,
+    stages: &mut Stages<'_>,
+) -> anyhow::Result<(TriMesh, CleanReport)> {
+    let (raw, read) = stages
+        .run("read", || io::read_mesh_with_report(path))
         .with_context(|| format!("cannot read {}", path.display()))?;
+    print_warnings(path, &read);
     let cleaned = stages
-        .run("clean", || raw.clean())
+        .run("clean", || raw.clean_with(&global.clean_options()))
         .with_context(|| format!("cannot use {}", path.display()))?;
     Ok(cleaned)
+}
+
+/// Prints each warning of `read` as one `warning: path: ...` line on stderr.
+pub fn print_warnings(path: &Path, read: &io::ReadReport) {
+    for warning in &read.warnings {
+        eprintln!("warning: {}: {warning}", path.display());
+    }
 }
 
 /// Fails unless `path` has an extension the mesh writer supports, before any work is done.
