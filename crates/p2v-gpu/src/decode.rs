@@ -155,7 +155,8 @@ pub fn decode(
         let ring = |v| ring_value(&host, grid, v, &opts.field);
         match (opts.field.cracks, runs) {
             (CrackRule::Label, Some(runs)) => {
-                let labels = label_fixes(&runs, grid, |v| host.vertex_value(v));
+                let close = opts.field.close_holes;
+                let labels = label_fixes(&runs, grid, close, |v| host.vertex_value(v));
                 labelled = (labels.regions, labels.conflict_vertices);
                 (labels.fixes, Growth::from(labels.growth))
             }

@@ -231,6 +231,12 @@ pub struct DecodeArgs {
     /// literal decoder, which leaves holes).
     #[arg(long, value_enum, default_value_t = Cracks::Label)]
     cracks: Cracks,
+    /// With --cracks label: close holes up to 2 cells wide in the shell of tokens before
+    /// labelling, so that they do not join its inside to the outside. For tokens a model
+    /// predicted (the VAE's, a generative model's); the encoder's shells have no holes, and it
+    /// would close gaps of 1–2 cells between their surfaces.
+    #[arg(long)]
+    close_holes: bool,
     /// Where to decode: auto (a hardware GPU if there is one, else the CPU), cpu, or gpu (any
     /// Vulkan adapter, lavapipe included). P2V_ADAPTER=NAME picks an adapter by name.
     #[arg(long, default_value = "auto", value_parser = ["auto", "cpu", "gpu"])]
@@ -255,6 +261,7 @@ impl DecodeArgs {
                     Cracks::Grow => CrackRule::Grow,
                     Cracks::Off => CrackRule::Off,
                 },
+                close_holes: self.close_holes,
                 ..FieldOptions::default()
             },
             ..DecodeOptions::default()

@@ -7,6 +7,7 @@ use anyhow::Context;
 use p2v_core::TokenSet;
 use p2v_core::eval::metrics::{Comparison, MetricOptions, compare_meshes};
 use p2v_core::format::SourceInfo;
+use p2v_core::decode::field::FieldOptions;
 use p2v_core::{DecodeOptions, Decoded, decode::decode_with, encode::encode_with};
 use p2v_vae::codec::{DEFAULT_BATCH, StageRun, decode_latents, encode_tokens};
 use p2v_vae::latents::Latents;
@@ -98,9 +99,9 @@ struct DecodeCmd {
 
 /// Mesh → tokens → latents → tokens → mesh, with the metrics of the direct and the VAE decode.
 ///
-/// The preset defaults to pivot-128, where the shipped model's (models/vae-small) decodes of
-/// the shared watertight meshes are all closed; at pivot-512 three of six still have open
-/// edges (see its README).
+/// The preset defaults to pivot-128, the shipped model's (models/vae-small) best. Every decode
+/// is closed; the VAE's is made with --close-holes (holes of 1–2 voxels in its shell of tokens
+/// would join the inside to the outside).
 #[derive(Debug, clap::Args)]
 #[command(after_help = "Example:\n  p2v vae roundtrip spot.obj -o spot.vae.obj --preset pivot-512")]
 #[command(mut_arg("preset", |a| a.default_value("pivot-128")))]
@@ -240,7 +241,10 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
     let (vae_tokens, dec_runs) = stages
         .run("vae decode", || decode_latents(&mut model, &latents, a.model.batch))
         .context("cannot decode the latents")?;
-    let vae_decoded = decode_normalized(&vae_tokens, &dopts, &mut stages, "VAE")?;
+    // The model's shells can have holes: they are closed before labelling (`--close-holes`).
+    let vae_opts =
+        DecodeOptions { field: FieldOptions { close_holes: true, ..dopts.field }, ..dopts };
+    let vae_decoded = decode_normalized(&vae_tokens, &vae_opts, &mut stages, "VAE")?;
     let direct_decoded = decode_normalized(tokens, &dopts, &mut stages, "direct")?;
     let (vae_mesh, direct_mesh) = (&vae_decoded.mesh, &direct_decoded.mesh);
     let unit = stages.run("normalize input", || tokens.meta.normalization.apply(&mesh));

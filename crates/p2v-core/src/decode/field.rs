@@ -118,6 +118,13 @@ pub struct FieldOptions {
     pub max_grown_fraction: f64,
     /// Farthest ring searched for planes to extrapolate to a new vertex.
     pub max_ring: u32,
+    /// [`CrackRule::Label`]: label the regions of the covered cells' closing, so that holes up
+    /// to 2 cells wide in a shell of tokens do not join its inside to the outside (tokens a
+    /// model predicts, whose shells have such holes); the hole cells whose corners have both
+    /// labels are meshed. Off for the encoder's tokens, whose shells are whole: it would close
+    /// gaps of 1–2 cells between surfaces.
+    #[serde(default)]
+    pub close_holes: bool,
 }
 
 impl Default for FieldOptions {
@@ -128,6 +135,7 @@ impl Default for FieldOptions {
             max_rounds: 16,
             max_grown_fraction: 0.25,
             max_ring: 4,
+            close_holes: false,
         }
     }
 }
@@ -405,17 +413,18 @@ pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Fi
             let touched = fix_crack_signs(&mut field);
             close_cracks(&mut field, opts, Some(&touched), ring);
         }
-        CrackRule::Label => label_field(&mut field),
+        CrackRule::Label => label_field(&mut field, opts.close_holes),
     }
     field
 }
 
 /// [`CrackRule::Label`] on a field of every covered cell: the values follow the labels of
 /// [`label_fixes`] and the cells it grows are added.
-fn label_field(field: &mut Field) {
+fn label_field(field: &mut Field, close_holes: bool) {
     let grid = field.grid;
     let runs = CoveredRuns::from_cells(grid.res(), &field.cells);
-    let labels = label_fixes(&runs, grid, |v| field.vertex(v).map(|i| field.values[i]));
+    let labels =
+        label_fixes(&runs, grid, close_holes, |v| field.vertex(v).map(|i| field.values[i]));
     for &(v, value) in &labels.fixes {
         if let Some(i) = field.vertex(unpack(v)) {
             field.values[i] = value;
@@ -780,7 +789,9 @@ pub fn crossing_field(
         let mut labelled = None;
         let (from, growth) = match opts.cracks {
             CrackRule::Label => {
-                let labels = label_fixes(&covered_runs, grid, |v| covered.vertex_value(v));
+                let labels = label_fixes(&covered_runs, grid, opts.close_holes, |v| {
+                    covered.vertex_value(v)
+                });
                 fixes = labels.fixes;
                 labelled = Some((labels.regions, labels.conflict_vertices));
                 (fixed_frontier(&fixes, &mut covered), Growth::from(labels.growth))

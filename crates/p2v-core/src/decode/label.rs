@@ -149,6 +149,92 @@ impl CoveredRuns {
         &self.runs[self.starts[r] as usize..self.starts[r + 1] as usize]
     }
 
+    /// The morphological closing of the covered cells by a 3×3×3 cube: the cells all of whose
+    /// 27 neighbours lie within one cell (Chebyshev) of a covered cell, and the covered cells.
+    /// It fills holes up to 2 cells wide in a shell of covered cells; cells on the grid's border
+    /// are added only when covered. Cost `O(r² + 9 S)` over rows of runs.
+    pub fn closing(&self) -> CoveredRuns {
+        let res = self.res;
+        let rows_around = |i: u32, j: u32| {
+            (i.saturating_sub(1)..(i + 2).min(res))
+                .flat_map(move |a| (j.saturating_sub(1)..(j + 2).min(res)).map(move |b| (a, b)))
+        };
+        let from_rows = |row: &dyn Fn(u32, u32) -> Vec<[u32; 2]>| {
+            let mut starts = Vec::with_capacity((res as usize).pow(2) + 1);
+            let mut runs = Vec::new();
+            for i in 0..res {
+                for j in 0..res {
+                    starts.push(runs.len() as u32);
+                    runs.extend(row(i, j));
+                }
+            }
+            starts.push(runs.len() as u32);
+            CoveredRuns { res, starts, runs }
+        };
+        // Dilation: the 9 rows around, each run grown by one cell along `k`.
+        let dilated = from_rows(&|i, j| {
+            let mut grown: Vec<[u32; 2]> = rows_around(i, j)
+                .flat_map(|(a, b)| self.row(a, b).iter())
+                .map(|&[lo, hi]| [lo.saturating_sub(1), (hi + 1).min(res)])
+                .collect();
+            grown.sort_unstable();
+            let mut merged: Vec<[u32; 2]> = Vec::with_capacity(grown.len());
+            for r in grown {
+                match merged.last_mut() {
+                    Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
+                    _ => merged.push(r),
+                }
+            }
+            merged
+        });
+        // Erosion: within every one of the 9 rows around (the outside of the grid is not
+        // dilated), each run shrunk by one cell; then the covered cells again.
+        from_rows(&|i, j| {
+            let on_border = i == 0 || j == 0 || i == res - 1 || j == res - 1;
+            let mut kept: Vec<[u32; 2]> = if on_border {
+                Vec::new()
+            } else {
+                let mut acc: Vec<[u32; 2]> = vec![[0, res]];
+                for (a, b) in rows_around(i, j) {
+                    let shrunk = dilated.row(a, b).iter().filter_map(|&[lo, hi]| {
+                        let (lo, hi) = (lo + 1, hi.saturating_sub(1));
+                        (lo < hi).then_some([lo, hi])
+                    });
+                    acc = intersect(&acc, &shrunk.collect::<Vec<_>>());
+                    if acc.is_empty() {
+                        break;
+                    }
+                }
+                acc
+            };
+            kept.extend_from_slice(self.row(i, j));
+            kept.sort_unstable();
+            let mut merged: Vec<[u32; 2]> = Vec::with_capacity(kept.len());
+            for r in kept {
+                match merged.last_mut() {
+                    Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
+                    _ => merged.push(r),
+                }
+            }
+            merged
+        })
+    }
+
+    /// The cells of `self` that `other` (a grid of the same resolution) does not cover,
+    /// ascending keys.
+    pub fn cells_not_in(&self, other: &CoveredRuns) -> Vec<u64> {
+        let mut out = Vec::new();
+        for i in 0..self.res {
+            for j in 0..self.res {
+                for &[lo, hi] in self.row(i, j) {
+                    let c = UVec3::new(i, j, 0);
+                    out.extend((lo..hi).map(|k| c + UVec3::Z * k).filter(|&c| !other.covers(c)));
+                }
+            }
+        }
+        out.into_iter().map(pack).collect()
+    }
+
     /// Whether cell `c` (on the grid) is covered.
     pub fn covers(&self, c: UVec3) -> bool {
         let row = self.row(c.x, c.y);
@@ -325,12 +411,25 @@ const COVERED: u32 = u32::MAX;
 pub fn label_fixes(
     covered: &CoveredRuns,
     grid: Grid,
+    close_holes: bool,
     value: impl Fn(UVec3) -> Option<f32> + Sync,
 ) -> Labels {
     let res = grid.res();
     let h = grid.h() as f32;
-    let regions = Regions::new(covered);
-    let (touching, sets) = touching_vertices(covered, &regions, &value);
+    let closed = if close_holes {
+        std::borrow::Cow::Owned(covered.closing())
+    } else {
+        std::borrow::Cow::Borrowed(covered)
+    };
+    let regions = Regions::new(&closed);
+    let (touching, sets) = touching_vertices(&closed, &regions, &value);
+    // Whether grid vertex `w` is a corner of a covered cell (not only of hole cells).
+    let on_covered = |w: UVec3| {
+        CORNER_OFFSETS.iter().any(|o| {
+            let o = UVec3::from(o.map(u32::from));
+            w.cmpge(o).all() && (w - o).max_element() < res && covered.covers(w - o)
+        })
+    };
     // Votes in key order: deterministic sums.
     let mut votes = vec![0.0f64; regions.runs.len() + 1];
     let clamp = VOTE_SATURATION * h;
@@ -358,18 +457,33 @@ pub fn label_fixes(
             if labels.all(|l| l == first) { (first, false) } else { (t.value < 0.0, true) }
         })
         .collect();
+    // Hole cells' own vertices have no value to fix: the growth values them.
     let fixes: Vec<(u64, f32)> = touching
         .iter()
         .zip(&labelled)
-        .filter(|(t, (label, _))| (t.value < 0.0) != *label)
+        .filter(|(t, (label, _))| {
+            (t.value < 0.0) != *label && !(close_holes && !on_covered(unpack(t.key)))
+        })
         .map(|(t, &(label, _))| {
             (t.key, if label { -FIXED_MAGNITUDE * h } else { FIXED_MAGNITUDE * h })
         })
         .collect();
     let label_of =
         |key: u64| touching.binary_search_by_key(&key, |t| t.key).ok().map(|i| labelled[i].0);
+    // A vertex's label: a touching vertex's, else that of `side` (a region's vertex), else its
+    // value's sign (a vertex of covered and hole cells only), else outside (of hole cells only).
+    let vertex_label = |w: u64, side: Option<bool>| {
+        label_of(w).or(side).unwrap_or_else(|| value(unpack(w)).is_some_and(|x| x < 0.0))
+    };
+    let mixed = |c: UVec3, side: Option<bool>| {
+        let mut corners = CORNER_OFFSETS
+            .iter()
+            .map(|d| vertex_label(pack(c + UVec3::from(d.map(u32::from))), side));
+        let first = corners.next().unwrap_or(false);
+        corners.any(|l| l != first)
+    };
     // The uncovered cells at conflict vertices whose corners have both labels.
-    let mut cells: Vec<(u64, bool)> = touching
+    let mut cells: Vec<(u64, Option<bool>)> = touching
         .par_iter()
         .zip(&labelled)
         .filter(|(_, (_, conflict))| *conflict)
@@ -381,26 +495,31 @@ pub fn label_fixes(
                 if c.min_element() < 0 || c.max_element() >= res as i32 {
                     return None;
                 }
-                let side = inside(regions.of(c)?);
+                let side = Some(inside(regions.of(c)?));
                 let c = c.as_uvec3();
-                let mut corners = CORNER_OFFSETS
-                    .iter()
-                    .map(|d| label_of(pack(c + UVec3::from(d.map(u32::from)))).unwrap_or(side));
-                let first = corners.next()?;
-                corners.any(|l| l != first).then_some((pack(c), side))
+                mixed(c, side).then_some((pack(c), side))
             })
         })
         .collect();
+    // The hole cells whose corners have both labels: they close the holes.
+    if close_holes {
+        let holes = closed.cells_not_in(covered);
+        cells.par_extend(
+            holes.into_par_iter().filter(|&c| mixed(unpack(c), None)).map(|c| (c, None)),
+        );
+    }
     cells.par_sort_unstable();
     cells.dedup();
+    // The corners of the added cells that no covered cell has, on their label's side.
     let mut new_values: Vec<(u64, f32)> = cells
         .iter()
         .flat_map(|&(c, side)| {
             let c = unpack(c);
             CORNER_OFFSETS.iter().filter_map(move |d| {
-                let w = pack(c + UVec3::from(d.map(u32::from)));
-                let x = if side { -GROWN_MAGNITUDE * h } else { GROWN_MAGNITUDE * h };
-                label_of(w).is_none().then_some((w, x))
+                let w = c + UVec3::from(d.map(u32::from));
+                let bare = if close_holes { !on_covered(w) } else { label_of(pack(w)).is_none() };
+                let x = if vertex_label(pack(w), side) { -GROWN_MAGNITUDE } else { GROWN_MAGNITUDE };
+                bare.then_some((pack(w), x * h))
             })
         })
         .collect();
@@ -544,6 +663,24 @@ fn column_touching(
     }
 }
 
+/// The intersection of two lists of disjoint ascending half-open intervals.
+fn intersect(a: &[[u32; 2]], b: &[[u32; 2]]) -> Vec<[u32; 2]> {
+    let mut out = Vec::new();
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        let (lo, hi) = (a[i][0].max(b[j][0]), a[i][1].min(b[j][1]));
+        if lo < hi {
+            out.push([lo, hi]);
+        }
+        if a[i][1] <= b[j][1] {
+            i += 1;
+        } else {
+            j += 1;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use glam::DVec3;
@@ -617,6 +754,74 @@ mod tests {
     }
 
     #[test]
+    fn the_closing_of_runs_is_the_closing_of_a_brute_force_search() {
+        let mut rng = Pcg64::seed_from_u64(5);
+        for case in 0..40 {
+            let res = rng.random_range(1..12u32);
+            let density = rng.random_range(0.05..0.9);
+            let keys: Vec<u64> = (0..res.pow(3))
+                .map(|i| UVec3::new(i / (res * res), i / res % res, i % res))
+                .filter(|_| rng.random_bool(density))
+                .map(pack)
+                .collect();
+            let runs = CoveredRuns::from_cells(res, &keys);
+            let closed = runs.closing();
+            let near = |c: glam::IVec3, d: i32| {
+                (0..27).map(|n| glam::IVec3::new(n / 9 - 1, n / 3 % 3 - 1, n % 3 - 1) * d).any(
+                    |o| {
+                        let y = c + o;
+                        y.min_element() >= 0
+                            && y.max_element() < res as i32
+                            && runs.covers(y.as_uvec3())
+                    },
+                )
+            };
+            for i in 0..res.pow(3) {
+                let c = UVec3::new(i / (res * res), i / res % res, i % res);
+                let ci = c.as_ivec3();
+                let dilated = |y: glam::IVec3| {
+                    (0..27).any(|n| near(y + glam::IVec3::new(n / 9 - 1, n / 3 % 3 - 1, n % 3 - 1), 0))
+                };
+                let eroded = (0..27).all(|n| {
+                    let y = ci + glam::IVec3::new(n / 9 - 1, n / 3 % 3 - 1, n % 3 - 1);
+                    y.min_element() >= 0 && y.max_element() < res as i32 && dilated(y)
+                });
+                let expected = runs.covers(c) || eroded;
+                assert_eq!(closed.covers(c), expected, "case {case}, res {res}, cell {c}");
+            }
+        }
+    }
+
+    #[test]
+    fn closing_holes_keeps_the_inside_of_a_shell_with_a_hole() {
+        let res = 10;
+        let shell = |c: UVec3| c.min_element() >= 2 && c.max_element() <= 7;
+        let wall = |c: UVec3| shell(c) && (c.min_element() == 2 || c.max_element() == 7);
+        let hole = |c: UVec3| c == UVec3::new(4, 4, 2) || c == UVec3::new(5, 4, 2);
+        let keys: Vec<u64> = (0..res * res * res)
+            .map(|i| UVec3::new(i / (res * res), i / res % res, i % res))
+            .filter(|&c| wall(c) && !hole(c))
+            .map(pack)
+            .collect();
+        let runs = CoveredRuns::from_cells(res, &keys);
+        let grid = Grid::new(res).expect("grid");
+        // Planes that say inside within the shell's middle (x, y, z in 3..=7), outside beyond.
+        let value = |v: UVec3| {
+            let inner = v.min_element() >= 3 && v.max_element() <= 7;
+            Some(if inner { -0.5 } else { 0.5 })
+        };
+        // The hole joins the inside to the outside: one region, every inside vertex fixed out.
+        let leaky = label_fixes(&runs, grid, false, value);
+        assert_eq!(leaky.regions, 1);
+        // Closed, the inside is a region of its own, inside, and the hole cells are meshed.
+        let closed = label_fixes(&runs, grid, true, value);
+        assert_eq!(closed.regions, 2);
+        assert!(closed.fixes.len() < leaky.fixes.len() / 4, "{} fixes", closed.fixes.len());
+        let holes: Vec<u64> = [UVec3::new(4, 4, 2), UVec3::new(5, 4, 2)].map(pack).to_vec();
+        assert!(holes.iter().all(|c| closed.growth.cells.contains(c)), "{:?}", closed.growth);
+    }
+
+    #[test]
     fn a_covered_shell_splits_the_grid_into_its_inside_and_the_outside() {
         let res = 10;
         let shell = |c: UVec3| c.min_element() >= 2 && c.max_element() <= 7;
@@ -633,7 +838,7 @@ mod tests {
         // The planes say inside everywhere but at one wall vertex: the inside votes inside, the
         // outside is outside whatever the votes, and nothing conflicts.
         let labels =
-            label_fixes(&runs, grid, |v| Some(if v == UVec3::new(4, 4, 3) { 0.5 } else { -0.5 }));
+            label_fixes(&runs, grid, false, |v| Some(if v == UVec3::new(4, 4, 3) { 0.5 } else { -0.5 }));
         assert_eq!(labels.conflict_vertices, 0);
         assert!(labels.growth.cells.is_empty());
         // Every vertex of the outer face of the wall is fixed to outside, the one inner vertex
@@ -768,7 +973,8 @@ mod tests {
     }
 
     /// Decodes random token sets on their own grid and on finer ones (the crossing decode)
-    /// with the default rule: every mesh is closed, manifold along edges and oriented.
+    /// with the default rule, holes closed or not: every mesh is closed, manifold along edges
+    /// and oriented.
     #[test]
     fn every_random_token_set_decodes_closed_manifold_and_oriented() {
         let mut rng = Pcg64::seed_from_u64(0x6c61_6265_6c73);
@@ -779,16 +985,19 @@ mod tests {
             tokens.validate().unwrap_or_else(|e| panic!("case {case}: {e}"));
             for factor in [1, 2, 3] {
                 let res = tokens.meta.r_max * factor;
-                let opts = DecodeOptions { res: Some(res), normalized: true, ..Default::default() };
+                let mut opts =
+                    DecodeOptions { res: Some(res), normalized: true, ..Default::default() };
+                opts.field.close_holes = case % 2 == 1;
                 let Ok(d) = decode_with(&tokens, &opts, &mut Stages::default()) else { continue };
                 decoded += 1;
                 let t = d.mesh.topology();
                 if (t.boundary_edges, t.non_manifold_edges, t.misoriented_edges) != (0, 0, 0) {
                     failures.push(format!(
-                        "case {case} ({} tokens, levels {:?}, block map {}) at {res}: {} boundary, {} non-manifold, {} misoriented edges",
+                        "case {case} ({} tokens, levels {:?}, block map {}, holes closed {}) at {res}: {} boundary, {} non-manifold, {} misoriented edges",
                         tokens.len(),
                         tokens.meta.levels,
                         tokens.block_map.is_some(),
+                        opts.field.close_holes,
                         t.boundary_edges,
                         t.non_manifold_edges,
                         t.misoriented_edges
