@@ -32,6 +32,14 @@
 //! later step deletes triangles. The averaged planes decide where the surface is, never whether
 //! it is closed.
 //!
+//! **Holes** ([`label_fixes`]' `close_holes`, for tokens a model predicted): the regions are
+//! those of the covered cells' closing ([`CoveredRuns::closing`]), so that a hole of 1–2 cells
+//! in a shell does not join its inside to the outside. A hole cell's vertices that no covered
+//! cell has take the label of the regions they touch, or outside; every hole cell whose corners
+//! have both labels is added, its bare corners valued like a grown cell's. The invariant holds
+//! as it is stated: the labels are still a function of the vertex, and every cell with both
+//! labels is meshed.
+//!
 //! **Cost.** Regions by runs: per row `(i, j)` of the grid the uncovered cells form runs along
 //! `k`, and union-find unites the overlapping runs of face-adjacent rows: `O(r² + S)` for `S`
 //! runs of covered cells. Votes and labels read the field at the covered-cell vertices that
