@@ -211,6 +211,22 @@ fn gpu_decode_options_match_cpu() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// Holes closed (`--close-holes`) on tokens with holes in their shell, as a model predicts
+/// them: every 7th token of fandisk at pivot-128 dropped.
+#[test]
+fn gpu_decode_with_holes_closed_matches_cpu() {
+    let Some(gpu) = gpu() else { return };
+    let mut t = tokens("fandisk.obj", "pivot-128");
+    let keep = |i: &usize| i % 7 != 3;
+    t.pivots = t.pivots.iter().enumerate().filter(|(i, _)| keep(i)).map(|e| *e.1).collect();
+    t.signs = t.signs.iter().enumerate().filter(|(i, _)| keep(i)).map(|e| *e.1).collect();
+    t.levels = t.levels.iter().enumerate().filter(|(i, _)| keep(i)).map(|e| *e.1).collect();
+    let field = FieldOptions { close_holes: true, ..FieldOptions::default() };
+    let opts = DecodeOptions { normalized: true, field, ..DecodeOptions::default() };
+    let a = parity(&gpu, &t, &opts).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(a.boundary_edges, 0);
+}
+
 #[test]
 fn gpu_decode_in_slabs_equals_cpu_decode() {
     let Some(mut gpu) = gpu() else { return };

@@ -1,8 +1,8 @@
 //! Closure by construction (SPEC §3) on token sets built from arbitrary bytes: one or two levels
 //! (a random block map for two), voxels, pivots anywhere in them and signs as the bytes say.
 //! Every set the reader accepts decodes, on its own grid and on one twice as fine (the
-//! crossing decode), to an error or to a mesh with no boundary, non-manifold or misoriented
-//! edge.
+//! crossing decode), holes closed or not, to an error or to a mesh with no boundary,
+//! non-manifold or misoriented edge.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -89,15 +89,16 @@ fn token_set(data: &[u8]) -> Option<TokenSet> {
 
 fuzz_target!(|data: &[u8]| {
     let Some(set) = token_set(data) else { return };
-    for factor in [1, 2] {
-        let opts =
+    for (factor, close_holes) in [(1, false), (2, false), (1, true), (2, true)] {
+        let mut opts =
             DecodeOptions { res: Some(set.meta.r_max * factor), normalized: true, ..Default::default() };
+        opts.field.close_holes = close_holes;
         let Ok(decoded) = decode_with(&set, &opts, &mut Stages::default()) else { continue };
         let t = decoded.mesh.topology();
         assert_eq!(
             (t.boundary_edges, t.non_manifold_edges, t.misoriented_edges),
             (0, 0, 0),
-            "{} tokens at {}",
+            "{} tokens at {}, holes closed {close_holes}",
             set.len(),
             set.meta.r_max * factor
         );

@@ -5,9 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use p2v_core::TokenSet;
+use p2v_core::decode::field::FieldOptions;
 use p2v_core::eval::metrics::{Comparison, MetricOptions, compare_meshes};
 use p2v_core::format::SourceInfo;
-use p2v_core::decode::field::FieldOptions;
 use p2v_core::{DecodeOptions, Decoded, decode::decode_with, encode::encode_with};
 use p2v_vae::codec::{DEFAULT_BATCH, StageRun, decode_latents, encode_tokens};
 use p2v_vae::latents::Latents;

@@ -789,9 +789,8 @@ pub fn crossing_field(
         let mut labelled = None;
         let (from, growth) = match opts.cracks {
             CrackRule::Label => {
-                let labels = label_fixes(&covered_runs, grid, opts.close_holes, |v| {
-                    covered.vertex_value(v)
-                });
+                let labels =
+                    label_fixes(&covered_runs, grid, opts.close_holes, |v| covered.vertex_value(v));
                 fixes = labels.fixes;
                 labelled = Some((labels.regions, labels.conflict_vertices));
                 (fixed_frontier(&fixes, &mut covered), Growth::from(labels.growth))

@@ -526,7 +526,8 @@ pub fn label_fixes(
             CORNER_OFFSETS.iter().filter_map(move |d| {
                 let w = c + UVec3::from(d.map(u32::from));
                 let bare = if close_holes { !on_covered(w) } else { label_of(pack(w)).is_none() };
-                let x = if vertex_label(pack(w), side) { -GROWN_MAGNITUDE } else { GROWN_MAGNITUDE };
+                let x =
+                    if vertex_label(pack(w), side) { -GROWN_MAGNITUDE } else { GROWN_MAGNITUDE };
                 bare.then_some((pack(w), x * h))
             })
         })
@@ -788,7 +789,8 @@ mod tests {
                 let c = UVec3::new(i / (res * res), i / res % res, i % res);
                 let ci = c.as_ivec3();
                 let dilated = |y: glam::IVec3| {
-                    (0..27).any(|n| near(y + glam::IVec3::new(n / 9 - 1, n / 3 % 3 - 1, n % 3 - 1), 0))
+                    (0..27)
+                        .any(|n| near(y + glam::IVec3::new(n / 9 - 1, n / 3 % 3 - 1, n % 3 - 1), 0))
                 };
                 let eroded = (0..27).all(|n| {
                     let y = ci + glam::IVec3::new(n / 9 - 1, n / 3 % 3 - 1, n % 3 - 1);
@@ -845,8 +847,9 @@ mod tests {
         let grid = Grid::new(res).expect("grid");
         // The planes say inside everywhere but at one wall vertex: the inside votes inside, the
         // outside is outside whatever the votes, and nothing conflicts.
-        let labels =
-            label_fixes(&runs, grid, false, |v| Some(if v == UVec3::new(4, 4, 3) { 0.5 } else { -0.5 }));
+        let labels = label_fixes(&runs, grid, false, |v| {
+            Some(if v == UVec3::new(4, 4, 3) { 0.5 } else { -0.5 })
+        });
         assert_eq!(labels.conflict_vertices, 0);
         assert!(labels.growth.cells.is_empty());
         // Every vertex of the outer face of the wall is fixed to outside, the one inner vertex
