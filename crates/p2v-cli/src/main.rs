@@ -28,6 +28,7 @@ Examples:
   p2v eval bunny.obj bunny.glb                  metrics between two meshes (x10^3)
   p2v analyze fandisk.obj --res 64,128,256      ambiguous voxels per resolution
   p2v report meshes/ --presets pivot-128,pivot-256,grid-sdf-256 -o report/
+  p2v rd spot.obj fandisk.obj -o rd/           tokens against p2s, uniform and pyramids at 512
   p2v watertight teapot.obj -o teapot.closed.glb --res 512
   p2v batch meshes/ -o tokens/ --preset pivot-256 --jobs 2
   p2v info bunny.p2v
@@ -89,6 +90,7 @@ enum Command {
     Eval(cmd::eval::Args),
     Analyze(cmd::analyze::Args),
     Report(cmd::report::Args),
+    Rd(cmd::rd::Args),
 }
 
 fn main() -> ExitCode {
@@ -118,5 +120,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(a) => cmd::eval::run(a, &cli.global),
         Command::Analyze(a) => cmd::analyze::run(a, &cli.global),
         Command::Report(a) => cmd::report::run(a, &cli.global),
+        Command::Rd(a) => cmd::rd::run(a, &cli.global),
     }
 }

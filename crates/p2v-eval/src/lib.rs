@@ -19,6 +19,8 @@
 //! - [`evaluate_meshes`]: two meshes compared in the reference's normalized frame (`p2v eval`).
 //! - [`evaluate_files`]: every preset on every mesh of a folder, in parallel (`p2v report`).
 //! - [`write_report`]: the report files.
+//! - [`rd_curves`], [`write_rd`]: rate–distortion curves of uniform tokens and pyramids decoded
+//!   at one resolution, with the area between them (`p2v rd`).
 //!
 //! Every distance is in the normalized frame of the reference and shown ×10³ (the `_e3`
 //! fields). The metrics and diagnostics themselves live in `p2v-core` (`metrics`,
@@ -42,6 +44,7 @@
 pub mod aggregate;
 pub mod dataset;
 pub mod preset;
+pub mod rd;
 pub mod run;
 pub mod scores;
 pub mod write;
@@ -51,6 +54,7 @@ pub use dataset::{
     DatasetReport, Event, Failure, ReportOptions, Skipped, evaluate_files, list_files,
 };
 pub use preset::{EvalPreset, PresetKind};
+pub use rd::{Gap, Method, RdCurves, RdOptions, RdPoint, rd_curves};
 pub use run::{MeshInfo, PresetRun, run_preset};
 pub use scores::{MeshEvaluation, REPORT_SCALE, Scores, evaluate_meshes};
-pub use write::{REPORT_FILES, write_report};
+pub use write::{RD_FILES, REPORT_FILES, write_rd, write_report};

@@ -3,10 +3,10 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use p2v_core::encode::encode_with;
 use p2v_core::encode::pyramid::level_map_mesh;
 use p2v_core::format::SourceInfo;
 use p2v_core::io;
-use p2v_core::{Preset, encode::encode_with};
 
 use super::{EncodeArgs, load_mesh};
 use crate::Global;
@@ -33,7 +33,7 @@ pub struct Args {
 
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let mut opts = args.encode.options()?;
-    if args.map_out.is_some() && !matches!(opts.preset, Preset::Pyramid { .. }) {
+    if args.map_out.is_some() && opts.preset.levels().len() < 2 {
         anyhow::bail!("--map-out needs a pyramid preset (e.g. --preset pyramid-512)");
     }
     opts.memory_limit = global.memory_limit();

@@ -6,6 +6,7 @@ pub mod decode;
 pub mod encode;
 pub mod eval;
 pub mod info;
+pub mod rd;
 pub mod report;
 pub mod roundtrip;
 pub mod vae;
@@ -18,6 +19,7 @@ use p2v_core::decode::field::{Averaging, CrackRule, FieldOptions};
 use p2v_core::encode::pivot::SignMode;
 use p2v_core::encode::policy::choose_sign;
 use p2v_core::encode::pyramid::Score;
+use p2v_core::encode::rd::Budget;
 use p2v_core::eval::metrics::MetricOptions;
 use p2v_core::geom::grid::Grid;
 use p2v_core::repair::watertight::{Components, WatertightOptions};
@@ -32,20 +34,27 @@ use crate::report::Report;
 #[derive(Debug, clap::Args)]
 pub struct EncodeArgs {
     /// Token layout: pivot-R (one grid of resolution R, e.g. pivot-256, pivot-512), or a
-    /// pyramid of macro-blocks at several resolutions: pyramid-512 (levels 128,256,512, ratios
-    /// 0.85,0.10,0.05) or pyramid-1024 (128,256,512,1024; 0.50,0.35,0.12,0.03).
+    /// pyramid of macro-blocks at several resolutions: pyramid-512 (levels 128,256,512, the
+    /// least estimated error for a budget of 0.15 of pivot-512's tokens), pyramid-512-paper
+    /// (the paper's shares 0.85,0.10,0.05) or pyramid-1024 (128,256,512,1024;
+    /// 0.50,0.35,0.12,0.03).
     #[arg(long, default_value = "pivot-512", value_name = "NAME")]
     preset: String,
     /// Shorthand for --preset pivot-R.
-    #[arg(long, value_name = "R", conflicts_with_all = ["preset", "levels", "ratios"])]
+    #[arg(long, value_name = "R", conflicts_with_all = ["preset", "levels", "ratios", "budget"])]
     res: Option<u32>,
     /// Pyramid levels, ascending resolutions, e.g. 128,256,512 (with --ratios, or the ratios of
     /// a pyramid --preset with as many levels).
     #[arg(long, value_name = "R,R,...", value_delimiter = ',')]
     levels: Option<Vec<u32>>,
     /// Pyramid ratios: share of the macro-blocks per level, coarsest first, summing to 1.
-    #[arg(long, value_name = "F,F,...", value_delimiter = ',')]
+    #[arg(long, value_name = "F,F,...", value_delimiter = ',', conflicts_with = "budget")]
     ratios: Option<Vec<f64>>,
+    /// Pyramid token budget, instead of fixed shares: a token count (e.g. 120000) or a share of
+    /// the finest level's tokens on every block (e.g. 0.15 of pivot-512's); each block takes
+    /// the level that minimizes the estimated error for it (rate–distortion optimization).
+    #[arg(long, value_name = "N|F")]
+    budget: Option<String>,
     /// How a pyramid ranks its blocks: error (how far from zero the field that the decoder lifts
     /// from the coarsest tokens is on the surface in each block) or paper (the paper's curvature
     /// and normal score).
@@ -163,23 +172,43 @@ impl EncodeArgs {
             Some(res) => Preset::Pivot { res },
             None => self.preset.parse::<Preset>()?,
         };
-        let preset = match (&self.levels, &self.ratios, preset) {
-            (None, None, p) => p,
-            (Some(levels), Some(ratios), _) => {
+        let budget = self.budget.as_deref().map(str::parse::<Budget>).transpose()?;
+        let pyramid_levels = match &preset {
+            Preset::Pyramid { levels, .. } | Preset::Budgeted { levels, .. } => {
+                Some(levels.clone())
+            }
+            _ => None,
+        };
+        let preset = match (&self.levels, &self.ratios, budget, preset) {
+            (None, None, None, p) => p,
+            (levels, None, Some(budget), _) => match levels.clone().or(pyramid_levels) {
+                Some(levels) => Preset::Budgeted { levels, budget },
+                None => anyhow::bail!(
+                    "--budget needs --levels or a pyramid --preset (e.g. pyramid-512)"
+                ),
+            },
+            (_, Some(_), Some(_), _) => anyhow::bail!("give --ratios or --budget, not both"),
+            (Some(levels), Some(ratios), None, _) => {
                 Preset::Pyramid { levels: levels.clone(), ratios: ratios.clone() }
             }
-            (Some(levels), None, Preset::Pyramid { ratios, .. })
+            (Some(levels), None, None, Preset::Pyramid { ratios, .. })
                 if ratios.len() == levels.len() =>
             {
                 Preset::Pyramid { levels: levels.clone(), ratios }
             }
-            (None, Some(ratios), Preset::Pyramid { levels, .. }) => {
-                Preset::Pyramid { levels, ratios: ratios.clone() }
+            (Some(levels), None, None, Preset::Budgeted { budget, .. }) => {
+                Preset::Budgeted { levels: levels.clone(), budget }
             }
-            (Some(_), None, _) => {
-                anyhow::bail!("--levels needs --ratios (or a pyramid --preset with as many levels)")
+            (
+                None,
+                Some(ratios),
+                None,
+                Preset::Pyramid { levels, .. } | Preset::Budgeted { levels, .. },
+            ) => Preset::Pyramid { levels, ratios: ratios.clone() },
+            (Some(_), None, None, _) => {
+                anyhow::bail!("--levels needs --ratios or --budget (or a pyramid --preset)")
             }
-            (None, Some(_), _) => {
+            (None, Some(_), None, _) => {
                 anyhow::bail!("--ratios needs --levels or a pyramid --preset (e.g. pyramid-512)")
             }
         };

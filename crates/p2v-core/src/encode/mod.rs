@@ -19,13 +19,16 @@
 pub mod pivot;
 pub mod policy;
 pub mod pyramid;
+pub mod rd;
 pub mod refine;
 pub mod sign;
 
 use std::str::FromStr;
 
 use crate::error::{Error, Result};
-use crate::format::{FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet};
+use crate::format::{
+    AllocationRecord, BudgetRecord, FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet,
+};
 use crate::geom::active::ActiveVoxels;
 use crate::geom::grid::{Grid, MAX_RESOLUTION};
 use crate::geom::mesh::TriMesh;
@@ -35,10 +38,13 @@ use crate::repair::{WatertightOptions, make_watertight};
 use crate::stages::Stages;
 use pivot::{MeshQueries, PivotOptions, PivotStats, Pivots, compute_pivots, compute_pivots_with};
 use pyramid::{
-    BLOCK_VOXELS, BlockMap, PyramidOptions, Score, active_blocks, allocate, error_scores,
-    paper_scores, pivots_in_blocks, residual_scores, score_samples,
+    BLOCK_VOXELS, BlockMap, PyramidOptions, Score, active_blocks, allocate, block_token_counts,
+    error_scores, keep_in_blocks, paper_scores, pivots_in_blocks, residual_scores, score_samples,
 };
-use refine::{REFINE_POINTS, even_points, refine_planes};
+use rd::{Budget, LevelCosts, allocate_budget};
+use refine::{
+    REFINE_POINTS, even_points, even_points_from, level_points, lifted_field, refine_planes,
+};
 use sign::Pseudonormals;
 
 /// A named token layout.
@@ -58,13 +64,40 @@ pub enum Preset {
         /// Share of the active blocks per level, summing to 1.
         ratios: Vec<f64>,
     },
+    /// A pyramid whose blocks take the levels that minimize the estimated decoded error for a
+    /// token budget ([`rd`]).
+    Budgeted {
+        /// Token grid resolutions, ascending, as for [`Preset::Pyramid`].
+        levels: Vec<u32>,
+        /// The token budget.
+        budget: rd::Budget,
+    },
 }
 
-/// The named pyramid presets of SPEC §4: name, levels, ratios.
+/// The named pyramid presets of SPEC §4 with fixed shares: name, levels, ratios.
+/// `pyramid-512-paper` is the paper's; `pyramid-512` itself is budgeted
+/// ([`BUDGETED_PRESETS`]).
 pub const PYRAMID_PRESETS: [(&str, &[u32], &[f64]); 2] = [
-    ("pyramid-512", &[128, 256, 512], &[0.85, 0.10, 0.05]),
+    ("pyramid-512-paper", &[128, 256, 512], &[0.85, 0.10, 0.05]),
     ("pyramid-1024", &[128, 256, 512, 1024], &[0.50, 0.35, 0.12, 0.03]),
 ];
+
+/// The default budget of `pyramid-512`, a share of the tokens of `pivot-512`: the trade the
+/// rate–distortion curves of the shared watertight meshes favour (README, "Rate and
+/// distortion").
+pub const PYRAMID_512_BUDGET: rd::Budget = rd::Budget::Share(0.15);
+
+/// Finest voxels per block edge of a budgeted pyramid (SPEC §4 has 32 for the paper's shares):
+/// the rate–distortion optimization gives each block the level it is worth, so smaller blocks
+/// follow the surface's needs more closely. Measured at a budget of 0.2 of pivot-512's tokens,
+/// decoded at 512, p2s ×10⁻³ for blocks of 32, 16 and 8: spot 0.0148, 0.0144, 0.0139; fandisk
+/// 0.0107, 0.0099, 0.0090 (at 0.1: 0.0217, 0.0152, 0.0131). The map costs `(r_max/8)³` bytes
+/// (256 KiB at 512, beside about 1.8 MB of tokens on spot).
+pub const BUDGET_BLOCK_VOXELS: u32 = 8;
+
+/// The named budgeted pyramid presets: name, levels, budget.
+pub const BUDGETED_PRESETS: [(&str, &[u32], rd::Budget); 1] =
+    [("pyramid-512", &[128, 256, 512], PYRAMID_512_BUDGET)];
 
 impl Preset {
     /// The preset's name: `pivot-512`, `pyramid-512`, or `pyramid-custom` for levels and
@@ -76,6 +109,10 @@ impl Preset {
                 .iter()
                 .find(|(_, l, r)| l == levels && r == ratios)
                 .map_or_else(|| "pyramid-custom".to_string(), |(name, _, _)| name.to_string()),
+            Preset::Budgeted { levels, budget } => BUDGETED_PRESETS
+                .iter()
+                .find(|(_, l, b)| l == levels && b == budget)
+                .map_or_else(|| "pyramid-custom".to_string(), |(name, _, _)| name.to_string()),
         }
     }
 
@@ -83,7 +120,7 @@ impl Preset {
     pub fn levels(&self) -> Vec<u32> {
         match self {
             Preset::Pivot { res } => vec![*res],
-            Preset::Pyramid { levels, .. } => levels.clone(),
+            Preset::Pyramid { levels, .. } | Preset::Budgeted { levels, .. } => levels.clone(),
         }
     }
 
@@ -97,29 +134,12 @@ impl Preset {
     pub fn validate(&self) -> Result<()> {
         match self {
             Preset::Pivot { res } => Grid::new(*res).map(|_| ()),
+            Preset::Budgeted { levels, budget } => {
+                budget.validate()?;
+                validate_levels(levels, BUDGET_BLOCK_VOXELS)
+            }
             Preset::Pyramid { levels, ratios } => {
-                if levels.len() < 2 || levels.len() > 8 || !levels.windows(2).all(|w| w[0] < w[1]) {
-                    return Err(Error::options(format!(
-                        "pyramid levels {levels:?} must be 2 to 8 ascending resolutions"
-                    )));
-                }
-                for &r in levels {
-                    Grid::new(r)?;
-                }
-                let r_max = self.r_max();
-                if !r_max.is_multiple_of(BLOCK_VOXELS) {
-                    return Err(Error::options(format!(
-                        "the finest pyramid level {r_max} must be a multiple of the block size {BLOCK_VOXELS}"
-                    )));
-                }
-                let blocks = r_max / BLOCK_VOXELS;
-                if let Some(r) =
-                    levels.iter().find(|&&r| !r.is_multiple_of(blocks) || !r_max.is_multiple_of(r))
-                {
-                    return Err(Error::options(format!(
-                        "pyramid level {r} must divide {r_max} and be a multiple of the {blocks} blocks per axis"
-                    )));
-                }
+                validate_levels(levels, BLOCK_VOXELS)?;
                 if ratios.len() != levels.len() {
                     return Err(Error::options(format!(
                         "{} ratios for {} levels: give one ratio per level",
@@ -140,6 +160,34 @@ impl Preset {
     }
 }
 
+/// Rejects pyramid levels that do not fit SPEC §4 with blocks of `block_voxels` finest voxels
+/// per edge: 2 to 8 ascending resolutions, the finest a multiple of the block size, each
+/// dividing the finest and a multiple of the blocks per axis.
+fn validate_levels(levels: &[u32], block_voxels: u32) -> Result<()> {
+    if levels.len() < 2 || levels.len() > 8 || !levels.windows(2).all(|w| w[0] < w[1]) {
+        return Err(Error::options(format!(
+            "pyramid levels {levels:?} must be 2 to 8 ascending resolutions"
+        )));
+    }
+    for &r in levels {
+        Grid::new(r)?;
+    }
+    let r_max = levels[levels.len() - 1];
+    if !r_max.is_multiple_of(block_voxels) {
+        return Err(Error::options(format!(
+            "the finest pyramid level {r_max} must be a multiple of the block size {block_voxels}"
+        )));
+    }
+    let blocks = r_max / block_voxels;
+    if let Some(r) = levels.iter().find(|&&r| !r.is_multiple_of(blocks) || !r_max.is_multiple_of(r))
+    {
+        return Err(Error::options(format!(
+            "pyramid level {r} must divide {r_max} and be a multiple of the {blocks} blocks per axis"
+        )));
+    }
+    Ok(())
+}
+
 impl Default for Preset {
     fn default() -> Self {
         Preset::Pivot { res: 512 }
@@ -153,9 +201,12 @@ impl FromStr for Preset {
         if let Some((_, levels, ratios)) = PYRAMID_PRESETS.iter().find(|(name, _, _)| *name == s) {
             return Ok(Preset::Pyramid { levels: levels.to_vec(), ratios: ratios.to_vec() });
         }
+        if let Some((_, levels, budget)) = BUDGETED_PRESETS.iter().find(|(name, _, _)| *name == s) {
+            return Ok(Preset::Budgeted { levels: levels.to_vec(), budget: *budget });
+        }
         let bad = || {
             Error::options(format!(
-                "unknown preset {s:?}: use pivot-R with R in 2..={MAX_RESOLUTION} (e.g. pivot-256, pivot-512), pyramid-512 or pyramid-1024"
+                "unknown preset {s:?}: use pivot-R with R in 2..={MAX_RESOLUTION} (e.g. pivot-256, pivot-512), pyramid-512, pyramid-512-paper or pyramid-1024"
             ))
         };
         let res = s.strip_prefix("pivot-").ok_or_else(bad)?.parse::<u32>().map_err(|_| bad())?;
@@ -256,7 +307,12 @@ pub fn encode_with(
         }
         Preset::Pyramid { ratios, .. } => {
             let (pivots, map) = encode_pyramid(&unit, &normals, &levels, ratios, opts, stages)?;
-            (pivots, Some(map))
+            (pivots, Some((map, None)))
+        }
+        Preset::Budgeted { budget, .. } => {
+            let (pivots, map, record) =
+                encode_budgeted(&unit, &normals, &levels, *budget, opts, stages)?;
+            (pivots, Some((map, Some(record))))
         }
     };
     let mut pivot_stats = PivotStats::default();
@@ -268,23 +324,31 @@ pub fn encode_with(
     }
     let active_voxels = pivots.iter().map(Pivots::len).collect();
     let pyramid = block_map.is_some();
+    let (block_map, budget) = block_map.map_or((None, None), |(m, b)| (Some(m), b));
     let tokens = stages.run("tokens", || TokenSet {
         meta: TokenMeta {
             format: "p2v".into(),
             version: FORMAT_VERSION,
             preset: opts.preset.name(),
             levels: levels.clone(),
-            ratios: match &opts.preset {
-                Preset::Pyramid { ratios, .. } => ratios.clone(),
-                Preset::Pivot { .. } => Vec::new(),
+            ratios: match (&opts.preset, &block_map) {
+                (Preset::Pyramid { ratios, .. }, _) => ratios.clone(),
+                // A budgeted allocation's shares are its outcome, recorded like the given ones.
+                (Preset::Budgeted { .. }, Some(map)) => {
+                    let counts = map.blocks_per_level(levels.len());
+                    let total = counts.iter().sum::<usize>().max(1) as f64;
+                    counts.iter().map(|&c| c as f64 / total).collect()
+                }
+                _ => Vec::new(),
             },
             r_max: levels.last().copied().unwrap_or_default(),
             margin: opts.margin,
             normalization,
             pivot: opts.pivot.into(),
             watertight: opts.watertight.map(Into::into),
-            block_voxels: pyramid.then_some(BLOCK_VOXELS),
-            allocation: pyramid.then_some(opts.pyramid.into()),
+            block_voxels: block_map.as_ref().map(|m| levels[levels.len() - 1] / m.blocks()),
+            allocation: pyramid
+                .then(|| AllocationRecord { budget, ..AllocationRecord::from(opts.pyramid) }),
             source,
             tool_version: env!("CARGO_PKG_VERSION").into(),
         },
@@ -367,4 +431,152 @@ fn encode_pyramid(
         }));
     }
     Ok((pivots, map))
+}
+
+/// Where the check points of [`encode_budgeted`] start in each triangle's sequence
+/// ([`even_points_from`]): past the points of any refinement, so that none is a fitted point.
+const CHECK_POINTS_SKIP: usize = 1 << 20;
+
+/// The budgeted pyramid stages of [`encode_with`] ([`rd`]): every level below the finest on the
+/// whole grid, its planes refined for the decoder's lifting ([`refine_planes`]) and its decoded
+/// error measured per block at evenly spread points; the finest level's error and tokens
+/// estimated from the two below it; the allocation that fits the budget; each level's tokens
+/// kept in its own blocks, and the finest level's pivots computed in its blocks only.
+///
+/// The finest level is not computed everywhere because that alone is the encode of
+/// `pivot-r_max`; the levels below it cost a quarter of that and less.
+fn encode_budgeted(
+    unit: &TriMesh,
+    normals: &Pseudonormals,
+    levels: &[u32],
+    budget: Budget,
+    opts: &EncodeOptions,
+    stages: &mut Stages<'_>,
+) -> Result<(Vec<Pivots>, BlockMap, BudgetRecord)> {
+    let top = levels.len() - 1;
+    let r_max = levels[top];
+    let blocks = r_max / BUDGET_BLOCK_VOXELS;
+    let coarse_grid = Grid::new(levels[0])?;
+    let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
+    let queries = MeshQueries::new(unit);
+    let check_points =
+        stages.run("refine points", || even_points_from(unit, REFINE_POINTS, CHECK_POINTS_SKIP));
+    // Each check point stands for the same area.
+    let per_point = unit.area() / check_points.len().max(1) as f64;
+    let mut below = Vec::with_capacity(top);
+    let mut blocks_active = Vec::new();
+    // Per level below the finest, per active block.
+    let mut errors: Vec<Vec<f64>> = Vec::with_capacity(top);
+    let mut tokens: Vec<Vec<u64>> = Vec::with_capacity(top);
+    for &r in &levels[..top] {
+        let grid = Grid::new(r)?;
+        let active = stages.run("active voxels", || ActiveVoxels::find(unit, grid));
+        let mut pivots =
+            stages.run("pivots", || compute_pivots_with(&queries, &active, normals, &coarse_opts));
+        if blocks_active.is_empty() {
+            blocks_active = active_blocks(&pivots.keys, r, blocks);
+        }
+        let points = stages.run("refine points", || even_points(unit, level_points(r)));
+        stages.run("refine", || refine_planes(&mut pivots, &points, r_max, &coarse_opts));
+        // The error is measured at points the planes were not fitted to: the fit's own
+        // residual is smaller the more unknowns a block has per point, which would favour the
+        // finer level. Measured at a budget of 0.2: spot p2s 0.0143 → 0.0142, fandisk 0.0090 →
+        // 0.0088.
+        let check = &check_points;
+        let field =
+            stages.run("block scores", || lifted_field(&pivots, check, r_max, &coarse_opts));
+        let sums = stages.run("block scores", || {
+            residual_scores(check, &field, coarse_grid, blocks, &blocks_active)
+        });
+        errors.push(sums.into_iter().map(|e| e * per_point).collect());
+        tokens.push(block_token_counts(&pivots.keys, r, blocks, &blocks_active));
+        below.push(pivots);
+    }
+    let costs =
+        stages.run("allocation", || finest_estimate(levels, &errors, &tokens, blocks_active.len()));
+    let (mut map, mut record) =
+        stages.run("allocation", || allocate_budget(blocks, &blocks_active, &costs, budget))?;
+    let below_top = below[top - 1].clone();
+    let mut pivots: Vec<Pivots> =
+        below.into_iter().enumerate().map(|(l, p)| keep_level(p, &mut map, l as u8)).collect();
+    let grid = Grid::new(r_max)?;
+    let mut finest = stages.run("pivots", || {
+        pivots_in_blocks(&queries, normals, grid, &mut map, top as u8, &opts.pivot)
+    });
+    // The finest level's tokens were estimated; where they came out over the budget, the
+    // finest blocks of least estimated gain per token go down one level, whose tokens are
+    // known, until the budget holds.
+    let spent = |p: &[Pivots], f: &Pivots| p.iter().map(Pivots::len).sum::<usize>() + f.len();
+    let excess = (spent(&pivots, &finest) as u64).saturating_sub(record.tokens);
+    if excess > 0 {
+        let actual = block_token_counts(&finest.keys, r_max, blocks, &blocks_active);
+        let mut order: Vec<usize> = (0..blocks_active.len())
+            .filter(|&b| map.as_slice()[blocks_active[b] as usize] == top as u8)
+            .collect();
+        let gain = |b: usize| {
+            let (e, t) = (&costs.errors[b], &costs.tokens[b]);
+            (e[top - 1] - e[top]) / (t[top].saturating_sub(t[top - 1]).max(1)) as f64
+        };
+        order.sort_by(|&a, &b| gain(a).total_cmp(&gain(b)).then(a.cmp(&b)));
+        let mut saved = 0u64;
+        for b in order {
+            if saved >= excess {
+                break;
+            }
+            saved += actual[b].saturating_sub(costs.tokens[b][top - 1]);
+            map.set_flat(blocks_active[b] as usize, (top - 1) as u8);
+            record.demoted_blocks += 1;
+        }
+        finest.retain(|v| map.level_of_voxel(v, r_max) == Some(top as u8));
+        pivots[top - 1] = keep_level(below_top, &mut map, (top - 1) as u8);
+    }
+    pivots.push(finest);
+    Ok((pivots, map, record))
+}
+
+/// The pivots of level `level` of the whole grid cut down to that level's blocks of `map`; at
+/// levels above the coarsest, as for the finest level ([`pivots_in_blocks`]), the empty blocks
+/// that pivots beside the level's blocks reach are adopted.
+fn keep_level(mut p: Pivots, map: &mut BlockMap, level: u8) -> Pivots {
+    let res = p.grid.res();
+    if level > 0 {
+        let near = map.near_level_test(res, level);
+        p.retain(near);
+        keep_in_blocks(&mut p, map, level);
+    } else {
+        p.retain(|v| map.level_of_voxel(v, res) == Some(0));
+    }
+    p
+}
+
+/// The costs of every level per active block: the measured ones of the levels below the
+/// finest, and for the finest an estimate, since it is not computed before the allocation:
+/// tokens scale with the area in voxels, `(r_max / r)²` times those of the level `r` below, and
+/// the error falls by the block's own rate between the two levels below, taken between `1/4`
+/// (second order: a smooth patch's distance from a plane grows with `h²`) and 1 (no gain), or
+/// by `r / r_max` (first order, as at a sharp edge) where there is only one level below.
+fn finest_estimate(
+    levels: &[u32],
+    errors: &[Vec<f64>],
+    tokens: &[Vec<u64>],
+    blocks: usize,
+) -> LevelCosts {
+    let top = levels.len() - 1;
+    let step = f64::from(levels[top]) / f64::from(levels[top - 1]);
+    let (errors, tokens) = (0..blocks)
+        .map(|b| {
+            let mut e: Vec<f64> = errors.iter().map(|level| level[b]).collect();
+            let mut t: Vec<u64> = tokens.iter().map(|level| level[b]).collect();
+            let last = e[top - 1];
+            let rate = if top >= 2 && e[top - 2] > 0.0 {
+                (last / e[top - 2]).clamp(0.25, 1.0)
+            } else {
+                1.0 / step
+            };
+            e.push(last * rate);
+            t.push((t[top - 1] as f64 * step * step).round() as u64);
+            (e, t)
+        })
+        .unzip();
+    LevelCosts { errors, tokens }
 }

@@ -94,7 +94,16 @@ impl From<PyramidOptions> for AllocationRecord {
             seed,
             coarse_planes,
         } = o;
-        AllocationRecord { score, lambda_var, lambda_grad, lambda_n, samples, seed, coarse_planes }
+        AllocationRecord {
+            score,
+            lambda_var,
+            lambda_grad,
+            lambda_n,
+            samples,
+            seed,
+            coarse_planes,
+            budget: None,
+        }
     }
 }
 
@@ -341,9 +350,19 @@ pub fn pivots_in_blocks(
     level: u8,
     opts: &PivotOptions,
 ) -> Pivots {
-    let res = grid.res();
-    let active = ActiveVoxels::find_where(queries.mesh(), grid, map.near_level_test(res, level));
+    let active =
+        ActiveVoxels::find_where(queries.mesh(), grid, map.near_level_test(grid.res(), level));
     let mut pivots = compute_pivots_with(queries, &active, normals, opts);
+    keep_in_blocks(&mut pivots, map, level);
+    pivots
+}
+
+/// Keeps the pivots of `pivots` that lie in the blocks `map` gives level `level`, after giving
+/// that level to the empty blocks that hold one of them ([`pivots_in_blocks`] says why).
+/// `pivots` must lie in or within one voxel of the level's blocks, as [`pivots_in_blocks`]
+/// computes them; pivots of the whole grid are first cut down to those.
+pub fn keep_in_blocks(pivots: &mut Pivots, map: &mut BlockMap, level: u8) {
+    let res = pivots.grid.res();
     let adopted: Vec<UVec3> = pivots
         .keys
         .iter()
@@ -354,7 +373,20 @@ pub fn pivots_in_blocks(
         map.set(b, level);
     }
     pivots.retain(|v| map.level_of_voxel(v, res) == Some(level));
-    pivots
+}
+
+/// Per active block (`active`, ascending flat indices of a `blocks³` grid): how many of the
+/// voxels `keys` (grid of resolution `res`) lie in it. Voxels of other blocks are not counted.
+pub fn block_token_counts(keys: &[u64], res: u32, blocks: u32, active: &[u32]) -> Vec<u64> {
+    let per = res / blocks;
+    let mut counts = vec![0u64; active.len()];
+    for &k in keys {
+        let b = unpack(k) / per;
+        if let Ok(i) = active.binary_search(&((b.x * blocks + b.y) * blocks + b.z)) {
+            counts[i] += 1;
+        }
+    }
+    counts
 }
 
 /// Colours of the levels in [`level_map_mesh`], finest first: red, blue, green, cyan (the

@@ -55,6 +55,16 @@ use crate::geom::mesh::TriMesh;
 /// grows in proportion.
 pub const REFINE_POINTS: usize = 175_000;
 
+/// The points [`even_points`] spreads for the refinement of the tokens of level `r`:
+/// [`REFINE_POINTS`] up to 128, and `r/128` times as many above, half as many per token at 256
+/// as at 128: on a budgeted pyramid-512 (budget 0.2) of spot, as many per token gave p2s
+/// 0.0139 instead of 0.0143, fandisk 0.0090 either way, for 0.45 s more of igea's encode
+/// (1.05 s against 0.58 s of refinement at 256).
+pub fn level_points(r: u32) -> usize {
+    let more = (f64::from(r) / 128.0).max(1.0);
+    (REFINE_POINTS as f64 * more) as usize
+}
+
 /// Gauss–Seidel sweeps of [`refine_planes`]: on rocker-arm's pyramid-512 with 200k points,
 /// one sweep reached p2s 0.977 of pivot-256's, two 0.969 and four 0.969.
 pub const REFINE_SWEEPS: usize = 2;
@@ -69,6 +79,13 @@ pub const REFINE_PULL: f64 = 1.0;
 /// add up to about `n`), placed by the R2 low-discrepancy sequence folded into the triangle.
 /// Every point stands for the same area.
 pub fn even_points(mesh: &TriMesh, n: usize) -> Vec<Vec3> {
+    even_points_from(mesh, n, 0)
+}
+
+/// [`even_points`] from the `skip`-th term of each triangle's sequence on: with `skip` at least
+/// the points any triangle gets, a point set disjoint from [`even_points`]' and as even, to
+/// measure a fit on points it was not fitted to.
+pub fn even_points_from(mesh: &TriMesh, n: usize, skip: usize) -> Vec<Vec3> {
     let areas: Vec<f64> = (0..mesh.triangles.len())
         .into_par_iter()
         .map(|t| {
@@ -105,7 +122,7 @@ pub fn even_points(mesh: &TriMesh, n: usize) -> Vec<Vec3> {
     slices.into_par_iter().enumerate().for_each(|(t, out)| {
         let [a, b, c] = mesh.corners(t).map(Vec3::as_dvec3);
         for (j, p) in out.iter_mut().enumerate() {
-            let k = (j + 1) as f64;
+            let k = (j + 1 + skip) as f64;
             let (mut u, mut v) = ((0.5 + k * R2[0]).fract(), (0.5 + k * R2[1]).fract());
             if u + v > 1.0 {
                 (u, v) = (1.0 - u, 1.0 - v);
@@ -305,6 +322,20 @@ fn row_at(
             [alpha[s] as f32, (plane.e1.dot(r) / h) as f32, (plane.e2.dot(r) / h) as f32];
     }
     (row, value)
+}
+
+/// The field that the tokens `pivots` make at `points` (normalized frame) when lifted onto the
+/// grid of resolution `r_max`, as [`refine_planes`] models it: its error at points it was not
+/// fitted to. Cost `O(P)` after `O(V)` for the planes.
+pub fn lifted_field(pivots: &Pivots, points: &[Vec3], r_max: u32, opts: &PivotOptions) -> Vec<f64> {
+    let Ok(fine) = Grid::new(r_max) else { return vec![0.0; points.len()] };
+    let index = CellIndex::new(pivots.grid.res(), &pivots.keys);
+    let planes: Vec<Plane> =
+        (0..pivots.len()).into_par_iter().map(|t| Plane::of(pivots, t, opts)).collect();
+    points
+        .par_iter()
+        .map(|&x| row_at(x, &planes, &pivots.keys, &index, pivots.grid, fine).1)
+        .collect()
 }
 
 /// The inverse of a symmetric positive definite 3×3 matrix (adjugate over determinant).

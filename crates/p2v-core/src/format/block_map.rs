@@ -38,6 +38,12 @@ impl BlockMap {
         self.levels[i] = level;
     }
 
+    /// Sets the level of the block at flat index `i` ([`BlockMap::index`] order; inside the
+    /// map).
+    pub fn set_flat(&mut self, i: usize, level: u8) {
+        self.levels[i] = level;
+    }
+
     /// Blocks per axis, `B`.
     pub fn blocks(&self) -> u32 {
         self.blocks

@@ -10,6 +10,7 @@ mod token;
 
 pub use block_map::BlockMap;
 pub use records::{
-    AllocationRecord, Components, PivotRecord, PlaneRule, Score, SignMode, WatertightRecord,
+    AllocationRecord, Budget, BudgetRecord, Components, PivotRecord, PlaneRule, Score, SignMode,
+    WatertightRecord,
 };
 pub use token::{FORMAT_VERSION, META_KEY, SourceInfo, TokenMeta, TokenSet};

@@ -5,7 +5,12 @@
 //! option never changes the `.p2v` format; a new field here needs `#[serde(default)]` so that
 //! files written before it still read. Cost: none (plain data).
 
+use std::fmt;
+use std::str::FromStr;
+
 use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
 
 /// How the inside/outside sign of a voxel centre is found (SPEC §2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -121,6 +126,94 @@ pub struct AllocationRecord {
     pub seed: u64,
     /// The plane rule of the tokens of every level below `r_max`.
     pub coarse_planes: PlaneRule,
+    /// Budgeted allocations: the budget and what the rate–distortion optimization chose
+    /// (`encode::rd`). Absent for allocations by score and shares, and in files written before
+    /// budgets existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub budget: Option<BudgetRecord>,
+}
+
+/// A pyramid's token budget.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Budget {
+    /// At most this many tokens.
+    Tokens(u64),
+    /// At most this share, in `(0, 1]`, of the tokens of `pivot-r_max` (the finest level on
+    /// every block), as estimated before the finest level is computed.
+    Share(f64),
+}
+
+impl Budget {
+    /// Rejects a budget of 0 tokens and shares out of `(0, 1]`.
+    pub fn validate(&self) -> Result<()> {
+        match *self {
+            Budget::Tokens(0) => Err(Error::options("a token budget must be at least 1 token")),
+            Budget::Share(s) if !(s > 0.0 && s <= 1.0) => Err(Error::options(format!(
+                "a budget share of the finest level's tokens must be in (0, 1], not {s}"
+            ))),
+            _ => Ok(()),
+        }
+    }
+
+    /// The budget in tokens, given the estimated tokens of the finest level on every block.
+    pub fn tokens(&self, finest: u64) -> u64 {
+        match *self {
+            Budget::Tokens(n) => n,
+            Budget::Share(s) => (s * finest as f64).floor() as u64,
+        }
+    }
+}
+
+impl fmt::Display for Budget {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Budget::Tokens(n) => write!(f, "{n}"),
+            Budget::Share(s) => write!(f, "{s}"),
+        }
+    }
+}
+
+impl FromStr for Budget {
+    type Err = Error;
+
+    /// An integer is a count of tokens (`120000`); a number with a decimal point a share of the
+    /// finest level's tokens (`0.15`).
+    fn from_str(s: &str) -> Result<Budget> {
+        let t = s.trim();
+        let bad = || {
+            Error::options(format!(
+                "budget {s:?} is neither a token count (e.g. 120000) nor a share of the finest level's tokens in (0, 1] (e.g. 0.15)"
+            ))
+        };
+        let budget = if t.contains('.') {
+            Budget::Share(t.parse::<f64>().map_err(|_| bad())?)
+        } else {
+            Budget::Tokens(t.parse::<u64>().map_err(|_| bad())?)
+        };
+        budget.validate()?;
+        Ok(budget)
+    }
+}
+
+/// How a budgeted allocation was chosen (`budget` in the allocation record).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BudgetRecord {
+    /// The budget as given.
+    pub budget: Budget,
+    /// The budget in tokens.
+    pub tokens: u64,
+    /// The Lagrange multiplier found, error (normalized units × area) per token.
+    pub lambda: f64,
+    /// The tokens of the chosen allocation, by the estimates the allocation saw (the finest
+    /// level's are estimated from the next coarser one before it is computed).
+    pub estimated_tokens: u64,
+    /// The estimated error of the chosen allocation, normalized units × area.
+    pub estimated_error: f64,
+    /// Blocks of the finest level moved one level down after its tokens were computed, where
+    /// they came out over the budget.
+    #[serde(default)]
+    pub demoted_blocks: usize,
 }
 
 /// The watertight conversion a mesh went through before it was encoded (`watertight` in the

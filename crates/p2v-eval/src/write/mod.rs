@@ -1,5 +1,6 @@
 //! A [`DatasetReport`] as files: `results.csv`, `artifacts.csv`, `results.json`, `summary.md`,
-//! `tradeoff.svg` and `artifacts.svg`.
+//! `tradeoff.svg` and `artifacts.svg`; the rate–distortion view as `rd.csv`, `rd_gaps.csv` and
+//! `rd.svg` ([`write_rd`]).
 //!
 //! Each file is written atomically ([`write_atomic`]): a failed run leaves no half-written
 //! file, and an earlier report's file stays whole until the new one replaces it.
@@ -7,6 +8,9 @@
 mod csv;
 mod markdown;
 mod plots;
+mod rd;
+
+pub use rd::{RD_FILES, write_rd};
 
 use std::path::{Path, PathBuf};
 
