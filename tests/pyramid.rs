@@ -1,7 +1,9 @@
-//! The pyramid on the real watertight meshes (issue 3, SPEC §4): a fifth of the tokens of
-//! `pivot-512` or fewer, closed decodes, exact lifting, the `pivot-R` tokens when every block is
-//! at the top level, ratios that trade tokens for error, and the default score against
-//! `pivot-256` at the same budget (printed with the paper's score and `pivot-256` lifted to 512).
+//! The pyramid on the real watertight meshes (issues 3 and 19, SPEC §4): the budgeted
+//! `pyramid-512` spends at most a fifth of the tokens of `pivot-512` and no more than
+//! `pivot-256`, and has a lower p2s than `pivot-256` lifted to the same 512 grid; its decodes
+//! are closed; the paper's shares (`pyramid-512-paper`) rank blocks better by the error score
+//! than by the paper's; exact lifting, the `pivot-R` tokens when every block is at the top level,
+//! and ratios that trade tokens for error.
 
 use p2v_core::TriMesh;
 use p2v_core::encode::pyramid::{PyramidOptions, Score};
@@ -14,23 +16,14 @@ use rayon::prelude::*;
 
 /// Samples per side for p2s: enough for a mean stable to a few percent.
 const P2S_SAMPLES: usize = 20_000;
-/// The issue's budget: a pyramid-512 has at most this share of the tokens of pivot-512.
+/// Issue 19: the default pyramid has at most this share of the tokens of pivot-512.
 const TOKEN_SHARE: f64 = 0.2;
-/// The default pyramid's p2s must be below pivot-256's (its own resolution) on every mesh but
-/// these, whose measured ratio the test guards instead while a gap is open. None since the
-/// coarse planes are refined for the decoder's lifting (`p2v_core::encode::refine`): rocker-arm,
-/// curved almost everywhere with 78 % of its area at level 128, went from 1.035 to 0.98 (100k
-/// samples: 1.044 to 0.977; the other meshes 0.76–0.98).
-const P2S_ABOVE_PIVOT_256: [(&str, f64); 0] = [];
-/// The error score must do at least this well against the paper's score (p2s ratio per mesh):
-/// it is the default because it is the better of the two (measured 0.85–0.99).
+/// The error score must do at least this well against the paper's score with the paper's
+/// shares (p2s ratio per mesh): it is the default score because it is the better of the two
+/// (measured 0.85–0.99).
 const ERROR_VS_PAPER: f64 = 1.02;
 /// Lifted corner values against the plane's own distances: `f32` sums of small numbers.
 const LIFT_TOL: f64 = 1e-6;
-
-fn pyramid_512() -> Preset {
-    "pyramid-512".parse().expect("preset")
-}
 
 fn tokens(mesh: &TriMesh, preset: Preset, score: Score) -> TokenSet {
     let opts = EncodeOptions {
@@ -50,18 +43,22 @@ fn decoded(tokens: &TokenSet, res: Option<u32>) -> (TriMesh, usize, usize) {
     (mesh, t.boundary_edges, t.non_manifold_edges)
 }
 
+fn preset(name: &str) -> Preset {
+    name.parse().expect("preset")
+}
+
 struct Row {
     name: &'static str,
     pivot_512: usize,
     pivot_256: usize,
-    p2s_256: f64,
     p2s_256_at_512: f64,
-    /// Per score (error, paper): tokens, boundary + non-manifold edges, p2s.
-    pyramid: [(usize, usize, f64); 2],
+    /// Per preset (pyramid-512; pyramid-512-paper with the error score, with the paper's):
+    /// tokens, boundary + non-manifold edges, p2s.
+    pyramid: [(usize, usize, f64); 3],
 }
 
 #[test]
-fn pyramid_512_beats_uniform_resolution_at_the_same_budget() {
+fn issue_19_pyramid_512_beats_pivot_256_lifted_to_512_with_fewer_tokens() {
     let rows: Vec<Row> = WATERTIGHT
         .par_iter()
         .map(|&name| {
@@ -72,50 +69,53 @@ fn pyramid_512_beats_uniform_resolution_at_the_same_budget() {
                     .apply(&mesh);
             let pivot_512 = tokens(&mesh, Preset::Pivot { res: 512 }, Score::Error).len();
             let uniform = tokens(&mesh, Preset::Pivot { res: 256 }, Score::Error);
-            let p2s_256 = p2s(&unit, &decoded(&uniform, None).0, P2S_SAMPLES);
             let p2s_256_at_512 = p2s(&unit, &decoded(&uniform, Some(512)).0, P2S_SAMPLES);
-            let pyramid = [Score::Error, Score::Paper].map(|score| {
-                let t = tokens(&mesh, pyramid_512(), score);
+            let pyramid = [
+                ("pyramid-512", Score::Error),
+                ("pyramid-512-paper", Score::Error),
+                ("pyramid-512-paper", Score::Paper),
+            ]
+            .map(|(p, score)| {
+                let t = tokens(&mesh, preset(p), score);
                 let (m, boundary, non_manifold) = decoded(&t, None);
                 (t.len(), boundary + non_manifold, p2s(&unit, &m, P2S_SAMPLES))
             });
-            Row { name, pivot_512, pivot_256: uniform.len(), p2s_256, p2s_256_at_512, pyramid }
+            Row { name, pivot_512, pivot_256: uniform.len(), p2s_256_at_512, pyramid }
         })
         .collect();
     println!(
-        "mesh: tokens pivot-512, pivot-256, pyramid error | paper; p2s x1e-3 pivot-256, pivot-256@512, pyramid error | paper; open edges error | paper"
+        "mesh: tokens pivot-512, pivot-256, pyramid-512, paper shares; p2s x1e-3 pivot-256@512, pyramid-512, paper shares error | paper score"
     );
     let mut failures = Vec::new();
     for r in &rows {
-        let [e, p] = r.pyramid;
+        let [b, e, p] = r.pyramid;
         println!(
-            "{:>14}: {:>7} {:>7} {:>7} | {:>7}; {:.4} {:.4} {:.4} | {:.4}; {} | {}",
+            "{:>14}: {:>7} {:>7} {:>7} {:>7}; {:.4} {:.4} {:.4} | {:.4}",
             r.name,
             r.pivot_512,
             r.pivot_256,
+            b.0,
             e.0,
-            p.0,
-            r.p2s_256 * 1e3,
             r.p2s_256_at_512 * 1e3,
+            b.2 * 1e3,
             e.2 * 1e3,
             p.2 * 1e3,
-            e.1,
-            p.1
         );
-        for (score, (n, open, _)) in [("error", e), ("paper", p)] {
-            if n as f64 > TOKEN_SHARE * r.pivot_512 as f64 {
-                failures
-                    .push(format!("{}: {score} pyramid has {n} tokens of {}", r.name, r.pivot_512));
-            }
+        for (what, (_, open, _)) in [("pyramid-512", b), ("paper shares", e), ("paper score", p)] {
             if open > 0 {
-                failures.push(format!("{}: {score} pyramid decode has {open} open edges", r.name));
+                failures.push(format!("{}: {what} decode has {open} open edges", r.name));
             }
         }
-        let allowed = P2S_ABOVE_PIVOT_256.iter().find(|x| x.0 == r.name).map_or(1.0, |x| x.1);
-        if e.0 >= r.pivot_256 || e.2 >= allowed * r.p2s_256 {
+        if b.0 as f64 > TOKEN_SHARE * r.pivot_512 as f64 || b.0 > r.pivot_256 {
             failures.push(format!(
-                "{}: default pyramid ({} tokens, p2s {:.4e}) against pivot-256 ({}, {:.4e})",
-                r.name, e.0, e.2, r.pivot_256, r.p2s_256
+                "{}: pyramid-512 has {} tokens; pivot-512 {}, pivot-256 {}",
+                r.name, b.0, r.pivot_512, r.pivot_256
+            ));
+        }
+        if b.2 >= r.p2s_256_at_512 {
+            failures.push(format!(
+                "{}: pyramid-512 p2s {:.4e} >= pivot-256 at 512 {:.4e}",
+                r.name, b.2, r.p2s_256_at_512
             ));
         }
         if e.2 > ERROR_VS_PAPER * p.2 {

@@ -94,6 +94,21 @@ fn bad_token_files_and_options_fail_cleanly() {
     }
     let out = p2v(&["encode", s(&spot), "-o", s(&p2v_out), "--preset", "pivot-100000"]);
     assert_clean_failure(&out, &p2v_out, "pivot-100000");
+    // Issue 19: budgets that no allocation can meet, or that ask for more than pivot-512 has.
+    for (budget, says) in [
+        ("0", "at least 1 token"),
+        ("-5", "neither a token count"),
+        ("0.0", "(0, 1]"),
+        ("1.5", "(0, 1]"),
+        ("10", "below the"),
+        ("100000000", "above the"),
+    ] {
+        let flag = format!("--budget={budget}");
+        let out = p2v(&["encode", s(&spot), "-o", s(&p2v_out), "--preset", "pyramid-512", &flag]);
+        assert_clean_failure(&out, &p2v_out, &format!("--budget {budget}"));
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains(says), "--budget {budget}: {stderr}");
+    }
     let out = p2v(&["decode", s(&tokens), "-o", s(&dir.path().join("x.xyz"))]);
     assert_clean_failure(&out, &dir.path().join("x.xyz"), "unknown output extension");
 }

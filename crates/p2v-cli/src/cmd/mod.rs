@@ -35,7 +35,7 @@ use crate::report::Report;
 pub struct EncodeArgs {
     /// Token layout: pivot-R (one grid of resolution R, e.g. pivot-256, pivot-512), or a
     /// pyramid of macro-blocks at several resolutions: pyramid-512 (levels 128,256,512, the
-    /// least estimated error for a budget of 0.15 of pivot-512's tokens), pyramid-512-paper
+    /// least estimated error for a budget of 0.2 of pivot-512's tokens), pyramid-512-paper
     /// (the paper's shares 0.85,0.10,0.05) or pyramid-1024 (128,256,512,1024;
     /// 0.50,0.35,0.12,0.03).
     #[arg(long, default_value = "pivot-512", value_name = "NAME")]

@@ -2,13 +2,17 @@
 //!
 //! ```text
 //! pivot-R: (watertight) → normalize → pseudonormals → active voxels → pivots → tokens
-//! pyramid: (watertight) → normalize → pseudonormals → coarse pivots → coarse plane refinement
-//!          → block scores → allocation map → pivots per level in its blocks → tokens
+//! pyramid (shares): (watertight) → normalize → pseudonormals → coarse pivots → coarse plane
+//!          refinement → block scores → allocation map → pivots per level in its blocks → tokens
+//! pyramid (budget): (watertight) → normalize → pseudonormals → pivots of every level below the
+//!          finest, refined → their error per block → budgeted allocation (rd) → those pivots
+//!          kept in their blocks, the finest level's computed in its blocks → tokens
 //! ```
 //!
 //! One module per step: [`sign`] (pseudonormals), [`crate::geom::active`] (active voxels and
 //! their triangles), [`pivot`] (closest points and the feasibility rules), [`pyramid`] (block scores,
-//! allocation, pivots per level), [`refine`] (coarse planes fitted for the decoder), [`policy`]
+//! allocation, pivots per level), [`refine`] (coarse planes fitted for the decoder), [`rd`]
+//! (the budgeted allocation), [`policy`]
 //! (the sign mode a mesh needs). This layer may use `geom`, `io`, `format`, `decode` (the
 //! refinement fits planes for the decoder's lifting) and `repair` (the conversion before
 //! encoding), never `eval`.
@@ -85,7 +89,7 @@ pub const PYRAMID_PRESETS: [(&str, &[u32], &[f64]); 2] = [
 /// The default budget of `pyramid-512`, a share of the tokens of `pivot-512`: the trade the
 /// rate–distortion curves of the shared watertight meshes favour (README, "Rate and
 /// distortion").
-pub const PYRAMID_512_BUDGET: rd::Budget = rd::Budget::Share(0.15);
+pub const PYRAMID_512_BUDGET: rd::Budget = rd::Budget::Share(0.2);
 
 /// Finest voxels per block edge of a budgeted pyramid (SPEC §4 has 32 for the paper's shares):
 /// the rate–distortion optimization gives each block the level it is worth, so smaller blocks

@@ -26,6 +26,11 @@
 //!
 //! Blocks that no sample falls in score 0 and so get the coarsest level.
 //!
+//! A budgeted pyramid (`crate::encode::rd`) uses this module's block bookkeeping
+//! ([`active_blocks`], [`residual_scores`], [`block_token_counts`], [`keep_in_blocks`],
+//! [`pivots_in_blocks`]) with blocks of `crate::encode::BUDGET_BLOCK_VOXELS` instead of
+//! [`BLOCK_VOXELS`], and no ranking.
+//!
 //! Cost: sampling and scoring `O(S log T)` for `S` samples; [`pivots_in_blocks`] computes
 //! pivots only in the blocks of its level and a one-voxel halo around them (so that every
 //! kept pivot sees the same neighbours as in a full-grid encode), never the whole grid.
