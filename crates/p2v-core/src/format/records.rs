@@ -227,3 +227,28 @@ pub struct WatertightRecord {
     /// Which components were kept.
     pub components: Components,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn allocation_records_of_files_before_budgets_read_and_budgets_round_trip() {
+        let old = r#"{"score":"error","lambda_var":0.5,"lambda_grad":0.3,"lambda_n":3.0,
+            "samples":100000,"seed":0,"coarse_planes":"patch-fit"}"#;
+        let record: AllocationRecord = serde_json::from_str(old).expect("old record");
+        assert_eq!(record.budget, None);
+        let budget = BudgetRecord {
+            budget: Budget::Share(0.2),
+            tokens: 135_000,
+            lambda: 1.5e-10,
+            estimated_tokens: 134_990,
+            estimated_error: 2.5e-5,
+            demoted_blocks: 3,
+        };
+        let new = AllocationRecord { budget: Some(budget), ..record };
+        let json = serde_json::to_string(&new).expect("json");
+        assert!(json.contains(r#""budget":{"budget":{"share":0.2}"#), "{json}");
+        assert_eq!(serde_json::from_str::<AllocationRecord>(&json).expect("read back"), new);
+    }
+}
