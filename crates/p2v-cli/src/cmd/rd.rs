@@ -73,7 +73,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let progress = Progress::counter(global, "rd", args.meshes.len());
     let mut curves = Vec::new();
     for path in &args.meshes {
-        let (mesh, _) = load_mesh(path, &mut p2v_core::Stages::default())?;
+        let (mesh, _) = load_mesh(path, global, &mut p2v_core::Stages::default())?;
         let name = path
             .file_name()
             .map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into_owned());
