@@ -107,6 +107,15 @@ impl PreparedTriangles {
     pub fn closest(&self, t: u32, q: Vec3) -> (Vec3, Feature) {
         self.tris[t as usize].closest(q)
     }
+
+    /// The plane of triangle `t` as its unit normal and a point on it: the distance from the
+    /// plane bounds the distance from the triangle from below, up to rounding. The normal is
+    /// zero for a degenerate triangle.
+    #[inline]
+    pub fn plane(&self, t: u32) -> (Vec3, Vec3) {
+        let tri = &self.tris[t as usize];
+        (tri.normal, tri.corners[0])
+    }
 }
 
 /// A triangle with the f64-derived unit normals that make its closest-point test robust.

@@ -20,11 +20,13 @@
 //! surface vertex lands on a grid vertex (no zero-area triangles); this moves the surface by at
 //! most that much.
 //!
-//! **Band.** Unsigned distances are computed only in a narrow band: at the corners of the
-//! active voxels (those a triangle touches) dilated by `⌈offset⌉ − 1` cells — no dilation at the
-//! default offset, since a vertex that is no corner of an active voxel is at least `h` from the
-//! surface — and then at the corners of the cells around the near vertices (`u` capped at
-//! `τ + h`, beyond which a vertex shares no edge with a near one). The flood fill needs no
+//! **Band.** Unsigned distances are computed only in a narrow band: at the grid vertices within
+//! `τ + h` of the mesh, beyond which a vertex shares no edge with a near one and only its sign
+//! matters. The pass is triangle-driven: each triangle visits the vertices of its bounding box
+//! grown by `τ + h` and lowers their distances, in slabs of a few vertex planes along `x` whose
+//! distances fit a small dense array and come out in key order, so no search tree, hash map or
+//! sort is needed, and the minimum over triangles does not depend on the order (nor the thread
+//! count) they come in. The flood fill needs no
 //! distances at all: the far vertices of each grid row form runs between its near vertices, a
 //! row without near vertices is one run that touches the border, and runs of neighbouring rows
 //! that share a `k` are joined (union-find), so its cost is linear in the near vertices, not in
@@ -50,10 +52,11 @@
 //!   an asset of several parts (wheels beside a body) loses none, and parts inside another
 //!   part are gone either way.
 //!
-//! Cost: one active-voxel pass, `O(V)` capped closest-point queries for `V` band vertices (BVH),
-//! sorts of the band, sparse marching cubes; parallel and deterministic.
+//! Cost: one triangle-driven pass of `O(T (e + τ + h)³ / h³)` point-triangle distances for `T`
+//! triangles of extent `e` (most vertices far from a triangle's plane are rejected by one dot
+//! product), the flood fill and sparse marching cubes on the band; parallel and deterministic.
 
-use glam::{IVec3, UVec3};
+use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -62,9 +65,8 @@ use crate::decode::mc::sparse_mc;
 use crate::error::{Error, Result};
 pub use crate::format::Components;
 use crate::format::WatertightRecord;
-use crate::geom::active::ActiveVoxels;
-use crate::geom::closest::MeshBvh;
-use crate::geom::grid::{Grid, KEY_BITS, MAX_RESOLUTION, pack, unpack};
+use crate::geom::closest::PreparedTriangles;
+use crate::geom::grid::{CellIndex, Grid, KEY_BITS, MAX_RESOLUTION, pack, unpack};
 use crate::geom::mesh::{TriMesh, UnionFind};
 use crate::geom::normalize::Normalization;
 use crate::limits::{MemoryLimit, watertight_bytes};
@@ -166,8 +168,8 @@ impl WatertightOptions {
 /// What [`make_watertight`] did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct WatertightStats {
-    /// Voxels a triangle touches.
-    pub active_cells: usize,
+    /// Grid vertices within `τ + h` of the mesh, whose distances were computed.
+    pub band_vertices: usize,
     /// Grid vertices within the offset of the mesh.
     pub near_vertices: usize,
     /// Far vertices of the meshed cells that the flood fill did not reach (inside a closed part
@@ -213,41 +215,18 @@ pub fn make_watertight(
         &format!("a watertight conversion at resolution {}", opts.res),
     )?;
     let unit = normalization.apply(mesh);
-    let active = ActiveVoxels::find(&unit, grid);
-    let bvh = MeshBvh::build(&unit);
 
     let tau = (opts.offset * h) as f32;
-    // Beyond τ + h a vertex shares no grid edge with a near vertex: only its sign matters.
-    let reach = opts.offset * h + h;
-    let reach_sq = (reach * reach * (1.0 + 1e-3)) as f32;
-    let udf = |v: UVec3| {
-        bvh.closest(grid.vertex_pos(v).as_vec3(), reach_sq)
-            .map_or(f32::INFINITY, |hit| hit.dist_sq.sqrt())
-    };
-    let dilation = opts.offset.ceil() as u32 - 1;
-    let probe = Field::from_fn(grid, dilate(&active.keys, grid, dilation), udf);
-    let near: Vec<u64> = probe
-        .vertices
-        .iter()
-        .zip(&probe.values)
-        .filter(|&(_, &u)| u < tau)
-        .map(|(&v, _)| v)
-        .collect();
+    let band = Band::find(&unit, grid, opts.offset * h + h);
+    let near: Vec<u64> =
+        band.keys.iter().zip(&band.dist).filter(|&(_, &u)| u < tau).map(|(&v, _)| v).collect();
     let runs = FarRuns::flood(&near, grid.res());
     let cells = cells_around(&near, grid.res());
 
     let clearance = CLEARANCE * h as f32;
     let enclosed = -(h as f32);
-    let is_near = |v: UVec3| probe.vertex(v).is_some_and(|i| probe.values[i] < tau);
     let field = Field::from_fn(grid, cells, |v| {
-        // The near set is exactly the probed vertices below τ: a vertex outside the probe is far
-        // whatever rounding says. A far vertex off the probe needs its distance only when it
-        // shares an edge with a near vertex; elsewhere its sign is all that counts.
-        let u = match probe.vertex(v) {
-            Some(i) => probe.values[i],
-            None if edge_neighbours(v).any(is_near) => udf(v).max(tau),
-            None => f32::INFINITY,
-        };
+        let u = band.distance(v);
         if u < tau {
             (u - tau).min(-clearance)
         } else if runs.is_outside(v) {
@@ -267,7 +246,7 @@ pub fn make_watertight(
         )));
     }
     let stats = WatertightStats {
-        active_cells: active.len(),
+        band_vertices: band.keys.len(),
         near_vertices: near.len(),
         enclosed_vertices,
         meshed_cells: field.cells.len(),
@@ -278,34 +257,179 @@ pub fn make_watertight(
     Ok(Watertight { mesh: normalization.unapply(&kept), stats })
 }
 
-/// `keys` (sorted cell keys) with every cell within Chebyshev distance `d` added, sorted: one
-/// pass per axis (a box is the product of three intervals), `2d + 1` candidates per cell each.
-fn dilate(keys: &[u64], grid: Grid, d: u32) -> Vec<u64> {
-    let mut out = keys.to_vec();
-    if d == 0 {
-        return out;
-    }
-    let (d, top) = (d as i32, grid.res() as i32 - 1);
-    for axis in IVec3::AXES {
-        out = out
-            .par_iter()
-            .flat_map_iter(|&k| {
-                let c = unpack(k).as_ivec3();
-                (-d..=d)
-                    .map(move |t| c + axis * t)
-                    .filter(move |n| n.min_element() >= 0 && n.max_element() <= top)
-            })
-            .map(|n| pack(n.as_uvec3()))
-            .collect();
-        out.par_sort_unstable();
-        out.dedup();
-    }
-    out
+/// Vertex planes per slab of [`Band::find`]: a slab's dense array covers the box of its
+/// triangles, so thin slabs keep it small, and there are still about `res / 4` of them to share
+/// among the threads.
+const SLAB: u32 = 4;
+
+/// The grid vertices within some reach of the mesh with their unsigned distances (module docs).
+struct Band {
+    /// Vertex keys, ascending.
+    keys: Vec<u64>,
+    /// Distance per vertex, normalized units.
+    dist: Vec<f32>,
+    index: CellIndex,
 }
 
-/// The 6 grid vertices that share an edge with `v` (those below 0 are left out).
-fn edge_neighbours(v: UVec3) -> impl Iterator<Item = UVec3> {
-    UVec3::AXES.into_iter().flat_map(move |a| [v.checked_sub(a), Some(v + a)]).flatten()
+impl Band {
+    /// The vertices of `grid` within `reach` (normalized units, with a relative slack of
+    /// `1e-3` so that rounding cannot drop a vertex at the edge of the band) of `unit`.
+    fn find(unit: &TriMesh, grid: Grid, reach: f64) -> Band {
+        let res = grid.res();
+        let r = f64::from(res);
+        let reach_sq = (reach * reach * (1.0 + 1e-3)) as f32;
+        // Boxes and plane cuts grown past the reach, so that the rounding of vertex positions and
+        // plane distances cannot leave out a vertex whose rounded distance is within it.
+        let grow = reach * 1.01;
+        let h = grid.h();
+        let boxes: Vec<[UVec3; 2]> = (0..unit.triangles.len())
+            .into_par_iter()
+            .map(|t| {
+                let c = unit.corners(t).map(Vec3::as_dvec3);
+                let to_grid = |p: DVec3| ((p + 0.5) * r).clamp(DVec3::ZERO, DVec3::splat(r));
+                let lo = to_grid(c[0].min(c[1]).min(c[2]) - grow).ceil();
+                let hi = to_grid(c[0].max(c[1]).max(c[2]) + grow).floor();
+                [lo.as_uvec3(), hi.as_uvec3()]
+            })
+            .collect();
+        // The triangles of each slab, CSR, ascending within a slab.
+        let slabs = (res + 1).div_ceil(SLAB) as usize;
+        let slabs_of = |b: &[UVec3; 2]| (b[0].x / SLAB) as usize..=(b[1].x / SLAB) as usize;
+        let mut first = vec![0u32; slabs + 1];
+        for b in &boxes {
+            for s in slabs_of(b) {
+                first[s + 1] += 1;
+            }
+        }
+        for s in 0..slabs {
+            first[s + 1] += first[s];
+        }
+        let mut members = vec![0u32; first[slabs] as usize];
+        let mut fill = first.clone();
+        for (t, b) in boxes.iter().enumerate() {
+            for s in slabs_of(b) {
+                members[fill[s] as usize] = t as u32;
+                fill[s] += 1;
+            }
+        }
+
+        let tris = PreparedTriangles::new(unit);
+        // Vertex coordinates per index, as `Grid::vertex_pos` rounds them.
+        let pos: Vec<f32> = (0..=res).map(|i| (f64::from(i) * h - 0.5) as f32).collect();
+        let parts: Vec<(Vec<u64>, Vec<f32>)> = (0..slabs)
+            .into_par_iter()
+            .map(|s| {
+                let members = &members[first[s] as usize..first[s + 1] as usize];
+                let Some(&t0) = members.first() else {
+                    return (Vec::new(), Vec::new());
+                };
+                let x0 = s as u32 * SLAB;
+                let x1 = (x0 + SLAB - 1).min(res);
+                let [mut lo, mut hi] = boxes[t0 as usize];
+                for &t in members {
+                    lo = lo.min(boxes[t as usize][0]);
+                    hi = hi.max(boxes[t as usize][1]);
+                }
+                let (ny, nz) = ((hi.y - lo.y + 1) as usize, (hi.z - lo.z + 1) as usize);
+                let mut best = vec![f32::INFINITY; SLAB as usize * ny * nz];
+                for &t in members {
+                    let [mut a, mut b] = boxes[t as usize];
+                    (a.x, b.x) = (a.x.max(x0), b.x.min(x1));
+                    // Rows along the normal's largest axis `w`, each cut to the vertices within
+                    // the reach of the plane (at most `2 √3 reach / h + 1` of them): the box of a
+                    // large or slanted triangle is mostly far from it.
+                    let (n, on_plane) = tris.plane(t);
+                    let n = n.as_dvec3();
+                    let w = if n.z.abs() >= n.x.abs().max(n.y.abs()) {
+                        2
+                    } else if n.y.abs() >= n.x.abs() {
+                        1
+                    } else {
+                        0
+                    };
+                    let (p, q) = ((w + 1) % 3, (w + 2) % 3);
+                    let coord = |i: u32| f64::from(i) * h - 0.5;
+                    let offset = n.dot(on_plane.as_dvec3());
+                    let c = unit.corners(t as usize).map(Vec3::as_dvec3);
+                    let index = |e: f64| (e + 0.5) * r;
+                    for i in a[p]..=b[p] {
+                        // A vertex within the reach of a point of the triangle is within it along
+                        // `p` and `q` too: only the part of the triangle in the strip of `p`
+                        // within the reach of the vertex bounds its `q` (a sliver's box is
+                        // mostly empty).
+                        let (s0, s1) = (coord(i) - grow, coord(i) + grow);
+                        let (mut q_lo, mut q_hi) = (f64::INFINITY, f64::NEG_INFINITY);
+                        for m in 0..3 {
+                            let (u, v) = (c[m], c[(m + 1) % 3]);
+                            if (s0..=s1).contains(&u[p]) {
+                                (q_lo, q_hi) = (q_lo.min(u[q]), q_hi.max(u[q]));
+                            }
+                            for s in [s0, s1] {
+                                if (u[p] - s) * (v[p] - s) <= 0.0 && u[p] != v[p] {
+                                    let at = u[q] + (s - u[p]) / (v[p] - u[p]) * (v[q] - u[q]);
+                                    (q_lo, q_hi) = (q_lo.min(at), q_hi.max(at));
+                                }
+                            }
+                        }
+                        let j0 = index(q_lo - grow).ceil().max(f64::from(a[q]));
+                        let j1 = index(q_hi + grow).floor().min(f64::from(b[q]));
+                        if j0 > j1 {
+                            continue;
+                        }
+                        for j in j0 as u32..=j1 as u32 {
+                            let (k0, k1) = if n[w] == 0.0 {
+                                (a[w], b[w])
+                            } else {
+                                let rest = n[p] * coord(i) + n[q] * coord(j) - offset;
+                                let (e0, e1) = ((-grow - rest) / n[w], (grow - rest) / n[w]);
+                                let (lo_w, hi_w) = (f64::from(a[w]), f64::from(b[w]));
+                                let k0 = index(e0.min(e1)).ceil().clamp(lo_w, hi_w + 1.0);
+                                let k1 = index(e0.max(e1)).floor().clamp(lo_w - 1.0, hi_w);
+                                if k0 > k1 {
+                                    continue;
+                                }
+                                (k0 as u32, k1 as u32)
+                            };
+                            let mut v = UVec3::ZERO;
+                            (v[p], v[q]) = (i, j);
+                            for k in k0..=k1 {
+                                v[w] = k;
+                                let qp = Vec3::new(
+                                    pos[v.x as usize],
+                                    pos[v.y as usize],
+                                    pos[v.z as usize],
+                                );
+                                let d = (qp - tris.closest(t, qp).0).length_squared();
+                                let slot = ((v.x - x0) as usize * ny + (v.y - lo.y) as usize) * nz
+                                    + (v.z - lo.z) as usize;
+                                best[slot] = best[slot].min(d);
+                            }
+                        }
+                    }
+                }
+                let mut keys = Vec::new();
+                let mut dist = Vec::new();
+                for (i, &d) in best.iter().enumerate() {
+                    if d <= reach_sq {
+                        let (x, y, z) = (i / (ny * nz), (i / nz) % ny, i % nz);
+                        let v = UVec3::new(x0 + x as u32, lo.y + y as u32, lo.z + z as u32);
+                        keys.push(pack(v));
+                        dist.push(d.sqrt());
+                    }
+                }
+                (keys, dist)
+            })
+            .collect();
+        let keys: Vec<u64> = parts.iter().flat_map(|p| p.0.iter().copied()).collect();
+        let dist = parts.iter().flat_map(|p| p.1.iter().copied()).collect();
+        let index = CellIndex::new(res + 1, &keys);
+        Band { keys, dist, index }
+    }
+
+    /// The distance of vertex `v`, infinite outside the band.
+    fn distance(&self, v: UVec3) -> f32 {
+        self.index.find(&self.keys, v).map_or(f32::INFINITY, |i| self.dist[i])
+    }
 }
 
 /// The cells (grid of resolution `res`) that have one of the `near` vertices (sorted keys) as a
@@ -693,6 +817,41 @@ mod tests {
         assert_eq!(out.stats.dropped_components, 0);
         assert!(out.stats.enclosed_vertices > 0);
         assert_eq!(out.mesh, alone.mesh, "the outer surface is the cube's own conversion");
+    }
+
+    /// The triangle-driven band holds exactly the vertices a capped closest-point query finds,
+    /// with the same distances, on a mesh of slivers, slanted faces and a degenerate triangle.
+    #[test]
+    fn the_band_matches_closest_point_queries() {
+        let mut mesh = crate::geom::closest::test_meshes::icosphere(2, 0.3);
+        let base = mesh.positions.len() as u32;
+        mesh.positions.extend([
+            Vec3::new(-0.4, -0.4, -0.4),
+            Vec3::new(0.4, -0.38, 0.1),
+            Vec3::new(0.4, -0.37, 0.1),
+            Vec3::new(0.0, 0.42, -0.3),
+        ]);
+        mesh.triangles.extend([[base, base + 1, base + 2], [base, base + 1, base + 1]]);
+        mesh.triangles.push([base + 3, base, base + 2]);
+        let grid = Grid::new(32).expect("grid");
+        let reach = 1.75 * grid.h();
+        let band = Band::find(&mesh, grid, reach);
+        let bvh = crate::geom::closest::MeshBvh::build(&mesh);
+        let reach_sq = (reach * reach * (1.0 + 1e-3)) as f32;
+        let mut expected = Vec::new();
+        for x in 0..=32 {
+            for y in 0..=32 {
+                for z in 0..=32 {
+                    let v = UVec3::new(x, y, z);
+                    if let Some(hit) = bvh.closest(grid.vertex_pos(v).as_vec3(), reach_sq) {
+                        expected.push((pack(v), hit.dist_sq.sqrt()));
+                    }
+                }
+            }
+        }
+        let found: Vec<(u64, f32)> = band.keys.iter().copied().zip(band.dist.clone()).collect();
+        assert!(!found.is_empty());
+        assert_eq!(found, expected);
     }
 
     #[test]
