@@ -470,7 +470,7 @@ pub fn label_fixes(
         .iter()
         .zip(&labelled)
         .filter(|(t, (label, _))| {
-            (t.value < 0.0) != *label && !(close_holes && !on_covered(unpack(t.key)))
+            (t.value < 0.0) != *label && (!close_holes || on_covered(unpack(t.key)))
         })
         .map(|(t, &(label, _))| {
             (t.key, if label { -FIXED_MAGNITUDE * h } else { FIXED_MAGNITUDE * h })
@@ -659,15 +659,15 @@ fn column_touching(
         }
         emit(cells, z..z + 1);
         // The vertices up to the next end: both cells of each row in the row's segment at `z`.
-        if let Some(&next) = ends.get(e + 1) {
-            if next > z + 1 {
-                let mut cells = [0u32; 8];
-                for (r, segments) in rows.iter().enumerate() {
-                    cells[2 * r] = segments[cursor[r]][2];
-                    cells[2 * r + 1] = segments[cursor[r]][2];
-                }
-                emit(cells, z + 1..next);
+        if let Some(&next) = ends.get(e + 1)
+            && next > z + 1
+        {
+            let mut cells = [0u32; 8];
+            for (r, segments) in rows.iter().enumerate() {
+                cells[2 * r] = segments[cursor[r]][2];
+                cells[2 * r + 1] = segments[cursor[r]][2];
             }
+            emit(cells, z + 1..next);
         }
     }
 }
@@ -749,7 +749,7 @@ mod tests {
                 let mut set: Vec<u32> = cells.iter().flatten().copied().collect();
                 set.sort_unstable();
                 set.dedup();
-                expected.push((pack(v), value(v).unwrap(), set));
+                expected.push((pack(v), value(v).expect("a value everywhere"), set));
             }
             let found: Vec<(u64, f32, Vec<u32>)> = touching
                 .iter()

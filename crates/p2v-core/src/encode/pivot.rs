@@ -150,13 +150,11 @@ impl Pivots {
     /// Keeps the pivots `i` with `keep[i]`, in order.
     fn retain_where(&mut self, keep: &[bool]) {
         let mut k = 0;
-        for i in 0..self.keys.len() {
-            if keep[i] {
-                self.keys[k] = self.keys[i];
-                self.points[k] = self.points[i];
-                self.signs[k] = self.signs[i];
-                k += 1;
-            }
+        for (i, _) in keep.iter().enumerate().filter(|e| *e.1) {
+            self.keys[k] = self.keys[i];
+            self.points[k] = self.points[i];
+            self.signs[k] = self.signs[i];
+            k += 1;
         }
         self.keys.truncate(k);
         self.points.truncate(k);
