@@ -723,18 +723,28 @@ mod tests {
         }
     }
 
+    /// A random set of cells as runs: a resolution in `res`, each cell covered with a
+    /// probability drawn from `density`.
+    fn random_runs(
+        rng: &mut Pcg64,
+        res: std::ops::Range<u32>,
+        density: std::ops::Range<f64>,
+    ) -> (u32, CoveredRuns) {
+        let res = rng.random_range(res);
+        let density = rng.random_range(density);
+        let keys: Vec<u64> = (0..res.pow(3))
+            .map(|i| UVec3::new(i / (res * res), i / res % res, i % res))
+            .filter(|_| rng.random_bool(density))
+            .map(pack)
+            .collect();
+        (res, CoveredRuns::from_cells(res, &keys))
+    }
+
     #[test]
     fn the_sweep_finds_the_touching_vertices_and_regions_a_per_vertex_search_finds() {
         let mut rng = Pcg64::seed_from_u64(11);
         for case in 0..60 {
-            let res = rng.random_range(1..10u32);
-            let density = rng.random_range(0.05..0.95);
-            let keys: Vec<u64> = (0..res.pow(3))
-                .map(|i| UVec3::new(i / (res * res), i / res % res, i % res))
-                .filter(|_| rng.random_bool(density))
-                .map(pack)
-                .collect();
-            let runs = CoveredRuns::from_cells(res, &keys);
+            let (res, runs) = random_runs(&mut rng, 1..10u32, 0.05..0.95);
             let regions = Regions::new(&runs);
             let value = |v: UVec3| Some((v.x * 100 + v.y * 10 + v.z) as f32);
             let (touching, sets) = touching_vertices(&runs, &regions, &value);
@@ -766,14 +776,7 @@ mod tests {
     fn the_closing_of_runs_is_the_closing_of_a_brute_force_search() {
         let mut rng = Pcg64::seed_from_u64(5);
         for case in 0..40 {
-            let res = rng.random_range(1..12u32);
-            let density = rng.random_range(0.05..0.9);
-            let keys: Vec<u64> = (0..res.pow(3))
-                .map(|i| UVec3::new(i / (res * res), i / res % res, i % res))
-                .filter(|_| rng.random_bool(density))
-                .map(pack)
-                .collect();
-            let runs = CoveredRuns::from_cells(res, &keys);
+            let (res, runs) = random_runs(&mut rng, 1..12u32, 0.05..0.9);
             let closed = runs.closing();
             let near = |c: glam::IVec3, d: i32| {
                 (0..27).map(|n| glam::IVec3::new(n / 9 - 1, n / 3 % 3 - 1, n % 3 - 1) * d).any(

@@ -111,16 +111,22 @@ impl From<WatertightOptions> for WatertightRecord {
 pub const TOKEN_OFFSET: f64 = 1.5;
 
 impl WatertightOptions {
-    /// The conversion before encoding tokens whose finest level is `r_max`: on the token grid
-    /// itself, with an offset of [`TOKEN_OFFSET`] voxels, so that no part of the converted
-    /// surface is thinner than 3 token voxels. Thinner slabs (open sheets, thin walls) put both
-    /// of their faces into one voxel, which holds one plane: measured on the shared meshes at
-    /// 256, an offset of 0.75 voxels left decodes with holes (ADIS16480.STL 474 boundary
-    /// edges, suzanne.obj 74, cycloidal.ply 5745), 1.5 left none.
+    /// The conversion before encoding tokens whose finest level is `r_max`: with an offset of
+    /// [`TOKEN_OFFSET`] voxels of the token grid, so that no part of the converted surface is
+    /// thinner than 3 token voxels, on a grid of half the tokens' resolution (at least
+    /// [`MIN_RESOLUTION`]). Thinner slabs (open sheets, thin walls) put both of their faces
+    /// into one voxel, which holds one plane: measured on the shared meshes at 256, an offset
+    /// of 0.75 voxels left decodes with holes (ADIS16480.STL 474 boundary edges, suzanne.obj
+    /// 74, cycloidal.ply 5745), 1.5 left none. The half grid keeps that thickness at a quarter
+    /// of the converted triangles: on `counter.unitsmm.STL` (84k triangles) at 512,
+    /// `encode --watertight` took 4.9 s and 638 MB on the token grid, 1.8 s and 214 MB on the
+    /// half grid, for a decode 1 % farther from the input (p2s 2.97e-3 → 3.01e-3, F@0.01
+    /// 0.988 → 0.987; the offset is most of that distance).
     pub fn for_tokens(r_max: u32) -> WatertightOptions {
+        let res = (r_max / 2).clamp(MIN_RESOLUTION, MAX_RESOLUTION);
         WatertightOptions {
-            res: r_max.clamp(MIN_RESOLUTION, MAX_RESOLUTION),
-            offset: TOKEN_OFFSET,
+            res,
+            offset: TOKEN_OFFSET * f64::from(res) / f64::from(r_max.max(1)),
             components: Components::All,
         }
     }
@@ -139,10 +145,11 @@ impl WatertightOptions {
             [r] => return WatertightOptions::for_tokens(*r),
             [first, .., last] => (*first, *last),
         };
-        let res = (2 * r_min).min(r_max);
+        let res = (2 * r_min).min(r_max).clamp(MIN_RESOLUTION, MAX_RESOLUTION);
         WatertightOptions {
+            res,
             offset: TOKEN_OFFSET * f64::from(res) / f64::from(r_min),
-            ..WatertightOptions::for_tokens(res)
+            components: Components::All,
         }
     }
 
