@@ -318,7 +318,8 @@ fn encode_picks_winding_signs_for_open_meshes_and_says_so() {
     assert_eq!((meta.pivot.sign, notes.len()), (SignMode::Pseudonormal, 0));
     let (meta, notes) = encode("closed.p2v", &["--watertight", "--json"]);
     assert_eq!((meta.pivot.sign, notes.len()), (SignMode::Pseudonormal, 0));
-    assert_eq!(meta.watertight.map(|w| (w.res, w.offset)), Some((64, 1.5)));
+    // The conversion runs at half the tokens' resolution, 1.5 token voxels out.
+    assert_eq!(meta.watertight.map(|w| (w.res, w.offset)), Some((32, 0.75)));
     let spot = meshes().join("spot.obj");
     let out = dir.path().join("spot.p2v");
     let res = p2v(&["encode", s(&spot), "-o", s(&out), "--res", "64", "--json"]);
