@@ -181,19 +181,11 @@ impl CoveredRuns {
         };
         // Dilation: the 9 rows around, each run grown by one cell along `k`.
         let dilated = from_rows(&|i, j| {
-            let mut grown: Vec<[u32; 2]> = rows_around(i, j)
+            let grown: Vec<[u32; 2]> = rows_around(i, j)
                 .flat_map(|(a, b)| self.row(a, b).iter())
                 .map(|&[lo, hi]| [lo.saturating_sub(1), (hi + 1).min(res)])
                 .collect();
-            grown.sort_unstable();
-            let mut merged: Vec<[u32; 2]> = Vec::with_capacity(grown.len());
-            for r in grown {
-                match merged.last_mut() {
-                    Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
-                    _ => merged.push(r),
-                }
-            }
-            merged
+            union(grown)
         });
         // Erosion: within every one of the 9 rows around (the outside of the grid is not
         // dilated), each run shrunk by one cell; then the covered cells again.
@@ -216,15 +208,7 @@ impl CoveredRuns {
                 acc
             };
             kept.extend_from_slice(self.row(i, j));
-            kept.sort_unstable();
-            let mut merged: Vec<[u32; 2]> = Vec::with_capacity(kept.len());
-            for r in kept {
-                match merged.last_mut() {
-                    Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
-                    _ => merged.push(r),
-                }
-            }
-            merged
+            union(kept)
         })
     }
 
@@ -670,6 +654,20 @@ fn column_touching(
             emit(cells, z + 1..next);
         }
     }
+}
+
+/// The union of half-open intervals in any order, as disjoint ascending intervals (touching
+/// ones merged).
+fn union(mut runs: Vec<[u32; 2]>) -> Vec<[u32; 2]> {
+    runs.sort_unstable();
+    let mut merged: Vec<[u32; 2]> = Vec::with_capacity(runs.len());
+    for r in runs {
+        match merged.last_mut() {
+            Some(last) if r[0] <= last[1] => last[1] = last[1].max(r[1]),
+            _ => merged.push(r),
+        }
+    }
+    merged
 }
 
 /// The intersection of two lists of disjoint ascending half-open intervals.

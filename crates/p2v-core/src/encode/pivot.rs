@@ -29,7 +29,7 @@ use crate::error::{Error, Result};
 use crate::format::PivotRecord;
 pub use crate::format::{PlaneRule, SignMode};
 use crate::geom::active::ActiveVoxels;
-use crate::geom::closest::{Hit, PreparedTriangles};
+use crate::geom::closest::PreparedTriangles;
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
 use crate::geom::winding::WindingTree;
@@ -185,27 +185,23 @@ pub fn compute_pivots(
 }
 
 /// What [`compute_pivots`] builds from the mesh, kept so that several grids of one mesh (the
-/// levels of a pyramid) build it once: the prepared triangles, and the winding-number tree,
-/// built on first use.
+/// levels of a pyramid) build it once: the prepared triangles, and the winding-number tree and
+/// the overlapping parts, both built on first use.
 pub struct MeshQueries<'a> {
     mesh: &'a TriMesh,
     tris: PreparedTriangles,
     winding: std::sync::OnceLock<WindingTree>,
-    overlaps: Option<Overlaps>,
+    overlaps: std::sync::OnceLock<Option<Overlaps>>,
 }
 
 impl<'a> MeshQueries<'a> {
     /// The queries of `mesh` (normalized frame); the winding tree waits for its first use.
     pub fn new(mesh: &'a TriMesh) -> Self {
-        let (lo, hi) = mesh.bounds();
-        // Boxes grown by rounding only: a closest point on a face that another part's box
-        // touches must count as in that box.
-        let margin = OVERLAP_MARGIN * (hi - lo).length();
         MeshQueries {
             mesh,
             tris: PreparedTriangles::new(mesh),
             winding: std::sync::OnceLock::new(),
-            overlaps: Overlaps::find(mesh, margin),
+            overlaps: std::sync::OnceLock::new(),
         }
     }
 
@@ -216,6 +212,17 @@ impl<'a> MeshQueries<'a> {
 
     fn winding(&self) -> &WindingTree {
         self.winding.get_or_init(|| WindingTree::build(self.mesh))
+    }
+
+    fn overlaps(&self) -> Option<&Overlaps> {
+        self.overlaps
+            .get_or_init(|| {
+                let (lo, hi) = self.mesh.bounds();
+                // Boxes grown by rounding only: a closest point on a face that another part's
+                // box touches must count as in that box.
+                Overlaps::find(self.mesh, OVERLAP_MARGIN * (hi - lo).length())
+            })
+            .as_ref()
     }
 }
 
@@ -234,7 +241,12 @@ pub(crate) fn compute_pivots_with(
     let grid = active.grid;
     let tris = &queries.tris;
     let winding = (opts.sign == SignMode::Winding).then(|| queries.winding());
-    let results: Vec<((Vec3, i8, u8), Hit)> = (0..active.len())
+    // Closed inputs only: across an open sheet the winding number is about ±1/2 on both
+    // sides, and a test of both sides would drop it (measured at pivot-256 on the shared open
+    // meshes: cycloidal's decode lost 99 % of its triangles, p2s 3.2e-3 → 42e-3).
+    let overlaps = if winding.is_none() { queries.overlaps() } else { None };
+    let h = grid.h() as f32;
+    let results: Vec<((Vec3, i8, u8), bool)> = (0..active.len())
         .into_par_iter()
         .map(|v| {
             let hit = active.closest_hit(tris, v);
@@ -254,10 +266,15 @@ pub(crate) fn compute_pivots_with(
                 PlaneRule::Closest => closest,
                 PlaneRule::PatchFit => fitted_pivot(mesh, active, v, s, opts).unwrap_or(closest),
             };
-            (token, hit)
+            let internal = overlaps.is_some_and(|o| {
+                let lo = grid.vertex_pos(unpack(active.keys[v])).as_vec3();
+                hit.triangle != u32::MAX
+                    && o.is_internal(queries.winding(), hit.triangle, hit.point, lo, h)
+            });
+            (token, internal)
         })
         .collect();
-    let (results, hits): (Vec<_>, Vec<_>) = results.into_iter().unzip();
+    let (results, internal): (Vec<_>, Vec<bool>) = results.into_iter().unzip();
     let mut pivots = Pivots {
         grid,
         keys: active.keys.clone(),
@@ -269,27 +286,12 @@ pub(crate) fn compute_pivots_with(
     if winding.is_none() {
         repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
     }
-    // Closed inputs only: across an open sheet the winding number is about ±1/2 on both
-    // sides, and a test of both sides would drop it (measured at pivot-256 on the shared open
-    // meshes: cycloidal's decode lost 99 % of its triangles, p2s 3.2e-3 → 42e-3).
-    let overlaps = queries.overlaps.as_ref().filter(|_| winding.is_none());
-    if let Some(overlaps) = overlaps {
-        let h = grid.h() as f32;
-        let keep: Vec<bool> = hits
-            .par_iter()
-            .zip(&active.keys)
-            .map(|(hit, &key)| {
-                let lo = grid.vertex_pos(unpack(key)).as_vec3();
-                let tree = queries.winding();
-                !(hit.triangle != u32::MAX
-                    && overlaps.is_internal(tree, hit.triangle, hit.point, lo, h))
-            })
-            .collect();
-        pivots.stats.internal_dropped = keep.iter().filter(|&&k| !k).count();
-        if pivots.stats.internal_dropped > 0 {
-            pivots.retain_where(&keep);
-            moved = moved.iter().zip(&keep).filter(|e| *e.1).map(|e| *e.0).collect();
-        }
+    // Dropped after the sign repair, which reads the planes of every active voxel.
+    pivots.stats.internal_dropped = internal.iter().filter(|&&i| i).count();
+    if pivots.stats.internal_dropped > 0 {
+        let keep: Vec<bool> = internal.iter().map(|&i| !i).collect();
+        pivots.retain_where(&keep);
+        moved = moved.iter().zip(&keep).filter(|e| *e.1).map(|e| *e.0).collect();
     }
     for &m in &moved {
         pivots.stats.moved_outside += usize::from(m & MOVED_OUTSIDE != 0);
