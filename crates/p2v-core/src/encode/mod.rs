@@ -34,14 +34,13 @@ use crate::error::{Error, Result};
 use crate::format::{
     AllocationRecord, BudgetRecord, FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet,
 };
-use crate::geom::active::ActiveVoxels;
 use crate::geom::grid::{Grid, MAX_RESOLUTION};
 use crate::geom::mesh::TriMesh;
 use crate::geom::normalize::{DEFAULT_MARGIN, Normalization};
 use crate::limits::{MemoryLimit, encode_bytes};
 use crate::repair::{WatertightOptions, make_watertight};
 use crate::stages::Stages;
-use pivot::{MeshQueries, PivotOptions, PivotStats, Pivots, compute_pivots, compute_pivots_with};
+use pivot::{MeshQueries, PivotOptions, PivotStats, Pivots, compute_pivots_with};
 use pyramid::{
     BLOCK_VOXELS, BlockMap, PyramidOptions, Score, active_blocks, allocate, block_token_counts,
     error_scores, keep_in_blocks, paper_scores, pivots_in_blocks, residual_scores, score_samples,
@@ -302,13 +301,14 @@ pub fn encode_with(
     let (pivots, block_map) = match &opts.preset {
         Preset::Pivot { res } => {
             let grid = Grid::new(*res)?;
-            let active = stages.run("active voxels", || ActiveVoxels::find(&unit, grid));
-            (
-                vec![
-                    stages.run("pivots", || compute_pivots(&unit, &active, &normals, &opts.pivot)),
-                ],
-                None,
-            )
+            let plane = opts.pivot.plane;
+            let queries = stages.run("active voxels", || MeshQueries::new(&unit));
+            let (active, lists) =
+                stages.run("active voxels", || queries.active_voxels(grid, plane, |_| true));
+            let pivots = stages.run("pivots", || {
+                compute_pivots_with(&queries, &active, lists.as_ref(), &normals, &opts.pivot)
+            });
+            (vec![pivots], None)
         }
         Preset::Pyramid { ratios, .. } => {
             let (pivots, map) = encode_pyramid(&unit, &normals, &levels, ratios, opts, stages)?;
@@ -382,11 +382,13 @@ fn encode_pyramid(
     let r_max = levels.last().copied().unwrap_or_default();
     let blocks = r_max / BLOCK_VOXELS;
     let coarse_grid = Grid::new(levels[0])?;
-    let active = stages.run("active voxels", || ActiveVoxels::find(unit, coarse_grid));
     let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
     let queries = MeshQueries::new(unit);
-    let mut coarse =
-        stages.run("pivots", || compute_pivots_with(&queries, &active, normals, &coarse_opts));
+    let (active, lists) = stages
+        .run("active voxels", || queries.active_voxels(coarse_grid, coarse_opts.plane, |_| true));
+    let mut coarse = stages.run("pivots", || {
+        compute_pivots_with(&queries, &active, lists.as_ref(), normals, &coarse_opts)
+    });
     let active_blocks = active_blocks(&coarse.keys, coarse_grid.res(), blocks);
     // The coarsest tokens are lifted onto a finer grid wherever they are kept; the points and
     // the field's residual at them also give the error score.
@@ -472,9 +474,11 @@ fn encode_budgeted(
     let mut tokens: Vec<Vec<u64>> = Vec::with_capacity(top);
     for &r in &levels[..top] {
         let grid = Grid::new(r)?;
-        let active = stages.run("active voxels", || ActiveVoxels::find(unit, grid));
-        let mut pivots =
-            stages.run("pivots", || compute_pivots_with(&queries, &active, normals, &coarse_opts));
+        let (active, lists) = stages
+            .run("active voxels", || queries.active_voxels(grid, coarse_opts.plane, |_| true));
+        let mut pivots = stages.run("pivots", || {
+            compute_pivots_with(&queries, &active, lists.as_ref(), normals, &coarse_opts)
+        });
         if blocks_active.is_empty() {
             blocks_active = active_blocks(&pivots.keys, r, blocks);
         }

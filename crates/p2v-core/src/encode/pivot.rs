@@ -28,7 +28,7 @@ use crate::encode::sign::Pseudonormals;
 use crate::error::{Error, Result};
 use crate::format::PivotRecord;
 pub use crate::format::{PlaneRule, SignMode};
-use crate::geom::active::ActiveVoxels;
+use crate::geom::active::{ActiveHits, ActiveVoxels};
 use crate::geom::closest::PreparedTriangles;
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
@@ -181,7 +181,9 @@ pub fn compute_pivots(
     normals: &Pseudonormals,
     opts: &PivotOptions,
 ) -> Pivots {
-    compute_pivots_with(&MeshQueries::new(mesh), active, normals, opts)
+    let queries = MeshQueries::new(mesh);
+    let hits = ActiveHits::from_active(active, &queries.tris);
+    compute_pivots_with(&queries, &hits, Some(active), normals, opts)
 }
 
 /// What [`compute_pivots`] builds from the mesh, kept so that several grids of one mesh (the
@@ -210,6 +212,23 @@ impl<'a> MeshQueries<'a> {
         self.mesh
     }
 
+    /// The active voxels of `grid` among those `keep` accepts, with their hits, and with
+    /// their triangle lists where the plane rule `plane` reads them ([`PlaneRule::PatchFit`]).
+    pub(crate) fn active_voxels(
+        &self,
+        grid: Grid,
+        plane: PlaneRule,
+        keep: impl Fn(glam::UVec3) -> bool + Sync,
+    ) -> (ActiveHits, Option<ActiveVoxels>) {
+        match plane {
+            PlaneRule::Closest => (ActiveHits::find_where(self.mesh, &self.tris, grid, keep), None),
+            PlaneRule::PatchFit => {
+                let active = ActiveVoxels::find_where(self.mesh, grid, keep);
+                (ActiveHits::from_active(&active, &self.tris), Some(active))
+            }
+        }
+    }
+
     fn winding(&self) -> &WindingTree {
         self.winding.get_or_init(|| WindingTree::build(self.mesh))
     }
@@ -230,16 +249,18 @@ impl<'a> MeshQueries<'a> {
 /// diagonal: a few `f32` roundings of the closest-point computation.
 const OVERLAP_MARGIN: f32 = 1e-5;
 
-/// [`compute_pivots`] with the mesh's queries built by the caller.
+/// [`compute_pivots`] with the mesh's queries built by the caller, from the active voxels'
+/// hits; [`PlaneRule::PatchFit`] reads the triangle lists `lists` of the same voxels, and
+/// without them every token keeps its closest point's plane.
 pub(crate) fn compute_pivots_with(
     queries: &MeshQueries<'_>,
-    active: &ActiveVoxels,
+    active: &ActiveHits,
+    lists: Option<&ActiveVoxels>,
     normals: &Pseudonormals,
     opts: &PivotOptions,
 ) -> Pivots {
     let mesh = queries.mesh;
     let grid = active.grid;
-    let tris = &queries.tris;
     let winding = (opts.sign == SignMode::Winding).then(|| queries.winding());
     // Closed inputs only: across an open sheet the winding number is about ±1/2 on both
     // sides, and a test of both sides would drop it (measured at pivot-256 on the shared open
@@ -249,7 +270,7 @@ pub(crate) fn compute_pivots_with(
     let results: Vec<((Vec3, i8, u8), bool)> = (0..active.len())
         .into_par_iter()
         .map(|v| {
-            let hit = active.closest_hit(tris, v);
+            let hit = active.hits[v];
             let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
             let s = match winding {
                 Some(tree) => {
@@ -261,10 +282,12 @@ pub(crate) fn compute_pivots_with(
                 }
                 None => normals.sign(c, &hit),
             };
-            let closest = pivot_of(active, normals, &hit, v, s, opts);
-            let token = match opts.plane {
-                PlaneRule::Closest => closest,
-                PlaneRule::PatchFit => fitted_pivot(mesh, active, v, s, opts).unwrap_or(closest),
+            let closest = pivot_of(grid, active.keys[v], normals, &hit, s, opts);
+            let token = match (opts.plane, lists) {
+                (PlaneRule::PatchFit, Some(lists)) => {
+                    fitted_pivot(mesh, lists, v, s, opts).unwrap_or(closest)
+                }
+                _ => closest,
             };
             let internal = overlaps.is_some_and(|o| {
                 let lo = grid.vertex_pos(unpack(active.keys[v])).as_vec3();
@@ -300,17 +323,16 @@ pub(crate) fn compute_pivots_with(
     pivots
 }
 
-/// The token of active voxel `v` from its closest-point `hit` and sign `s`.
+/// The token of the voxel of key `key` from its closest-point `hit` and sign `s`.
 fn pivot_of(
-    active: &ActiveVoxels,
+    grid: Grid,
+    key: u64,
     normals: &Pseudonormals,
     hit: &crate::geom::closest::Hit,
-    v: usize,
     s: f32,
     opts: &PivotOptions,
 ) -> (Vec3, i8, u8) {
-    let grid = active.grid;
-    let idx = unpack(active.keys[v]);
+    let idx = unpack(key);
     let c = grid.cell_center(idx);
     let n_out = normals.normal(hit).as_dvec3();
     let (p, moved) =
@@ -498,7 +520,7 @@ const SIGN_DISAGREEMENT: f64 = 0.5;
 /// tree is only built when some pair disagrees. Counts go to [`PivotStats`].
 fn repair_signs(
     queries: &MeshQueries<'_>,
-    active: &ActiveVoxels,
+    active: &ActiveHits,
     normals: &Pseudonormals,
     opts: &PivotOptions,
     pivots: &mut Pivots,
@@ -512,30 +534,35 @@ fn repair_signs(
         let p = pivots.points[v].as_dvec3();
         (p, f64::from(pivots.signs[v]) * (c - p).normalize_or_zero())
     };
+    // Each face-neighbouring pair is looked up once, from its lower voxel, and checked both
+    // ways; the +z neighbour, when active, is the next key.
+    let contradicts = |v: usize, w: usize| {
+        let (p, n) = plane(pivots, v);
+        let predicted = (grid.cell_center(unpack(pivots.keys[w])) - p).dot(n);
+        predicted * f64::from(pivots.signs[w]) < 0.0 && predicted.abs() > SIGN_DISAGREEMENT * h
+    };
     let mut suspects: Vec<u32> = (0..active.len())
         .into_par_iter()
         .flat_map_iter(|v| {
-            let idx = unpack(active.keys[v]).as_ivec3();
-            let (p, n) = plane(pivots, v);
-            let pivots = &*pivots;
-            glam::IVec3::AXES.into_iter().flat_map(|a| [a, -a]).filter_map(move |off| {
-                let m = idx + off;
-                if m.min_element() < 0 || m.max_element() >= res {
-                    return None;
-                }
-                let w = active.find_cell(m.as_uvec3())?;
-                let predicted = (grid.cell_center(m.as_uvec3()) - p).dot(n);
-                let contradicts = predicted * f64::from(pivots.signs[w]) < 0.0
-                    && predicted.abs() > SIGN_DISAGREEMENT * h;
-                contradicts.then_some([v as u32, w as u32])
-            })
+            let idx = unpack(active.keys[v]);
+            let next_z =
+                (v + 1 < active.len() && active.keys[v + 1] == active.keys[v] + 1).then_some(v + 1);
+            let up = |a: glam::UVec3| {
+                let m = idx + a;
+                (m.max_element() < res as u32).then(|| active.find_cell(m)).flatten()
+            };
+            [next_z, up(glam::UVec3::Y), up(glam::UVec3::X)]
+                .into_iter()
+                .flatten()
+                .filter(move |&w| contradicts(v, w) || contradicts(w, v))
+                .map(move |w| [v as u32, w as u32])
         })
         .flatten()
         .collect();
     if suspects.is_empty() {
         return;
     }
-    let (tree, tris) = (queries.winding(), &queries.tris);
+    let tree = queries.winding();
     let mut checked = vec![false; active.len()];
     while !suspects.is_empty() {
         suspects.sort_unstable();
@@ -551,8 +578,8 @@ fn repair_signs(
                 if s as i8 == pivots.signs[v] {
                     return None;
                 }
-                let hit = active.closest_hit(tris, v);
-                Some((v as u32, pivot_of(active, normals, &hit, v, s, opts)))
+                let hit = &active.hits[v];
+                Some((v as u32, pivot_of(grid, active.keys[v], normals, hit, s, opts)))
             })
             .collect();
         pivots.stats.signs_flipped += flips.len();

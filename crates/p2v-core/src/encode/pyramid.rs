@@ -44,7 +44,6 @@ use crate::encode::sign::Pseudonormals;
 use crate::error::{Error, Result};
 use crate::format::AllocationRecord;
 pub use crate::format::{BlockMap, Score};
-use crate::geom::active::ActiveVoxels;
 use crate::geom::curvature::{sample_curvature, vertex_mean_curvature};
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
@@ -355,9 +354,9 @@ pub fn pivots_in_blocks(
     level: u8,
     opts: &PivotOptions,
 ) -> Pivots {
-    let active =
-        ActiveVoxels::find_where(queries.mesh(), grid, map.near_level_test(grid.res(), level));
-    let mut pivots = compute_pivots_with(queries, &active, normals, opts);
+    let (active, lists) =
+        queries.active_voxels(grid, opts.plane, map.near_level_test(grid.res(), level));
+    let mut pivots = compute_pivots_with(queries, &active, lists.as_ref(), normals, opts);
     keep_in_blocks(&mut pivots, map, level);
     pivots
 }

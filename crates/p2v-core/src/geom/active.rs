@@ -1,15 +1,24 @@
-//! Active voxels: the voxels whose closed cube a triangle of the mesh intersects (SPEC §2), each
-//! with the list of triangles that intersect it, and the exact closest surface point of every
-//! active voxel's centre found from those lists alone.
+//! Active voxels: the voxels whose closed cube a triangle of the mesh intersects (SPEC §2), and
+//! the exact closest surface point of every active voxel's centre, found from the triangles
+//! that intersect the voxel and its 26 neighbours alone.
 //!
 //! Input: a mesh in the normalized frame and a [`Grid`]. The overlap test is the exact
 //! separating-axis test of Akenine-Möller ("Fast 3D triangle-box overlap testing", 2001) in
 //! `f64` grid units, closed (touching counts), so a face lying on a grid plane activates the
 //! voxels on both sides.
 //!
-//! Triangle-driven: each triangle visits only the voxels of its own bounding box, so the cost is
-//! `O(T + P log P)` for `P` (voxel, triangle) pairs, with no tree descent. The pairs are sorted
-//! by `(voxel key, triangle)`, which makes the result independent of the thread count.
+//! Triangle-driven: each triangle visits only the voxels of its own bounding box, with no tree
+//! descent. Two ways compute the same voxels and hits:
+//! - [`ActiveVoxels`] sorts every `(voxel, triangle)` pair of the grid once and keeps the
+//!   per-voxel triangle lists (the coarse levels' fitted planes read them); `O(T + P log P)`
+//!   for `P` pairs. It is the reference of the other.
+//! - [`ActiveHits`] cuts the grid into slabs of [`SLAB_VOXELS`] along `x` and sorts the pairs
+//!   of one slab at a time, so they stay in cache, then finds each voxel's neighbours in the
+//!   short rows of its own slab and the two beside it; it keeps only the keys and the hits.
+//!   Same cost in order, without the sort of every pair of the grid at once.
+//!
+//! Both sort pairs by `(voxel, triangle)` and visit candidates in the same order, which makes
+//! the results equal to each other and independent of the thread count.
 
 use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
@@ -17,9 +26,6 @@ use rayon::prelude::*;
 use crate::geom::closest::{Feature, Hit, PreparedTriangles};
 use crate::geom::grid::{CellIndex, Grid, pack, unpack};
 use crate::geom::mesh::TriMesh;
-
-/// Triangles per rayon task: big enough to amortize the per-task vectors.
-const TRIANGLES_PER_TASK: usize = 4096;
 
 /// The active voxels of a mesh with, per voxel, the triangles that intersect it (CSR layout).
 #[derive(Debug, Clone)]
@@ -48,32 +54,17 @@ impl ActiveVoxels {
         grid: Grid,
         keep: impl Fn(UVec3) -> bool + Sync,
     ) -> ActiveVoxels {
-        let r = f64::from(grid.res());
-        let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
-        let mut pairs: Vec<(u64, u32)> = (0..mesh.triangles.len())
-            .into_par_iter()
-            .chunks(TRIANGLES_PER_TASK)
-            .map(|chunk| {
-                let mut out = Vec::with_capacity(chunk.len() * 4);
-                for t in chunk {
-                    let tri = mesh.corners(t).map(to_grid);
-                    overlapping_voxels(tri, grid.res(), &keep, |idx| {
-                        out.push((pack(idx), t as u32));
-                    });
-                }
-                out
-            })
-            .flatten()
-            .collect();
-        pairs.par_sort_unstable();
-
-        let mut keys = Vec::new();
-        let mut offsets = vec![0u32];
-        let mut tris = Vec::with_capacity(pairs.len());
-        for group in pairs.chunk_by(|a, b| a.0 == b.0) {
-            keys.push(group[0].0);
-            tris.extend(group.iter().map(|p| p.1));
-            offsets.push(tris.len() as u32);
+        let slabs = slab_lists(mesh, grid, &keep);
+        let total = slabs.iter().map(|s| s.cells.len()).sum();
+        let mut keys = Vec::with_capacity(total);
+        let mut offsets = Vec::with_capacity(total + 1);
+        offsets.push(0u32);
+        let mut tris = Vec::with_capacity(slabs.iter().map(|s| s.tris.len()).sum());
+        for slab in &slabs {
+            keys.extend(slab.cells.iter().map(|&c| pack(c)));
+            let base = tris.len() as u32;
+            offsets.extend(slab.offsets[1..].iter().map(|&o| base + o));
+            tris.extend_from_slice(&slab.tris);
         }
         let index = CellIndex::new(grid.res(), &keys);
         ActiveVoxels { grid, keys, offsets, tris, index }
@@ -99,75 +90,309 @@ impl ActiveVoxels {
         self.index.find(&self.keys, idx)
     }
 
-    /// The exact closest point of the mesh (its triangles `tris`) to the centre of active voxel `v`.
-    ///
-    /// Exact without a global search: voxel `v` is intersected by one of its own triangles, so
-    /// the closest distance `d` is at most the half diagonal `h√3/2`, and every triangle closer
-    /// than `d` meets the ball of radius `d` around the centre, which lies inside the 3×3×3
-    /// voxels around `v`; such a triangle intersects one of those voxels, which is then active
-    /// and lists it. Neighbours farther than the best distance so far are skipped, so a voxel
-    /// whose surface passes within `h/2` of its centre reads only its own list. Ties go to the
-    /// smallest triangle index, like [`crate::geom::closest::MeshBvh::closest`].
+    /// The exact closest point of the mesh (its triangles `tris`) to the centre of active voxel `v`
+    /// ([`closest_near`]).
     pub fn closest_hit(&self, tris: &PreparedTriangles, v: usize) -> Hit {
         let idx = unpack(self.keys[v]);
-        let h = self.grid.h();
-        let c = self.grid.cell_center(idx).as_vec3();
-        let mut best =
-            Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
-        let consider = |list: &[u32], best: &mut Hit| {
-            for &t in list {
-                let (p, feature) = tris.closest(t, c);
-                let d = (p - c).length_squared();
-                if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
-                    *best = Hit { point: p, triangle: t, feature, dist_sq: d };
-                }
-            }
-        };
-        consider(self.triangles_of(v), &mut best);
-        for dz in -1i32..=1 {
-            for dy in -1i32..=1 {
-                for dx in -1i32..=1 {
-                    let off = [dx, dy, dz];
-                    if off == [0, 0, 0] {
-                        continue;
-                    }
-                    // Distance from the centre to the neighbour's closed box: h/2 per offset axis.
-                    let nonzero = off.iter().filter(|&&o| o != 0).count() as f64;
-                    let box_dist_sq = (0.25 * h * h * nonzero) as f32;
-                    if box_dist_sq > best.dist_sq {
-                        continue;
-                    }
-                    let n = idx.as_ivec3() + glam::IVec3::from(off);
-                    if n.min_element() < 0 || n.max_element() >= self.grid.res() as i32 {
-                        continue;
-                    }
-                    if let Some(w) = self.find_cell(n.as_uvec3()) {
-                        consider(self.triangles_of(w), &mut best);
-                    }
-                }
-            }
-        }
-        best
+        closest_near(self.grid, tris, idx, self.triangles_of(v), |n| {
+            self.find_cell(n).map(|w| self.triangles_of(w))
+        })
     }
 }
 
-/// Calls `emit` for every voxel (grid of resolution `res`) that `keep` accepts and whose closed
-/// cube intersects the triangle `tri`, given in grid units (voxel `i` spans `[i, i + 1]`).
-pub(crate) fn overlapping_voxels(
-    tri: [DVec3; 3],
+/// The active voxels of a mesh with the closest hit of each centre, found slab by slab (see the
+/// module docs); equal to [`ActiveVoxels`] and its [`ActiveVoxels::closest_hit`].
+#[derive(Debug, Clone)]
+pub struct ActiveHits {
+    /// The grid the voxels belong to.
+    pub grid: Grid,
+    /// Packed keys of the active voxels, sorted ascending.
+    pub keys: Vec<u64>,
+    /// The closest point of the mesh to each voxel's centre.
+    pub hits: Vec<Hit>,
+    index: CellIndex,
+}
+
+/// Voxels per slab along `x`: a triangle across two slabs is bucketed in both (its overlap
+/// tests are not repeated), and thicker slabs hold more pairs per sort. At 8 a slab of igea at
+/// 512 holds about 60,000 pairs (0.5 MB).
+pub const SLAB_VOXELS: u32 = 8;
+
+impl ActiveHits {
+    /// The active voxels of `mesh` (normalized frame, triangles prepared as `tris`) on `grid`,
+    /// and their closest hits.
+    pub fn find(mesh: &TriMesh, tris: &PreparedTriangles, grid: Grid) -> ActiveHits {
+        Self::find_where(mesh, tris, grid, |_| true)
+    }
+
+    /// [`ActiveHits::find`] among the voxels that `keep` accepts, like
+    /// [`ActiveVoxels::find_where`]: a voxel's closest point is then sought among the
+    /// triangles of its accepted neighbours only.
+    pub fn find_where(
+        mesh: &TriMesh,
+        tris: &PreparedTriangles,
+        grid: Grid,
+        keep: impl Fn(UVec3) -> bool + Sync,
+    ) -> ActiveHits {
+        let lists = slab_lists(mesh, grid, &keep);
+        // A neighbour of a slab's voxel lies in that slab or the one before or after it.
+        let list_of = |n: UVec3| {
+            let slab = &lists[(n.x / SLAB_VOXELS) as usize];
+            slab.position(n).map(|w| slab.list(w))
+        };
+        let hits: Vec<Vec<Hit>> = lists
+            .par_iter()
+            .map(|slab| {
+                (0..slab.cells.len())
+                    .map(|v| closest_near(grid, tris, slab.cells[v], slab.list(v), list_of))
+                    .collect()
+            })
+            .collect();
+        let keys: Vec<u64> = lists.iter().flat_map(|s| s.cells.iter().map(|&c| pack(c))).collect();
+        let hits = hits.concat();
+        let index = CellIndex::new(grid.res(), &keys);
+        ActiveHits { grid, keys, hits, index }
+    }
+
+    /// The hits of every voxel of `active`, by [`ActiveVoxels::closest_hit`]: the reference of
+    /// [`ActiveHits::find_where`].
+    pub fn from_active(active: &ActiveVoxels, tris: &PreparedTriangles) -> ActiveHits {
+        let hits = (0..active.len()).into_par_iter().map(|v| active.closest_hit(tris, v)).collect();
+        let index = CellIndex::new(active.grid.res(), &active.keys);
+        ActiveHits { grid: active.grid, keys: active.keys.clone(), hits, index }
+    }
+
+    /// Number of active voxels.
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    /// Whether no voxel is active.
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    /// The position of the voxel `idx` in `keys`, if it is active.
+    pub fn find_cell(&self, idx: UVec3) -> Option<usize> {
+        self.index.find(&self.keys, idx)
+    }
+}
+
+/// The active voxels of `grid` that `keep` accepts, slab by slab: each triangle is bucketed in
+/// the slabs its overlap test visits (a counting sort, so triangles stay ascending in every
+/// bucket), and the slabs are solved in parallel.
+fn slab_lists(
+    mesh: &TriMesh,
+    grid: Grid,
+    keep: &(impl Fn(UVec3) -> bool + Sync),
+) -> Vec<SlabLists> {
+    let res = grid.res();
+    let slabs = res.div_ceil(SLAB_VOXELS) as usize;
+    let r = f64::from(res);
+    let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
+    let spans: Vec<std::ops::RangeInclusive<u32>> = (0..mesh.triangles.len())
+        .into_par_iter()
+        .map(|t| {
+            let (first, last) = candidate_box(mesh.corners(t).map(to_grid), res);
+            first.x / SLAB_VOXELS..=last.x / SLAB_VOXELS
+        })
+        .collect();
+    let mut starts = vec![0u32; slabs + 1];
+    for span in &spans {
+        for s in span.clone() {
+            starts[s as usize + 1] += 1;
+        }
+    }
+    for s in 0..slabs {
+        starts[s + 1] += starts[s];
+    }
+    let mut fill = starts.clone();
+    let mut bucketed = vec![0u32; starts[slabs] as usize];
+    for (t, span) in spans.iter().enumerate() {
+        for s in span.clone() {
+            bucketed[fill[s as usize] as usize] = t as u32;
+            fill[s as usize] += 1;
+        }
+    }
+    (0..slabs)
+        .into_par_iter()
+        .map(|s| {
+            let bucket = &bucketed[starts[s] as usize..starts[s + 1] as usize];
+            SlabLists::build(mesh, grid, s as u32 * SLAB_VOXELS, bucket, keep)
+        })
+        .collect()
+}
+
+/// The active voxels of one slab `[x0, x0 + SLAB_VOXELS)` with their triangle lists, and a
+/// row index over them.
+struct SlabLists {
+    x0: u32,
     res: u32,
-    keep: impl Fn(UVec3) -> bool,
-    mut emit: impl FnMut(UVec3),
-) {
+    /// The voxels, in key order.
+    cells: Vec<UVec3>,
+    /// `tris[offsets[v]..offsets[v + 1]]` intersect `cells[v]`, ascending.
+    offsets: Vec<u32>,
+    tris: Vec<u32>,
+    /// `rows[(x - x0) res + y]` is where row `(x, y)` starts in `cells`.
+    rows: Vec<u32>,
+}
+
+impl SlabLists {
+    /// The voxels of the slab from `x0` that `keep` accepts and the triangles `bucket`
+    /// (ascending; every triangle whose overlap test visits the slab) intersect.
+    fn build(
+        mesh: &TriMesh,
+        grid: Grid,
+        x0: u32,
+        bucket: &[u32],
+        keep: &(impl Fn(UVec3) -> bool + Sync),
+    ) -> SlabLists {
+        let res = grid.res();
+        let x1 = (x0 + SLAB_VOXELS).min(res);
+        let r = f64::from(res);
+        let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
+        // Pairs are counted into the slab's rows `(x - x0) res + y`, then each row's
+        // `z << 32 | triangle` entries are sorted: cells in key order, each cell's triangles
+        // ascending, without a sort of the whole slab.
+        let nrows = (x1 - x0) as usize * res as usize;
+        let row_of = |idx: UVec3| (idx.x - x0) as usize * res as usize + idx.y as usize;
+        let mut pairs: Vec<(u32, u64)> = Vec::with_capacity(bucket.len() * 4);
+        for &t in bucket {
+            let tri = mesh.corners(t as usize).map(to_grid);
+            overlapping_voxels(tri, res, x0..x1, keep, |idx| {
+                pairs.push((row_of(idx) as u32, u64::from(idx.z) << 32 | u64::from(t)));
+            });
+        }
+        let mut row_starts = vec![0u32; nrows + 1];
+        for &(row, _) in &pairs {
+            row_starts[row as usize + 1] += 1;
+        }
+        for i in 0..nrows {
+            row_starts[i + 1] += row_starts[i];
+        }
+        let mut fill = row_starts.clone();
+        let mut sorted = vec![0u64; pairs.len()];
+        for &(row, zt) in &pairs {
+            sorted[fill[row as usize] as usize] = zt;
+            fill[row as usize] += 1;
+        }
+        drop(pairs);
+        let mut cells = Vec::new();
+        let mut offsets = vec![0u32];
+        let mut tris = Vec::with_capacity(sorted.len());
+        // rows[(x - x0) res + y] is where row (x, y) starts in `cells`.
+        let mut rows = vec![0u32; nrows + 1];
+        for row in 0..nrows {
+            let entries = &mut sorted[row_starts[row] as usize..row_starts[row + 1] as usize];
+            entries.sort_unstable();
+            let (x, y) = ((row / res as usize) as u32 + x0, (row % res as usize) as u32);
+            for group in entries.chunk_by(|a, b| a >> 32 == b >> 32) {
+                cells.push(UVec3::new(x, y, (group[0] >> 32) as u32));
+                tris.extend(group.iter().map(|&p| p as u32));
+                offsets.push(tris.len() as u32);
+            }
+            rows[row + 1] = cells.len() as u32;
+        }
+        SlabLists { x0, res, cells, offsets, tris, rows }
+    }
+
+    /// The triangles of voxel `v` of the slab.
+    fn list(&self, v: usize) -> &[u32] {
+        &self.tris[self.offsets[v] as usize..self.offsets[v + 1] as usize]
+    }
+
+    /// The position of voxel `idx` (in this slab) among the slab's voxels, if it is active.
+    fn position(&self, idx: UVec3) -> Option<usize> {
+        let row = (idx.x - self.x0) as usize * self.res as usize + idx.y as usize;
+        let (a, b) = (self.rows[row] as usize, self.rows[row + 1] as usize);
+        self.cells[a..b].iter().position(|c| c.z == idx.z).map(|p| a + p)
+    }
+}
+
+/// The exact closest point of the mesh (its triangles `tris`) to the centre of active voxel
+/// `idx`, from the triangles `own` that intersect it and `list_of(n)` of its active
+/// neighbours `n`.
+///
+/// Exact without a global search: the voxel is intersected by one of its own triangles, so
+/// the closest distance `d` is at most the half diagonal `h√3/2`, and every triangle closer
+/// than `d` meets the ball of radius `d` around the centre, which lies inside the 3×3×3
+/// voxels around it; such a triangle intersects one of those voxels, which is then active
+/// and lists it. Neighbours farther than the best distance so far are skipped, so a voxel
+/// whose surface passes within `h/2` of its centre reads only its own list. Ties go to the
+/// smallest triangle index, like [`crate::geom::closest::MeshBvh::closest`].
+fn closest_near<'a>(
+    grid: Grid,
+    tris: &PreparedTriangles,
+    idx: UVec3,
+    own: &[u32],
+    list_of: impl Fn(UVec3) -> Option<&'a [u32]>,
+) -> Hit {
+    let h = grid.h();
+    let c = grid.cell_center(idx).as_vec3();
+    let mut best =
+        Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
+    let consider = |list: &[u32], best: &mut Hit| {
+        for &t in list {
+            let (p, feature) = tris.closest(t, c);
+            let d = (p - c).length_squared();
+            if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
+                *best = Hit { point: p, triangle: t, feature, dist_sq: d };
+            }
+        }
+    };
+    consider(own, &mut best);
+    for dz in -1i32..=1 {
+        for dy in -1i32..=1 {
+            for dx in -1i32..=1 {
+                let off = [dx, dy, dz];
+                if off == [0, 0, 0] {
+                    continue;
+                }
+                // Distance from the centre to the neighbour's closed box: h/2 per offset axis.
+                let nonzero = off.iter().filter(|&&o| o != 0).count() as f64;
+                let box_dist_sq = (0.25 * h * h * nonzero) as f32;
+                if box_dist_sq > best.dist_sq {
+                    continue;
+                }
+                let n = idx.as_ivec3() + glam::IVec3::from(off);
+                if n.min_element() < 0 || n.max_element() >= grid.res() as i32 {
+                    continue;
+                }
+                if let Some(list) = list_of(n.as_uvec3()) {
+                    consider(list, &mut best);
+                }
+            }
+        }
+    }
+    best
+}
+
+/// The voxels that [`overlapping_voxels`] tests for the triangle `tri` (grid units): the
+/// first and last index per axis of its bounding box, closed, clamped into the grid.
+fn candidate_box(tri: [DVec3; 3], res: u32) -> (UVec3, UVec3) {
     let lo = tri[0].min(tri[1]).min(tri[2]);
     let hi = tri[0].max(tri[1]).max(tri[2]);
     let top = f64::from(res - 1);
     let first = (lo.ceil() - 1.0).clamp(DVec3::ZERO, DVec3::splat(top)).as_uvec3();
     let last = hi.floor().clamp(DVec3::ZERO, DVec3::splat(top)).as_uvec3();
+    (first, last)
+}
+
+/// Calls `emit` for every voxel (grid of resolution `res`, `x` in `xs`) that `keep` accepts and
+/// whose closed cube intersects the triangle `tri`, given in grid units (voxel `i` spans
+/// `[i, i + 1]`), in `(x, y, z)` order.
+pub(crate) fn overlapping_voxels(
+    tri: [DVec3; 3],
+    res: u32,
+    xs: std::ops::Range<u32>,
+    keep: impl Fn(UVec3) -> bool,
+    mut emit: impl FnMut(UVec3),
+) {
+    let (first, last) = candidate_box(tri, res);
     let [e0, e1, e2] = [tri[1] - tri[0], tri[2] - tri[1], tri[0] - tri[2]];
     let normal = e0.cross(tri[2] - tri[0]);
     let plane_radius = 0.5 * normal.abs().element_sum();
-    for i in first.x..=last.x {
+    for i in first.x.max(xs.start)..=last.x.min(xs.end.saturating_sub(1)) {
         for j in first.y..=last.y {
             for k in first.z..=last.z {
                 let center = DVec3::new(f64::from(i), f64::from(j), f64::from(k)) + 0.5;
@@ -239,18 +464,96 @@ mod tests {
         ];
         for tri in tris {
             let mut fast = Vec::new();
-            overlapping_voxels(tri, 8, |_| true, |v| fast.push(v));
+            overlapping_voxels(tri, 8, 0..8, |_| true, |v| fast.push(v));
             fast.sort_by_key(|v| pack(*v));
             let mut slow = brute(tri, 8);
             slow.sort_by_key(|v| pack(*v));
             assert_eq!(fast, slow);
         }
         let mut on_plane = Vec::new();
-        overlapping_voxels(tris[1], 8, |_| true, |v| on_plane.push(v.z));
+        overlapping_voxels(tris[1], 8, 0..8, |_| true, |v| on_plane.push(v.z));
         assert!(on_plane.contains(&2) && on_plane.contains(&3));
         // The corner voxel (1,1,1) touches the point (2,2,2) only at its corner, and counts.
         let mut at_corner = Vec::new();
-        overlapping_voxels(tris[2], 8, |_| true, |v| at_corner.push(v));
+        overlapping_voxels(tris[2], 8, 0..8, |_| true, |v| at_corner.push(v));
         assert!(at_corner.contains(&UVec3::new(1, 1, 1)));
+    }
+
+    /// The reference of the slab passes: every `(voxel, triangle)` pair of the grid sorted at once.
+    fn sorted_pairs(mesh: &TriMesh, grid: Grid, keep: impl Fn(UVec3) -> bool) -> ActiveVoxels {
+        let r = f64::from(grid.res());
+        let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
+        let mut pairs: Vec<(u64, u32)> = Vec::new();
+        for t in 0..mesh.triangles.len() {
+            let tri = mesh.corners(t).map(to_grid);
+            overlapping_voxels(tri, grid.res(), 0..grid.res(), &keep, |idx| {
+                pairs.push((pack(idx), t as u32));
+            });
+        }
+        pairs.sort_unstable();
+        let mut keys = Vec::new();
+        let mut offsets = vec![0u32];
+        let mut tris = Vec::with_capacity(pairs.len());
+        for group in pairs.chunk_by(|a, b| a.0 == b.0) {
+            keys.push(group[0].0);
+            tris.extend(group.iter().map(|p| p.1));
+            offsets.push(tris.len() as u32);
+        }
+        let index = CellIndex::new(grid.res(), &keys);
+        ActiveVoxels { grid, keys, offsets, tris, index }
+    }
+
+    /// The slab passes equal the reference (every pair sorted at once, lists, `closest_hit`):
+    /// same keys and lists, same hits bit for bit, on real meshes, on a soup of random triangles with
+    /// faces on grid planes, at resolutions below, at and off the slab size, with a filter.
+    #[test]
+    fn slab_hits_equal_the_reference() {
+        use crate::geom::closest::test_meshes::{in_cube, rng, shared_obj};
+        let mut r = rng(7);
+        let mut soup = TriMesh::default();
+        for t in 0..300u32 {
+            let a = in_cube(&mut r, 0.45);
+            let b = a + in_cube(&mut r, 0.05);
+            let mut c = a + in_cube(&mut r, 0.05);
+            if t % 3 == 0 {
+                // On a grid plane of every resolution below (a power of two times 1/64).
+                let z = (a.z * 64.0).round() / 64.0;
+                let [a, b] = [a, b].map(|p| Vec3::new(p.x, p.y, z));
+                c.z = z;
+                soup.positions.extend([a, b, c]);
+            } else {
+                soup.positions.extend([a, b, c]);
+            }
+            soup.triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
+        }
+        let meshes = [("spot", shared_obj("spot.obj")), ("soup", soup)];
+        for (name, mesh) in &meshes {
+            let tris = PreparedTriangles::new(mesh);
+            for res in [5u32, 8, 37, 64] {
+                let grid = Grid::new(res).expect("grid");
+                let filters: [&(dyn Fn(UVec3) -> bool + Sync); 2] =
+                    [&|_| true, &|v: UVec3| (v.x / 3 + v.y / 2 + v.z) % 4 != 0];
+                for (f, keep) in filters.iter().enumerate() {
+                    let reference = sorted_pairs(mesh, grid, keep);
+                    let lists = ActiveVoxels::find_where(mesh, grid, keep);
+                    assert_eq!(
+                        (&lists.keys, &lists.offsets, &lists.tris),
+                        (&reference.keys, &reference.offsets, &reference.tris),
+                        "{name} at {res}, filter {f}"
+                    );
+                    let fast = ActiveHits::find_where(mesh, &tris, grid, keep);
+                    let slow = ActiveHits::from_active(&reference, &tris);
+                    assert!(!slow.is_empty(), "{name} at {res}");
+                    assert_eq!(fast.keys, slow.keys, "{name} at {res}, filter {f}");
+                    for (v, (a, b)) in fast.hits.iter().zip(&slow.hits).enumerate() {
+                        assert_eq!(
+                            (a.point.to_array().map(f32::to_bits), a.triangle, a.feature),
+                            (b.point.to_array().map(f32::to_bits), b.triangle, b.feature),
+                            "{name} at {res}, filter {f}, voxel {v}"
+                        );
+                    }
+                }
+            }
+        }
     }
 }

@@ -376,7 +376,7 @@ impl TriMesh {
 /// earlier one, or itself. Entries of other vertices are left as their own index.
 ///
 /// Grid hashing made deterministic: the vertices are sorted by their cell of side `eps`, each
-/// finds its candidates in the 27 cells around it by binary search (in parallel), and the
+/// finds its candidates in the 27 cells around it by a binary search per row of them (in parallel), and the
 /// choice runs in index order, so the result depends on neither the thread count nor any hash
 /// order. Welding to a cluster's first vertex, never through a chain of welds, keeps every
 /// vertex within `eps` of where it was. Cost `O(V log V)`.
@@ -395,13 +395,16 @@ fn weld_near(positions: &[Vec3], mut firsts: Vec<u32>, lo: Vec3, eps: f64) -> Ve
             let p = positions[i as usize].as_dvec3();
             let c = cell(positions[i as usize]);
             let mut found = Vec::new();
-            for d in 0..27 {
-                let step = [d % 3 - 1, (d / 3) % 3 - 1, d / 9 - 1];
-                let key = [0, 1, 2].map(|a| c[a].saturating_add(step[a]));
-                let start = by_cell.partition_point(|e| e.0 < key);
-                for &(k, j) in by_cell[start..].iter().take_while(|e| e.0 == key) {
-                    let close = positions[j as usize].as_dvec3().distance(p) <= eps;
-                    if k == key && j < i && close {
+            // The cells `(x, y, z - 1..=z + 1)` of a row are consecutive in `by_cell`: one
+            // search per row of the 3×3 around the cell.
+            for d in 0..9 {
+                let step = [d % 3 - 1, d / 3 - 1];
+                let row = [0, 1].map(|a| c[a].saturating_add(step[a]));
+                let first = [row[0], row[1], c[2].saturating_sub(1)];
+                let last = [row[0], row[1], c[2].saturating_add(1)];
+                let start = by_cell.partition_point(|e| e.0 < first);
+                for &(_, j) in by_cell[start..].iter().take_while(|e| e.0 <= last) {
+                    if j < i && positions[j as usize].as_dvec3().distance(p) <= eps {
                         found.push(j);
                     }
                 }
