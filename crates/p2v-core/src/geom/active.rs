@@ -22,6 +22,7 @@
 
 use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
+use smallvec::SmallVec;
 
 use crate::geom::closest::{Feature, Hit, PreparedTriangles};
 use crate::geom::grid::{CellIndex, Grid, pack, unpack};
@@ -309,6 +310,28 @@ impl SlabLists {
     }
 }
 
+/// The 26 neighbour offsets of a voxel with the number of axes each is offset along, fewest
+/// first (faces, edges, corners), each group in `(z, y, x)` order.
+const NEIGHBOURS_BY_DISTANCE: [([i32; 3], u8); 26] = {
+    let mut out = [([0; 3], 0); 26];
+    let mut n = 0;
+    let mut axes = 1;
+    while axes <= 3 {
+        let mut d = 0;
+        while d < 27 {
+            let off = [d % 3 - 1, d / 3 % 3 - 1, d / 9 - 1];
+            let count = (off[0] != 0) as u8 + (off[1] != 0) as u8 + (off[2] != 0) as u8;
+            if count == axes {
+                out[n] = (off, count);
+                n += 1;
+            }
+            d += 1;
+        }
+        axes += 1;
+    }
+    out
+};
+
 /// The exact closest point of the mesh (its triangles `tris`) to the centre of active voxel
 /// `idx`, from the triangles `own` that intersect it and `list_of(n)` of its active
 /// neighbours `n`.
@@ -318,7 +341,8 @@ impl SlabLists {
 /// than `d` meets the ball of radius `d` around the centre, which lies inside the 3×3×3
 /// voxels around it; such a triangle intersects one of those voxels, which is then active
 /// and lists it. Neighbours farther than the best distance so far are skipped, so a voxel
-/// whose surface passes within `h/2` of its centre reads only its own list. Ties go to the
+/// whose surface passes within `h/2` of its centre reads only its own list (the order in which
+/// the lists are read changes nothing but which far lists are skipped). Ties go to the
 /// smallest triangle index, like [`crate::geom::closest::MeshBvh::closest`].
 fn closest_near<'a>(
     grid: Grid,
@@ -331,8 +355,15 @@ fn closest_near<'a>(
     let c = grid.cell_center(idx).as_vec3();
     let mut best =
         Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
-    let consider = |list: &[u32], best: &mut Hit| {
+    // A triangle across several of the voxels is in several lists; a second look at it could
+    // not change `best`, so it is skipped.
+    let mut seen: SmallVec<[u32; 32]> = SmallVec::new();
+    let mut consider = |list: &[u32], best: &mut Hit| {
         for &t in list {
+            if seen.contains(&t) {
+                continue;
+            }
+            seen.push(t);
             let (p, feature) = tris.closest(t, c);
             let d = (p - c).length_squared();
             if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
@@ -341,27 +372,21 @@ fn closest_near<'a>(
         }
     };
     consider(own, &mut best);
-    for dz in -1i32..=1 {
-        for dy in -1i32..=1 {
-            for dx in -1i32..=1 {
-                let off = [dx, dy, dz];
-                if off == [0, 0, 0] {
-                    continue;
-                }
-                // Distance from the centre to the neighbour's closed box: h/2 per offset axis.
-                let nonzero = off.iter().filter(|&&o| o != 0).count() as f64;
-                let box_dist_sq = (0.25 * h * h * nonzero) as f32;
-                if box_dist_sq > best.dist_sq {
-                    continue;
-                }
-                let n = idx.as_ivec3() + glam::IVec3::from(off);
-                if n.min_element() < 0 || n.max_element() >= grid.res() as i32 {
-                    continue;
-                }
-                if let Some(list) = list_of(n.as_uvec3()) {
-                    consider(list, &mut best);
-                }
-            }
+    // Neighbours nearest first: once one's box is farther than the best distance so far, so
+    // are all after it. The squared distance from the centre to a neighbour's closed box is
+    // h²/4 per axis the neighbour is offset along.
+    let quarter = 0.25 * h * h;
+    let box_dist_sq = [1.0, 2.0, 3.0].map(|axes| (quarter * axes) as f32);
+    for &(off, axes) in &NEIGHBOURS_BY_DISTANCE {
+        if box_dist_sq[axes as usize - 1] > best.dist_sq {
+            break;
+        }
+        let n = idx.as_ivec3() + glam::IVec3::from(off);
+        if n.min_element() < 0 || n.max_element() >= grid.res() as i32 {
+            continue;
+        }
+        if let Some(list) = list_of(n.as_uvec3()) {
+            consider(list, &mut best);
         }
     }
     best
@@ -532,7 +557,7 @@ mod tests {
             for res in [5u32, 8, 37, 64] {
                 let grid = Grid::new(res).expect("grid");
                 let filters: [&(dyn Fn(UVec3) -> bool + Sync); 2] =
-                    [&|_| true, &|v: UVec3| (v.x / 3 + v.y / 2 + v.z) % 4 != 0];
+                    [&|_| true, &|v: UVec3| !(v.x / 3 + v.y / 2 + v.z).is_multiple_of(4)];
                 for (f, keep) in filters.iter().enumerate() {
                     let reference = sorted_pairs(mesh, grid, keep);
                     let lists = ActiveVoxels::find_where(mesh, grid, keep);
