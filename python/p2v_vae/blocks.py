@@ -156,9 +156,12 @@ def cut_blocks(tokens: Tokens, blocks_per_axis: int | None = None, block_size: i
     ``r_max / block_size`` blocks per axis, whatever the file's resolution: ``block_size = 8``
     cuts a ``pivot-128`` file 16 per axis and a ``pivot-512`` file 64 per axis.
 
+    A block position may hold one block per level: a budgeted pyramid's allocation map has
+    cells finer than the VAE's macro-blocks (8 finest voxels per edge against 32), so one
+    macro-block can hold tokens of several levels, each level's a block of its own stage.
+
     Fails when a level is not a multiple of ``blocks_per_axis`` or gives a block resolution the
-    model has no branch for, when one block holds tokens of two levels, or when two tokens share
-    a voxel.
+    model has no branch for, or when two tokens share a voxel.
     """
     if block_size is not None:
         if blocks_per_axis is not None:
@@ -183,7 +186,6 @@ def cut_blocks(tokens: Tokens, blocks_per_axis: int | None = None, block_size: i
     blk = vox // res[:, None]
     loc3 = vox % res[:, None]
     local = (loc3[:, 0] * res + loc3[:, 1]) * res + loc3[:, 2]
-    # One key per block position, whatever its level: a block must hold one level only.
     pos_key = (blk[:, 0] * b_axis + blk[:, 1]) * b_axis + blk[:, 2]
     lvl = tokens.levels.astype(np.int64)
     order = np.lexsort((local, pos_key, lvl))
@@ -199,16 +201,7 @@ def cut_blocks(tokens: Tokens, blocks_per_axis: int | None = None, block_size: i
             i = int(np.flatnonzero(dup)[0])
             raise TokenFileError(f"two tokens share voxel {local[i]} of a block at level {levels[lvl[i]]}")
     first = np.flatnonzero(new_block)
-    keys, key_levels = pos_key[first], lvl[first]
-    by_pos = np.argsort(keys, kind="stable")
-    sk = keys[by_pos]
-    clash = np.flatnonzero(sk[1:] == sk[:-1])
-    if len(clash):
-        a, b = by_pos[clash[0]], by_pos[clash[0] + 1]
-        raise TokenFileError(
-            f"block {blk[first[a]].tolist()} holds tokens of levels "
-            f"{levels[key_levels[a]]} and {levels[key_levels[b]]}"
-        )
+    key_levels = lvl[first]
     return Blocks(
         blocks_per_axis=b_axis,
         levels=levels,

@@ -113,6 +113,21 @@ def test_real_pivot_file():
     assert set(cut_blocks(tokens, 8).res.tolist()) == {8}
 
 
+def test_a_block_position_holds_one_block_per_level(tmp_path):
+    """A budgeted pyramid's map cells are finer than the VAE's macro-blocks: one position can
+    hold tokens of two levels, cut into one block of each level's stage."""
+    mixed = sphere_tokens(np.zeros(3), 0.05, [256, 512], 16, lambda *b: 0)
+    other = sphere_tokens(np.zeros(3), 0.05, [256, 512], 16, lambda *b: 1)
+    for k in ("pivots", "signs", "levels"):
+        mixed[k] = np.concatenate([mixed[k], other[k]])
+    tokens = read_tokens(write_tokens(tmp_path / "mixed.p2v", mixed))
+    blocks = cut_blocks(tokens)
+    at = {lvl: {tuple(i) for i in blocks.index[blocks.level == lvl]} for lvl in (0, 1)}
+    assert at[0] == at[1] and at[0]
+    assert set(blocks.res[blocks.level == 0].tolist()) == {16} and set(blocks.res[blocks.level == 1].tolist()) == {32}
+    check_blocks_reproduce_tokens(tokens, blocks)
+
+
 def test_bad_inputs_fail_clearly(tmp_path, pyramid_file):
     tokens = read_tokens(pyramid_file)
     with pytest.raises(TokenFileError, match="gives blocks of"):
@@ -123,12 +138,6 @@ def test_bad_inputs_fail_clearly(tmp_path, pyramid_file):
     two["levels"] = np.concatenate([two["levels"], two["levels"][:1]])
     with pytest.raises(TokenFileError, match="share voxel"):
         cut_blocks(read_tokens(write_tokens(tmp_path / "dup.p2v", two)))
-    mixed = sphere_tokens(np.zeros(3), 0.05, [256, 512], 16, lambda *b: 0)
-    other = sphere_tokens(np.zeros(3), 0.05, [256, 512], 16, lambda *b: 1)
-    for k in ("pivots", "signs", "levels"):
-        mixed[k] = np.concatenate([mixed[k], other[k]])
-    with pytest.raises(TokenFileError, match="holds tokens of levels"):
-        cut_blocks(read_tokens(write_tokens(tmp_path / "mixed.p2v", mixed)))
     (tmp_path / "junk.p2v").write_bytes(b"not a token file")
     with pytest.raises(TokenFileError):
         read_tokens(tmp_path / "junk.p2v")

@@ -84,8 +84,11 @@ pub struct Blocks {
 
 impl Blocks {
     /// Cuts the tokens of `tokens` into blocks, `blocks_per_axis` per axis (default
-    /// `r_max / 32`). Fails when a level gives an unsupported block size, a block holds tokens of
-    /// two levels, or two tokens share a voxel.
+    /// `r_max / 32`). A block position may hold one block per level: a budgeted pyramid's
+    /// allocation map has cells finer than the VAE's macro-blocks (8 finest voxels per edge
+    /// against 32), so one macro-block can hold tokens of several levels, each level's a block of
+    /// its own stage. Fails when a level gives an unsupported block size or two tokens share a
+    /// voxel.
     pub fn cut(tokens: &p2v_core::TokenSet, blocks_per_axis: Option<u32>) -> Result<Blocks> {
         let meta = &tokens.meta;
         let b_axis = match blocks_per_axis {
@@ -131,7 +134,6 @@ impl Blocks {
             offsets: Vec::with_capacity(entries.len()),
             signs: Vec::with_capacity(entries.len()),
         };
-        let mut keys = Vec::new();
         for (n, e) in entries.iter().enumerate() {
             let new_block = n == 0 || {
                 let p = &entries[n - 1];
@@ -142,7 +144,6 @@ impl Blocks {
                 blocks.level.push(e.level);
                 blocks.res.push(res_of[usize::from(e.level)]);
                 blocks.start.push(n);
-                keys.push((e.pos_key, e.level));
             } else if entries[n - 1].local == e.local {
                 return Err(Error::token(format!(
                     "two tokens share voxel {} of a block at level {}",
@@ -155,16 +156,6 @@ impl Blocks {
             blocks.signs.push(e.sign);
         }
         blocks.start.push(entries.len());
-        let mut order: Vec<usize> = (0..keys.len()).collect();
-        order.sort_by_key(|&i| keys[i]);
-        if let Some(w) = order.windows(2).find(|w| keys[w[0]].0 == keys[w[1]].0) {
-            return Err(Error::token(format!(
-                "block {} holds tokens of levels {} and {}",
-                blocks.index[w[0]],
-                meta.levels[usize::from(keys[w[0]].1)],
-                meta.levels[usize::from(keys[w[1]].1)]
-            )));
-        }
         Ok(blocks)
     }
 
@@ -311,13 +302,17 @@ mod tests {
     }
 
     #[test]
-    fn bad_block_grids_and_mixed_blocks_fail() {
+    fn bad_block_grids_fail_and_two_levels_in_one_place_are_two_blocks() {
         let t = tokens(vec![64], vec![Vec3::ZERO], vec![0]);
         assert!(Blocks::cut(&t, Some(3)).is_err());
         assert!(Blocks::cut(&t, Some(32)).is_err(), "blocks of 2 voxels");
         let mixed = tokens(vec![32, 64], vec![Vec3::splat(0.01), Vec3::splat(0.02)], vec![0, 1]);
-        let err = Blocks::cut(&mixed, Some(2)).expect_err("two levels in one block");
-        assert!(err.to_string().contains("holds tokens of levels"), "{err}");
+        let b = Blocks::cut(&mixed, Some(2)).expect("two levels in one place");
+        assert_eq!(b.index, [UVec3::ONE, UVec3::ONE]);
+        assert_eq!(
+            (b.level.as_slice(), b.res.as_slice()),
+            ([0, 1].as_slice(), [16, 32].as_slice())
+        );
         let dup = tokens(vec![64], vec![Vec3::splat(0.001), Vec3::splat(0.002)], vec![0, 0]);
         assert!(Blocks::cut(&dup, None).is_err());
     }

@@ -4,14 +4,18 @@
 //! resolution and runs the stage's encoder on batches of `batch` blocks; the latent of a block
 //! is its posterior mean (the log-variance is kept in the file). Decoding runs the decoder of
 //! each block's own stage (the pyramid map M says which) and turns every voxel predicted
-//! non-empty into a token ([`tokens_of_prediction`]). Deterministic: blocks keep the order of
-//! [`Blocks`], tokens are sorted by level and voxel key as the token format requires.
+//! non-empty into a token ([`tokens_of_prediction`]). A pyramid's allocation map travels with
+//! the latents as each block's map cells ([`crate::latents`]); decoding rebuilds the map and
+//! drops the tokens a block predicts in cells of another level, so the decoded tokens fit the
+//! source's map. Deterministic: blocks keep the order of [`Blocks`], tokens are sorted by level
+//! and voxel key as the token format requires.
 
 use std::time::Instant;
 
 use p2v_core::encode::pyramid::BlockMap;
 use p2v_core::format::{FORMAT_VERSION, TokenSet};
 use p2v_core::geom::grid::pack;
+use p2v_core::glam::UVec3;
 use p2v_core::{Error, Result};
 use serde::Serialize;
 
@@ -35,6 +39,8 @@ pub struct StageRun {
     pub seconds: f64,
     /// Seconds per full batch of `batch` blocks, extrapolated from the time per block.
     pub seconds_per_batch: f64,
+    /// Decoding: tokens predicted in map cells of another level, dropped.
+    pub dropped_tokens: usize,
 }
 
 fn by_stage(res: &[u32]) -> Vec<(u32, Vec<usize>)> {
@@ -75,6 +81,39 @@ pub fn choose_blocks_per_axis(meta: &p2v_core::format::TokenMeta, stages: &[u32]
     }
 }
 
+/// Cell `c` (`(i S + j) S + k`) of a macro-block of `s³` cells.
+fn cell_offset(c: usize, s: u32) -> UVec3 {
+    let s = s as usize;
+    UVec3::new((c / (s * s)) as u32, ((c / s) % s) as u32, (c % s) as u32)
+}
+
+/// The map cells per macro-block edge `S` and every block's cell bits ([`crate::latents`]) of
+/// `tokens` cut into `blocks`; `(None, [])` for tokens without an allocation map.
+pub fn map_cells(tokens: &TokenSet, blocks: &Blocks) -> Result<(Option<u32>, Vec<u8>)> {
+    let Some(map) = &tokens.block_map else {
+        return Ok((None, Vec::new()));
+    };
+    let macro_voxels = tokens.meta.r_max / blocks.blocks_per_axis;
+    let cell_voxels = tokens.meta.r_max / map.blocks();
+    if cell_voxels == 0 || !macro_voxels.is_multiple_of(cell_voxels) {
+        return Err(Error::options(format!(
+            "macro-blocks of {macro_voxels} voxels are not made of the allocation map's cells of {cell_voxels}; give fewer blocks per axis"
+        )));
+    }
+    let s = macro_voxels / cell_voxels;
+    let n = (s as usize).pow(3);
+    let per = n.div_ceil(8);
+    let mut cells = vec![0u8; blocks.len() * per];
+    for (b, (&index, &level)) in blocks.index.iter().zip(&blocks.level).enumerate() {
+        for c in 0..n {
+            if map.level(index * s + cell_offset(c, s)) == Some(level) {
+                cells[b * per + c / 8] |= 1 << (c % 8);
+            }
+        }
+    }
+    Ok((Some(s), cells))
+}
+
 /// Encodes `tokens` into latents with `model`, `batch` blocks per call; `model_name` is recorded
 /// in the file. `blocks_per_axis`: the macro-block grid (default [`choose_blocks_per_axis`]).
 pub fn encode_tokens(
@@ -91,6 +130,7 @@ pub fn encode_tokens(
         None => choose_blocks_per_axis(&tokens.meta, &model.stages())?,
     };
     let blocks = Blocks::cut(tokens, Some(b_axis))?;
+    let (cells_per_axis, cells) = map_cells(tokens, &blocks)?;
     let len = model.latent_len();
     let mut mean = vec![0.0; blocks.len() * len];
     let mut logvar = vec![0.0; blocks.len() * len];
@@ -126,35 +166,41 @@ pub fn encode_tokens(
             latent_channels: model.meta.latent_channels,
             latent_res: model.meta.latent_res,
             model: model_name.to_string(),
+            cells_per_axis,
             tokens: tokens.meta.clone(),
         },
         mean,
         logvar,
         blocks: blocks.index.clone(),
         block_levels: blocks.level.clone(),
+        cells,
     };
     latents.validate()?;
     Ok((latents, runs))
 }
 
-/// The allocation map of decoded tokens and its `block_voxels`: for a pyramid (more than one
-/// level, or a source file that had a map) the latents' own block grid, each block with a latent
-/// at its level and the others [`BlockMap::INACTIVE`]; `(None, None)` for tokens of one level.
-/// Every decoded token lies in the block it was decoded from, at that block's level, so the map
-/// passes [`TokenSet::validate`].
-pub fn block_map_of(latents: &Latents) -> Result<(Option<BlockMap>, Option<u32>)> {
-    let meta = &latents.meta.tokens;
-    if meta.levels.len() < 2 && meta.block_voxels.is_none() {
-        return Ok((None, None));
+/// The allocation map of the decoded tokens, rebuilt from the latents' map cells (cells no
+/// block claims are [`BlockMap::INACTIVE`]); `None` for latents of tokens without a map.
+pub fn block_map_of(latents: &Latents) -> Result<Option<BlockMap>> {
+    let Some(s) = latents.meta.cells_per_axis else {
+        return Ok(None);
+    };
+    let m = latents.meta.blocks_per_axis * s;
+    let mut map = BlockMap::new(m, vec![BlockMap::INACTIVE; (m as usize).pow(3)])?;
+    for (b, (&index, &level)) in latents.blocks.iter().zip(&latents.block_levels).enumerate() {
+        for c in 0..(s as usize).pow(3) {
+            if latents.has_cell(b, c) {
+                let cell = index * s + cell_offset(c, s);
+                if map.level(cell).is_some() {
+                    return Err(Error::token(format!(
+                        "map cell {cell} is claimed by blocks of two levels"
+                    )));
+                }
+                map.set(cell, level);
+            }
+        }
     }
-    let b = latents.meta.blocks_per_axis;
-    let mut levels = vec![BlockMap::INACTIVE; (b as usize).pow(3)];
-    for (index, &level) in latents.blocks.iter().zip(&latents.block_levels) {
-        let flat =
-            (index.x as usize * b as usize + index.y as usize) * b as usize + index.z as usize;
-        levels[flat] = level;
-    }
-    Ok((Some(BlockMap::new(b, levels)?), Some(meta.r_max / b)))
+    Ok(Some(map))
 }
 
 /// Decodes `latents` into tokens with `model`, `batch` blocks per call.
@@ -175,7 +221,9 @@ pub fn decode_latents(
     let meta = &latents.meta.tokens;
     let res: Vec<u32> = (0..latents.len()).map(|b| latents.block_res(b)).collect::<Result<_>>()?;
     let len = latents.latent_len();
+    let block_map = block_map_of(latents)?;
     let mut tokens: Vec<DecodedToken> = Vec::new();
+    let mut block_tokens: Vec<DecodedToken> = Vec::new();
     let mut runs = Vec::new();
     for (r, ids) in by_stage(&res) {
         let cube = (r as usize).pow(3);
@@ -191,27 +239,34 @@ pub fn decode_latents(
             run.batches += 1;
             for (row, &b) in chunk.iter().enumerate() {
                 let level = latents.block_levels[b];
+                let grid_res = meta.levels[usize::from(level)];
+                block_tokens.clear();
                 tokens_of_prediction(
                     &pred[row * OUT_CHANNELS * cube..(row + 1) * OUT_CHANNELS * cube],
                     latents.blocks[b],
                     level,
-                    meta.levels[usize::from(level)],
+                    grid_res,
                     r,
                     meta,
-                    &mut tokens,
+                    &mut block_tokens,
                 )?;
+                let before = tokens.len();
+                tokens.extend(block_tokens.iter().filter(|t| {
+                    block_map
+                        .as_ref()
+                        .is_none_or(|m| m.level_of_voxel(t.voxel, grid_res) == Some(level))
+                }));
+                run.dropped_tokens += block_tokens.len() - (tokens.len() - before);
             }
         }
         finish(&mut run, batch);
         runs.push(run);
     }
     tokens.sort_unstable_by_key(|t| (t.level, pack(t.voxel)));
-    let (block_map, block_voxels) = block_map_of(latents)?;
     let set = TokenSet {
         meta: p2v_core::format::TokenMeta {
             version: FORMAT_VERSION,
             tool_version: env!("CARGO_PKG_VERSION").into(),
-            block_voxels,
             ..meta.clone()
         },
         pivots: tokens.iter().map(|t| t.pivot).collect(),
@@ -226,11 +281,37 @@ pub fn decode_latents(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use p2v_core::glam::UVec3;
 
-    fn latents(levels: Vec<u32>, block_levels: Vec<u8>) -> Latents {
-        let blocks = vec![UVec3::new(1, 0, 0), UVec3::new(0, 1, 1)];
-        Latents {
+    #[test]
+    fn map_cells_carry_a_fine_map_through_the_latents() {
+        // Levels 32/64, blocks of 32 finest voxels (B = 2) over map cells of 8 (4 per axis):
+        // S = 4. Macro-block (1, 0, 0) holds cells of both levels, (0, 1, 1) of level 0 only.
+        let mut meta = crate::test_token_meta(vec![32, 64]);
+        meta.block_voxels = Some(8);
+        let mut map = BlockMap::new(8, vec![BlockMap::INACTIVE; 8 * 8 * 8]).expect("map");
+        map.set(UVec3::new(4, 0, 0), 1);
+        map.set(UVec3::new(5, 3, 2), 0);
+        map.set(UVec3::new(0, 4, 7), 0);
+        let at = |v: UVec3, r: f32| (v.as_vec3() + 0.5) / r - 0.5;
+        // A level-64 token in cell (4, 0, 0), level-32 ones in cells (5, 3, 2) and (0, 4, 7).
+        let pivots = vec![
+            at(UVec3::new(33, 1, 1), 64.0),
+            at(UVec3::new(21, 13, 9), 32.0),
+            at(UVec3::new(1, 17, 29), 32.0),
+        ];
+        let tokens = TokenSet {
+            meta,
+            pivots,
+            signs: vec![1, -1, 1],
+            levels: vec![1, 0, 0],
+            block_map: Some(map.clone()),
+        };
+        tokens.validate().expect("valid tokens");
+        let blocks = Blocks::cut(&tokens, Some(2)).expect("cut");
+        assert_eq!(blocks.len(), 3, "two levels in (1, 0, 0), one in (0, 1, 1)");
+        let (s, cells) = map_cells(&tokens, &blocks).expect("cells");
+        assert_eq!((s, cells.len()), (Some(4), 3 * 8));
+        let latents = Latents {
             meta: LatentMeta {
                 format: "p2v-latents".into(),
                 version: LATENT_FORMAT_VERSION,
@@ -238,25 +319,21 @@ mod tests {
                 latent_channels: 1,
                 latent_res: 1,
                 model: "test".into(),
-                tokens: crate::test_token_meta(levels),
+                cells_per_axis: s,
+                tokens: tokens.meta.clone(),
             },
-            mean: vec![0.0; 2],
-            logvar: vec![0.0; 2],
-            blocks,
-            block_levels,
-        }
-    }
-
-    #[test]
-    fn decoded_pyramids_carry_the_latents_block_map_and_single_levels_none() {
-        assert_eq!(block_map_of(&latents(vec![64], vec![0, 0])).expect("map"), (None, None));
-        let (map, voxels) = block_map_of(&latents(vec![32, 64], vec![1, 0])).expect("map");
-        let map = map.expect("a pyramid has a map");
-        assert_eq!(voxels, Some(32));
-        assert_eq!(map.blocks(), 2);
-        let mut want = vec![BlockMap::INACTIVE; 8];
-        want[4] = 1; // block (1, 0, 0)
-        want[3] = 0; // block (0, 1, 1)
-        assert_eq!(map.as_slice(), want);
+            mean: vec![0.0; 3],
+            logvar: vec![0.0; 3],
+            blocks: blocks.index.clone(),
+            block_levels: blocks.level.clone(),
+            cells,
+        };
+        latents.validate().expect("valid latents");
+        assert_eq!(block_map_of(&latents).expect("map"), Some(map));
+        let mut clash = latents.clone();
+        let other = (0..3).find(|&b| clash.block_levels[b] == 0 && clash.blocks[b] == UVec3::X);
+        let other = other.expect("the level-0 block of (1, 0, 0)");
+        clash.cells[other * 8] |= 1; // cell (4, 0, 0), already level 1
+        assert!(block_map_of(&clash).is_err(), "a cell claimed twice");
     }
 }
