@@ -139,6 +139,22 @@ def export_model(model: PyramidVAE, out: str | Path, stages: list[int], info: di
     return out
 
 
+def exported_weights(folder: str | Path) -> tuple[dict, dict[str, torch.Tensor]]:
+    """The network configuration (``model.json``'s ``model``) and the weights of an exported model
+    folder, by parameter name: what its graphs hold, i.e. the trunk and the branches and heads of
+    its stages only (a stage-8 export has no ``inputs.32`` or ``heads.32``)."""
+    folder = Path(folder)
+    meta = json.loads((folder / "model.json").read_text())
+    weights: dict[str, torch.Tensor] = {}
+    for files in meta["stages"].values():
+        for graph in files.values():
+            for t in onnx.load(str(folder / graph)).graph.initializer:
+                # The exporter names each initializer after the wrapped module's parameter.
+                if t.name.startswith("model."):
+                    weights[t.name.removeprefix("model.")] = torch.from_numpy(onnx.numpy_helper.to_array(t).copy())
+    return meta["model"], weights
+
+
 def write_test_vectors(
     model: PyramidVAE, out: str | Path, stages: list[int], tokens_path: str | Path | None = None
 ) -> Path:

@@ -9,7 +9,8 @@ Each step picks one stage R with probabilities proportional to the stage weights
 32:16:8), restricted to the stages the data has; process 0 draws it and broadcasts it, so every
 process of a ``torchrun`` job trains the same stage (paper: "the selected stage is synchronized
 across processes"). Every process takes its own ``batch_size`` shapes of the epoch's shuffled
-order and draws ``block_batch`` blocks of stage R from them. AdamW, a cosine schedule over all
+order and draws ``block_batch`` blocks of stage R from them (or that stage's own count,
+``stage_block_batch``: a 32^3 block costs 64 times an 8^3 one). AdamW, a cosine schedule over all
 steps, gradient clipping at norm 1, FP32, seed 1234.
 
 Determinism: the shape order, the stage, the blocks and the sampling noise of step ``s`` are
@@ -64,6 +65,8 @@ class TrainConfig:
     epochs: int = 500
     batch_size: int = 2
     block_batch: int = 64
+    #: Blocks per step of each stage, in the order of ``stages``; None: ``block_batch`` for all.
+    stage_block_batch: tuple[int, ...] | None = None
     lr: float = 5e-6
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -82,6 +85,12 @@ class TrainConfig:
             encoder_widths=tuple(self.encoder_widths), decoder_widths=tuple(dec), latent_channels=self.latent_channels
         )
 
+    def blocks_per_step(self, res: int) -> int:
+        """Blocks per step and process of stage ``res``."""
+        if self.stage_block_batch is None:
+            return self.block_batch
+        return self.stage_block_batch[self.stages.index(res)]
+
     def to_dict(self) -> dict:
         """JSON form (tuples as lists)."""
         d = asdict(self)
@@ -94,7 +103,7 @@ class TrainConfig:
         d = dict(d)
         loss = d.pop("loss", {})
         loss = LossWeights(**{k: tuple(v) if isinstance(v, list) else v for k, v in loss.items()})
-        tuples = {"encoder_widths", "decoder_widths", "stages", "stage_weights"}
+        tuples = {"encoder_widths", "decoder_widths", "stages", "stage_weights", "stage_block_batch"}
         d = {k: tuple(v) if k in tuples and v is not None else v for k, v in d.items()}
         return TrainConfig(loss=loss, **d)
 
@@ -207,6 +216,36 @@ def load_model(checkpoint: str | Path, map_location="cpu") -> tuple[PyramidVAE, 
     return model.eval(), ck
 
 
+def init_weights(model: PyramidVAE, init: str | Path, device, verbose: bool = True) -> list[str]:
+    """Loads the weights of ``init`` into ``model``: a checkpoint (every weight), or an exported
+    model folder (the weights of its stages, e.g. a stage-8 model's trunk, which stages 16 and 32
+    share; the other stages' branches keep their fresh initialization). Returns the names of the
+    parameters that were not loaded. Every loaded tensor must have the shape of this network's
+    (widths the exported stages do not use, e.g. a stage-8 model's finest ones, may differ)."""
+    init = Path(init)
+    if init.is_dir():
+        from .export import exported_weights
+
+        _, weights = exported_weights(init)
+        state = model.state_dict()
+        unknown = sorted(set(weights) - set(state))
+        if unknown:
+            raise ValueError(f"{init} has weights this network lacks: {unknown[:3]}")
+        bad = [k for k, v in weights.items() if v.shape != state[k].shape]
+        if bad:
+            raise ValueError(
+                f"{init}: {bad[0]} is {list(weights[bad[0]].shape)}, this network's {list(state[bad[0]].shape)}"
+            )
+        missing = sorted(set(state) - set(weights))
+        model.load_state_dict({**state, **{k: v.to(device) for k, v in weights.items()}})
+        if verbose:
+            print(f"init: {len(weights)} tensors from {init}, {len(missing)} fresh", flush=True)
+        return missing
+    ck = torch.load(init, map_location=device, weights_only=False)
+    model.load_state_dict(ck["model"])
+    return []
+
+
 @torch.no_grad()
 def validate(model: PyramidVAE, val: dict[int, torch.Tensor], cfg: TrainConfig) -> dict:
     """Loss terms and block metrics per stage (posterior mean decoded) and their weighted mean."""
@@ -214,7 +253,7 @@ def validate(model: PyramidVAE, val: dict[int, torch.Tensor], cfg: TrainConfig) 
     out: dict = {}
     for r, x in val.items():
         rows = []
-        for chunk in torch.split(x, cfg.block_batch):
+        for chunk in torch.split(x, cfg.blocks_per_step(r)):
             pred, mean, logvar = model(chunk, r, sample=False)
             _, terms = vae_loss(pred, chunk, mean, logvar, cfg.loss)
             rows.append(({**terms, **block_metrics(pred, chunk)}, len(chunk)))
@@ -280,8 +319,7 @@ def train(cfg: TrainConfig, out: str | Path, max_steps: int | None = None, threa
         step = ck["step"]
     elif cfg.init:
         # Fine-tuning: the weights of another run, a new optimizer and schedule.
-        ck = torch.load(cfg.init, map_location=ddp.device, weights_only=False)
-        model.load_state_dict(ck["model"])
+        init_weights(model, cfg.init, ddp.device, ddp.main)
     net = model
     if ddp.enabled:
         # Each stage uses a different subset of the branches and heads.
@@ -313,7 +351,7 @@ def train(cfg: TrainConfig, out: str | Path, max_steps: int | None = None, threa
         res = ddp.broadcast_int(choose_stage(cfg, avail, step))
         shapes = epoch_shapes(len(data), cfg, ddp, step, steps_per_epoch)
         rng = np.random.default_rng(_mix(cfg.seed, ddp.rank, step, 0xB10C))
-        x = torch.from_numpy(data.batch(shapes, res, cfg.block_batch, rng)).to(ddp.device)
+        x = torch.from_numpy(data.batch(shapes, res, cfg.blocks_per_step(res), rng)).to(ddp.device)
         if channels_last:
             x = x.contiguous(memory_format=torch.channels_last_3d)
         torch.manual_seed(_mix(cfg.seed, ddp.rank, step, 0x2015E))
@@ -386,6 +424,12 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="shapes per step and process")
     p.add_argument("--block-batch", type=int, default=d.block_batch, help="blocks per step and process")
+    p.add_argument(
+        "--stage-block-batch",
+        type=parse_ints,
+        default=None,
+        help="blocks per step and process of each stage, in --stages order (default: --block-batch)",
+    )
     p.add_argument("--lr", type=float, default=d.lr)
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
     p.add_argument("--grad-clip", type=float, default=d.grad_clip)
@@ -403,6 +447,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
     """The configuration of parsed ``train`` options."""
     if len(a.stages) != len(a.stage_weights):
         raise SystemExit("--stages and --stage-weights differ in length")
+    if a.stage_block_batch is not None and len(a.stage_block_batch) != len(a.stages):
+        raise SystemExit("--stages and --stage-block-batch differ in length")
     return TrainConfig(
         train=list(a.train),
         val=list(a.val),
@@ -417,6 +463,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         epochs=a.epochs,
         batch_size=a.batch_size,
         block_batch=a.block_batch,
+        stage_block_batch=a.stage_block_batch,
         lr=a.lr,
         weight_decay=a.weight_decay,
         grad_clip=a.grad_clip,

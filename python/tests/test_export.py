@@ -21,15 +21,18 @@ ONNX_TOLERANCE = 1e-4
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     torch.manual_seed(3)
-    model = PyramidVAE(ModelConfig(encoder_widths=(2, 3, 4, 5), decoder_widths=(6, 5, 4, 3), latent_channels=2)).eval()
-    out = export_model(model, tmp_path_factory.mktemp("model"), [16, 8])
+    # Not narrower: a LayerNorm over few channels divides by their spread, which rounding blows
+    # up on random inputs (at 32^3, encoder width 2: 4.5e-3, width 4: 3.8e-6; decoder width 4
+    # on random latents: 1.5e-4, width 8: within 1e-4).
+    model = PyramidVAE(ModelConfig(encoder_widths=(4, 4, 5, 6), decoder_widths=(8, 8, 8, 8), latent_channels=2)).eval()
+    out = export_model(model, tmp_path_factory.mktemp("model"), [32, 16, 8])
     return model, out
 
 
 def test_graphs_use_opset_18_resize_and_shared_weights(exported):
     _, out = exported
     meta = json.loads((out / "model.json").read_text())
-    assert meta["format"] == "p2v-vae" and set(meta["stages"]) == {"16", "8"}
+    assert meta["format"] == "p2v-vae" and set(meta["stages"]) == {"32", "16", "8"}
     dec = onnx.load(str(out / "decoder_16.onnx"), load_external_data=False)
     ops = {n.op_type for n in dec.graph.node}
     assert "Resize" in ops and "Upsample" not in ops and "LayerNormalization" in ops
@@ -38,7 +41,7 @@ def test_graphs_use_opset_18_resize_and_shared_weights(exported):
     assert (out / "weights.bin").stat().st_size < 4 * 2 * sum(p.numel() for p in exported[0].parameters())
 
 
-@pytest.mark.parametrize("res", [16, 8])
+@pytest.mark.parametrize("res", [32, 16, 8])
 @pytest.mark.parametrize("batch", [1, 3])
 def test_onnx_runtime_equals_pytorch(exported, res, batch):
     model, out = exported

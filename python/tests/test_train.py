@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
 from p2v_vae.blocks import cut_blocks, read_tokens
@@ -97,6 +98,44 @@ def test_init_starts_from_another_runs_weights_on_8_voxel_blocks(tmp_path, pivot
     a, b = load_model(init)[0], load_model(checkpoints(tmp_path / "b")[-1])[0]
     for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.equal(pa, pb), name
+
+
+def test_each_stage_draws_its_own_block_batch(tmp_path, pivot_files, pyramid_file):
+    """--stage-block-batch: a step of stage R trains on that stage's count of blocks."""
+    data = shape_folder(tmp_path, pivot_files, pyramid_file)
+    cfg = tiny_config([data], epochs=12, batch_size=2, stage_block_batch=(1, 2, 3))
+    assert [cfg.blocks_per_step(r) for r in (32, 16, 8)] == [1, 2, 3]
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    train(cfg, tmp_path / "run", max_steps=12)
+    log = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in log} == {32, 16, 8}, "12 steps at 5:3:2 draw every stage"
+    for r in log:
+        assert r["blocks"] == cfg.blocks_per_step(r["stage"]), r
+
+
+def test_init_from_an_exported_model_loads_its_stages_and_leaves_the_others_fresh(tmp_path):
+    """A stage-8 export starts a three-stage run: its trunk, the input branch and head of 8
+    loaded, the other stages' branches fresh; a network of other shapes is refused."""
+    from p2v_vae.export import export_model
+    from p2v_vae.model import ModelConfig
+    from p2v_vae.train import init_weights
+
+    torch.manual_seed(5)
+    src = PyramidVAE(ModelConfig(**TINY))
+    export_model(src, tmp_path / "m8", [8])
+    torch.manual_seed(6)
+    dst = PyramidVAE(ModelConfig(**TINY))
+    fresh = dict(dst.state_dict())
+    missing = init_weights(dst, tmp_path / "m8", "cpu", verbose=False)
+    got, want = dst.state_dict(), src.state_dict()
+    assert "encoder.inputs.32.weight" in missing and "decoder.heads.32.0.norm.weight" in missing
+    for name in ("encoder.inputs.8.weight", "encoder.middle.0.conv1.weight", "decoder.heads.8.2.weight"):
+        assert name not in missing and torch.equal(got[name], want[name]), name
+    for name in missing:
+        assert torch.equal(got[name], fresh[name]), name
+    other = PyramidVAE(ModelConfig(**{**TINY, "latent_channels": 3}))
+    with pytest.raises(ValueError, match="this network's"):
+        init_weights(other, tmp_path / "m8", "cpu", verbose=False)
 
 
 def free_port() -> int:
