@@ -1,18 +1,26 @@
 #!/usr/bin/env bash
-# Token files of the shipped model's training run: the watertight meshes of tests/data/meshes at
-# pivot-512, pivot-256 and pivot-128 (cut with 16 blocks per axis they give the blocks of stages
-# 32, 16 and 8 of each mesh); Duck.glb is held out for validation.
-# Usage: models/vae-small/make_data.sh OUT_DIR [MESHES_DIR]
+# Token files of the shipped model's training run: pyramid-512 (budgeted, levels 128/256/512;
+# cut into the VAE's 16 macro-blocks per axis they give blocks of stages 8, 16 and 32) of the
+# watertight meshes of tests/data/meshes and of closed files of tests/data/corpus (one of each
+# geometry, 250 triangles or more). Held out for validation: Duck.glb, plate_holes.STL, round.stl
+# and ico4.obj.
+# Usage: models/vae-small/make_data.sh OUT_DIR [DATA_DIR]
 set -euo pipefail
-out=${1:?usage: make_data.sh OUT_DIR [MESHES_DIR]}
-meshes=${2:-$(dirname "$0")/../../tests/data/meshes}
+out=${1:?usage: make_data.sh OUT_DIR [DATA_DIR]}
+data=${2:-$(dirname "$0")/../../tests/data}
 p2v=${P2V:-cargo run --release -q -p p2v-cli --}
 mkdir -p "$out/train" "$out/val"
-for mesh in spot.obj fandisk.obj rocker-arm.obj ADIS16480.STL igea.ply Duck.glb; do
-  split=train
-  [ "$mesh" = Duck.glb ] && split=val
-  for r in 512 256 128; do
-    $p2v encode "$meshes/$mesh" -o "$out/$split/${mesh%%.*}.pivot-$r.p2v" --preset pivot-$r --quiet --threads 2 >/dev/null
-  done
-done
+train="meshes/spot.obj meshes/fandisk.obj meshes/rocker-arm.obj meshes/ADIS16480.STL meshes/igea.ply
+  corpus/20mm-xyz-cube.stl corpus/angle_block.STL corpus/box.STL corpus/busted.STL
+  corpus/counter.unitsmm.STL corpus/fixed_top.ply corpus/fuze.obj corpus/groups.obj
+  corpus/idler_riser.STL corpus/octagonal_pocket.stl corpus/pins.glb corpus/quadknot.obj
+  corpus/rabbit.obj corpus/torus.STL"
+val="meshes/Duck.glb corpus/plate_holes.STL corpus/round.stl corpus/ico4.obj"
+encode() {
+  local name
+  name=$(basename "$2")
+  $p2v encode "$data/$2" -o "$out/$1/${name%%.*}.pyramid-512.p2v" --preset pyramid-512 --quiet --threads 2 >/dev/null
+}
+for m in $train; do encode train "$m"; done
+for m in $val; do encode val "$m"; done
 ls -l "$out"/*

@@ -220,35 +220,40 @@ fn p2v_env(args: &[&str], env: &[(&str, &str)]) -> Output {
     cmd.args(args).output().expect("run p2v")
 }
 
+/// Issue 18: F@0.005 of the VAE decode may be at most 3 % below the direct decode's.
+const VAE_F005_LOSS: f64 = 0.03;
+
 #[test]
 fn vae_roundtrip_of_a_watertight_mesh_is_decoded_and_scored() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("spot.vae.obj");
     let spot = meshes().join("spot.obj");
-    let args = [
-        "vae",
-        "roundtrip",
-        s(&spot),
-        "-o",
-        s(&out),
-        "--preset",
-        "pivot-128",
-        "--samples",
-        "20000",
-    ];
+    // The default preset, pyramid-512: blocks of all three stages.
+    let args = ["vae", "roundtrip", s(&spot), "-o", s(&out), "--samples", "20000"];
     let res = p2v(&[&args[..], &["--json", "--threads", "2"]].concat());
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
     let report: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json report");
-    // The shipped model decodes the six watertight meshes closed at pivot-128
-    // (models/vae-small/README.md); at pivot-512 some VAE decodes still have holes.
+    assert_eq!(report["preset"], "pyramid-512", "{report}");
+    let stages: Vec<u64> = report["vae_encode_stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .map(|s| s["res"].as_u64().expect("res"))
+        .collect();
+    assert_eq!(stages, [32, 16, 8], "{report}");
     assert_eq!(report["direct_mesh"]["watertight"], true, "{report}");
     assert_eq!(report["vae_mesh"]["boundary_edges"], 0, "{report}");
     assert_eq!(report["vae_mesh"]["non_manifold_edges"], 0, "{report}");
-    for key in ["metrics_direct", "metrics_vae"] {
-        let f = report[key]["fscore"]["0.002"].as_f64().expect("F-score at 0.002");
-        assert!((0.0..=1.0).contains(&f), "{key}: {f}");
+    assert_eq!(report["vae_mesh"]["components"], report["direct_mesh"]["components"], "{report}");
+    let f = |key: &str| report[key]["fscore"]["0.005"].as_f64().expect("F-score at 0.005");
+    let (direct, vae) = (f("metrics_direct"), f("metrics_vae"));
+    assert!(vae >= direct * (1.0 - VAE_F005_LOSS), "F@0.005 direct {direct}, VAE {vae}");
+    let bytes = &report["bytes"];
+    for key in ["mesh_file", "tokens_file", "latents_file", "latent_means"] {
+        assert!(bytes[key].as_u64().is_some_and(|n| n > 0), "{key}: {report}");
     }
-    assert!(report["vae_tokens"].as_u64().is_some_and(|n| n > 0), "{report}");
+    let floats = report["latent_floats"].as_u64().expect("latent floats");
+    assert_eq!(bytes["latent_means"].as_u64(), Some(4 * floats), "{report}");
     assert!(out.exists());
 }
 

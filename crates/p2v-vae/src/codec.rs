@@ -179,13 +179,26 @@ pub fn encode_tokens(
     Ok((latents, runs))
 }
 
-/// The allocation map of the decoded tokens, rebuilt from the latents' map cells (cells no
-/// block claims are [`BlockMap::INACTIVE`]); `None` for latents of tokens without a map.
-pub fn block_map_of(latents: &Latents) -> Result<Option<BlockMap>> {
-    let Some(s) = latents.meta.cells_per_axis else {
-        return Ok(None);
+/// The allocation map of the decoded tokens and its `block_voxels`. Latents of tokens with a
+/// map: the map rebuilt from their map cells (cells no block claims are
+/// [`BlockMap::INACTIVE`]). Latents of a pyramid without a map (hand-made files): the
+/// latents' own block grid, each block at its level, when no position holds two levels (else
+/// none). `(None, None)` for tokens of one level.
+pub fn block_map_of(latents: &Latents) -> Result<(Option<BlockMap>, Option<u32>)> {
+    let meta = &latents.meta;
+    let Some(s) = meta.cells_per_axis else {
+        let b = meta.blocks_per_axis;
+        let mut map = BlockMap::new(b, vec![BlockMap::INACTIVE; (b as usize).pow(3)])?;
+        for (&index, &level) in latents.blocks.iter().zip(&latents.block_levels) {
+            if map.level(index).is_some() {
+                return Ok((None, None));
+            }
+            map.set(index, level);
+        }
+        let pyramid = meta.tokens.levels.len() > 1;
+        return Ok(if pyramid { (Some(map), Some(meta.tokens.r_max / b)) } else { (None, None) });
     };
-    let m = latents.meta.blocks_per_axis * s;
+    let m = meta.blocks_per_axis * s;
     let mut map = BlockMap::new(m, vec![BlockMap::INACTIVE; (m as usize).pow(3)])?;
     for (b, (&index, &level)) in latents.blocks.iter().zip(&latents.block_levels).enumerate() {
         for c in 0..(s as usize).pow(3) {
@@ -200,7 +213,7 @@ pub fn block_map_of(latents: &Latents) -> Result<Option<BlockMap>> {
             }
         }
     }
-    Ok(Some(map))
+    Ok((Some(map), meta.tokens.block_voxels))
 }
 
 /// Decodes `latents` into tokens with `model`, `batch` blocks per call.
@@ -221,7 +234,7 @@ pub fn decode_latents(
     let meta = &latents.meta.tokens;
     let res: Vec<u32> = (0..latents.len()).map(|b| latents.block_res(b)).collect::<Result<_>>()?;
     let len = latents.latent_len();
-    let block_map = block_map_of(latents)?;
+    let (block_map, block_voxels) = block_map_of(latents)?;
     let mut tokens: Vec<DecodedToken> = Vec::new();
     let mut block_tokens: Vec<DecodedToken> = Vec::new();
     let mut runs = Vec::new();
@@ -267,6 +280,7 @@ pub fn decode_latents(
         meta: p2v_core::format::TokenMeta {
             version: FORMAT_VERSION,
             tool_version: env!("CARGO_PKG_VERSION").into(),
+            block_voxels,
             ..meta.clone()
         },
         pivots: tokens.iter().map(|t| t.pivot).collect(),
@@ -281,6 +295,45 @@ pub fn decode_latents(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn latents(levels: Vec<u32>, blocks: Vec<UVec3>, block_levels: Vec<u8>) -> Latents {
+        let k = blocks.len();
+        Latents {
+            meta: LatentMeta {
+                format: "p2v-latents".into(),
+                version: LATENT_FORMAT_VERSION,
+                blocks_per_axis: 2,
+                latent_channels: 1,
+                latent_res: 1,
+                model: "test".into(),
+                cells_per_axis: None,
+                tokens: crate::test_token_meta(levels),
+            },
+            mean: vec![0.0; k],
+            logvar: vec![0.0; k],
+            blocks,
+            block_levels,
+            cells: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn pyramids_without_a_map_get_the_latents_grid_and_single_levels_none() {
+        let two = vec![UVec3::new(1, 0, 0), UVec3::new(0, 1, 1)];
+        assert_eq!(
+            block_map_of(&latents(vec![64], two.clone(), vec![0, 0])).expect("map"),
+            (None, None)
+        );
+        let (map, voxels) = block_map_of(&latents(vec![32, 64], two, vec![1, 0])).expect("map");
+        let map = map.expect("a pyramid has a map");
+        assert_eq!((map.blocks(), voxels), (2, Some(32)));
+        let mut want = vec![BlockMap::INACTIVE; 8];
+        want[4] = 1; // block (1, 0, 0)
+        want[3] = 0; // block (0, 1, 1)
+        assert_eq!(map.as_slice(), want);
+        let shared = latents(vec![32, 64], vec![UVec3::ONE, UVec3::ONE], vec![0, 1]);
+        assert_eq!(block_map_of(&shared).expect("map"), (None, None), "two levels in one place");
+    }
 
     #[test]
     fn map_cells_carry_a_fine_map_through_the_latents() {
@@ -329,7 +382,7 @@ mod tests {
             cells,
         };
         latents.validate().expect("valid latents");
-        assert_eq!(block_map_of(&latents).expect("map"), Some(map));
+        assert_eq!(block_map_of(&latents).expect("map"), (Some(map), Some(8)));
         let mut clash = latents.clone();
         let other = (0..3).find(|&b| clash.block_levels[b] == 0 && clash.blocks[b] == UVec3::X);
         let other = other.expect("the level-0 block of (1, 0, 0)");

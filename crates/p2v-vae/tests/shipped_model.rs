@@ -185,6 +185,37 @@ fn latents_do_not_depend_on_threads_or_batch_size_and_survive_the_file() {
 }
 
 #[test]
+fn a_budgeted_pyramid_keeps_its_allocation_map_through_the_latents() {
+    // pyramid-512's map has cells of 8 voxels at 512, four per edge of the VAE's macro-blocks.
+    let mesh_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/meshes/spot.obj");
+    let mesh = p2v_core::io::read_mesh(&mesh_path).expect("spot").clean().expect("clean").0;
+    let opts = p2v_core::EncodeOptions {
+        preset: "pyramid-512".parse().expect("preset"),
+        ..p2v_core::EncodeOptions::default()
+    };
+    let tokens = p2v_core::encode(&mesh, &opts).expect("encode");
+    assert_eq!(tokens.meta.block_voxels, Some(8));
+    let mut model = VaeModel::open(&model_dir(), 2).expect("model");
+    let (latents, runs) =
+        encode_tokens(&mut model, "vae-small", &tokens, None, 64).expect("encode");
+    assert_eq!(runs.iter().map(|r| r.res).collect::<Vec<_>>(), [32, 16, 8]);
+    assert_eq!((latents.meta.blocks_per_axis, latents.meta.cells_per_axis), (16, Some(4)));
+    let back = Latents::from_bytes(&latents.to_bytes().expect("bytes")).expect("parse");
+    let (decoded, runs) = decode_latents(&mut model, &back, 64).expect("decode");
+    // Every map cell with surface holds tokens of its level, so every cell is carried.
+    assert_eq!(decoded.block_map, tokens.block_map);
+    assert_eq!(decoded.meta.block_voxels, Some(8));
+    decoded.validate().expect("the decoded tokens fit the map");
+    let dropped: usize = runs.iter().map(|r| r.dropped_tokens).sum();
+    println!(
+        "{} tokens, {} decoded, {dropped} dropped in other levels' cells",
+        tokens.len(),
+        decoded.len()
+    );
+    assert!(dropped < decoded.len() / 10, "{dropped} of {} dropped", decoded.len());
+}
+
+#[test]
 fn a_missing_model_is_a_clear_error() {
     let err = VaeModel::open(Path::new("/nonexistent/model"), 1).err().expect("no model");
     assert_eq!(err.kind(), p2v_core::ErrorKind::Model);

@@ -97,14 +97,16 @@ struct DecodeCmd {
     model: ModelArgs,
 }
 
-/// Mesh → tokens → latents → tokens → mesh, with the metrics of the direct and the VAE decode.
+/// Mesh → tokens → latents → tokens → mesh, with the metrics of the direct and the VAE decode
+/// and the bytes of the mesh, the tokens and the latents.
 ///
-/// The preset defaults to pivot-128, the shipped model's (models/vae-small) best. Every decode
-/// is closed; the VAE's is made with --close-holes (holes of 1–2 voxels in its shell of tokens
-/// would join the inside to the outside).
+/// The preset defaults to pyramid-512, the paper's input of the Pyramid VAE, which the shipped
+/// model (models/vae-small) covers with its stages 8, 16 and 32. Every decode is closed; the
+/// VAE's is made with --close-holes (holes of 1–2 voxels in its shell of tokens would join the
+/// inside to the outside).
 #[derive(Debug, clap::Args)]
-#[command(after_help = "Example:\n  p2v vae roundtrip spot.obj -o spot.vae.obj --preset pivot-512")]
-#[command(mut_arg("preset", |a| a.default_value("pivot-128")))]
+#[command(after_help = "Example:\n  p2v vae roundtrip spot.obj -o spot.vae.obj --preset pivot-128")]
+#[command(mut_arg("preset", |a| a.default_value("pyramid-512")))]
 struct RoundtripCmd {
     /// Input mesh.
     input: PathBuf,
@@ -265,6 +267,18 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
             .run("write", || p2v_core::io::write_mesh(&written, out))
             .with_context(|| format!("cannot write {}", out.display()))?;
     }
+    let bytes = stages.run("sizes", || -> anyhow::Result<serde_json::Value> {
+        let mesh_bytes = std::fs::metadata(&a.input)
+            .with_context(|| format!("cannot read {}", a.input.display()))?
+            .len();
+        Ok(json!({
+            "mesh_file": mesh_bytes,
+            "tokens_file": tokens.to_bytes()?.len(),
+            "latents_file": latents.to_bytes()?.len(),
+            // What a generator consumes: the posterior means, f32.
+            "latent_means": latents.mean.len() * size_of::<f32>(),
+        }))
+    })?;
     progress.finish();
 
     let mut report = Report::default();
@@ -275,6 +289,7 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
     report.set("blocks", latents.len());
     report.set("latent_floats", latents.mean.len());
     report.set("vae_tokens", vae_tokens.len());
+    report.set("bytes", bytes);
     report.set("metrics_direct", metrics_json(&direct));
     report.set("metrics_vae", metrics_json(&vae));
     report.set("field_direct", direct_decoded.field);
