@@ -193,8 +193,29 @@ fn a_budgeted_pyramid_keeps_its_allocation_map_through_the_latents() {
         preset: "pyramid-512".parse().expect("preset"),
         ..p2v_core::EncodeOptions::default()
     };
-    let tokens = p2v_core::encode(&mesh, &opts).expect("encode");
-    assert_eq!(tokens.meta.block_voxels, Some(8));
+    let all = p2v_core::encode(&mesh, &opts).expect("encode");
+    assert_eq!(all.meta.block_voxels, Some(8));
+    // Two slabs of macro-blocks (x in [-1/16, 1/16), map cells 28..36) keep the test short; the
+    // decoded map is expected empty outside them.
+    let keep: Vec<bool> = all.pivots.iter().map(|p| (-0.0625..0.0625).contains(&p.x)).collect();
+    fn pick<T: Copy>(v: &[T], keep: &[bool]) -> Vec<T> {
+        v.iter().zip(keep).filter(|(_, k)| **k).map(|(x, _)| *x).collect()
+    }
+    let source = all.block_map.clone().expect("a pyramid's map");
+    let mut want = source.clone();
+    for i in 0..want.as_slice().len() {
+        if !(28..36).contains(&(i / (want.blocks() as usize).pow(2))) {
+            want.set_flat(i, p2v_core::format::BlockMap::INACTIVE);
+        }
+    }
+    let tokens = TokenSet {
+        pivots: pick(&all.pivots, &keep),
+        signs: pick(&all.signs, &keep),
+        levels: pick(&all.levels, &keep),
+        meta: all.meta.clone(),
+        block_map: Some(source),
+    };
+    tokens.validate().expect("a subset of tokens fits the map");
     let mut model = VaeModel::open(&model_dir(), 2).expect("model");
     let (latents, runs) =
         encode_tokens(&mut model, "vae-small", &tokens, None, 64).expect("encode");
@@ -203,7 +224,7 @@ fn a_budgeted_pyramid_keeps_its_allocation_map_through_the_latents() {
     let back = Latents::from_bytes(&latents.to_bytes().expect("bytes")).expect("parse");
     let (decoded, runs) = decode_latents(&mut model, &back, 64).expect("decode");
     // Every map cell with surface holds tokens of its level, so every cell is carried.
-    assert_eq!(decoded.block_map, tokens.block_map);
+    assert_eq!(decoded.block_map, Some(want));
     assert_eq!(decoded.meta.block_voxels, Some(8));
     decoded.validate().expect("the decoded tokens fit the map");
     let dropped: usize = runs.iter().map(|r| r.dropped_tokens).sum();
@@ -212,6 +233,7 @@ fn a_budgeted_pyramid_keeps_its_allocation_map_through_the_latents() {
         tokens.len(),
         decoded.len()
     );
+    // A model that ignored its input's empty cells would spill tokens everywhere.
     assert!(dropped < decoded.len() / 10, "{dropped} of {} dropped", decoded.len());
 }
 
