@@ -479,17 +479,21 @@ type Polygon = SmallVec<[DVec3; 16]>;
 /// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
 /// half-space at a time; a half-space holding every vertex is skipped, which changes nothing).
 fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
-    let mut cur: Polygon = poly.iter().copied().collect();
+    // Two buffers taken in turn: a step writes the other one, no polygon is moved.
+    let mut bufs: [Polygon; 2] = [poly.iter().copied().collect(), Polygon::new()];
+    let mut at = 0;
     for axis in 0..3 {
         for (bound, keep_below) in [(lo[axis], false), (hi[axis], true)] {
-            let inside = |p: DVec3| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
-            if cur.iter().all(|&p| inside(p)) {
+            let inside = |x: f64| if keep_below { x <= bound } else { x >= bound };
+            let [first, second] = &mut bufs;
+            let (cur, next) = if at == 0 { (&*first, second) } else { (&*second, first) };
+            if cur.iter().all(|p| inside(p[axis])) {
                 continue;
             }
-            let mut next = Polygon::new();
-            for i in 0..cur.len() {
-                let (a, b) = (cur[i], cur[(i + 1) % cur.len()]);
-                let (ia, ib) = (inside(a), inside(b));
+            next.clear();
+            for (i, &a) in cur.iter().enumerate() {
+                let b = if i + 1 == cur.len() { cur[0] } else { cur[i + 1] };
+                let (ia, ib) = (inside(a[axis]), inside(b[axis]));
                 if ia {
                     next.push(a);
                 }
@@ -498,13 +502,14 @@ fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
                     next.push(a + t * (b - a));
                 }
             }
-            if next.is_empty() {
-                return next;
+            at = 1 - at;
+            if bufs[at].is_empty() {
+                return Polygon::new();
             }
-            cur = next;
         }
     }
-    cur
+    let [first, second] = bufs;
+    if at == 0 { first } else { second }
 }
 
 /// A neighbour's plane must predict a voxel centre's sign wrongly by more than this (fraction
