@@ -4,7 +4,7 @@
 //! default is igea.ply, 268k triangles); `cargo bench -p p2v-benches -- pyramid` for the
 //! pyramid-512 stages alone.
 
-use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use criterion::{BatchSize, BenchmarkId, Criterion, criterion_group, criterion_main};
 use p2v_benches::mesh_name;
 use p2v_core::decode::crossing::{TokenGrid, crossing_cells};
 use p2v_core::decode::field::{FieldOptions, crossing_field, vertex_field};
@@ -62,9 +62,13 @@ fn stages(c: &mut Criterion) {
         });
         let lifted = lift(&tokens, grid).expect("lift");
         g.bench_with_input(BenchmarkId::new("field", res), &lifted, |b, l| {
-            b.iter(|| vertex_field(l, grid, &FieldOptions::default()))
+            b.iter_batched(
+                || l.clone(),
+                |l| vertex_field(l, grid, &FieldOptions::default()),
+                BatchSize::LargeInput,
+            )
         });
-        let field = vertex_field(&lifted, grid, &FieldOptions::default());
+        let field = vertex_field(lifted, grid, &FieldOptions::default());
         g.bench_with_input(BenchmarkId::new("marching_cubes", res), &field, |b, f| {
             b.iter(|| sparse_mc(f))
         });
@@ -151,7 +155,11 @@ fn pyramid(c: &mut Criterion) {
     g.bench_function("lift_every_cell", |b| b.iter(|| lift(&tokens, grid).expect("lift")));
     let lifted = lift(&tokens, grid).expect("lift");
     g.bench_function("field_of_every_cell", |b| {
-        b.iter(|| vertex_field(&lifted, grid, &field_opts))
+        b.iter_batched(
+            || lifted.clone(),
+            |l| vertex_field(l, grid, &field_opts),
+            BatchSize::LargeInput,
+        )
     });
     g.bench_function("decode_total", |b| {
         b.iter(|| {

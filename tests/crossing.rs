@@ -117,7 +117,7 @@ fn the_crossing_decode_is_the_decode_of_every_lifted_cell() {
         for cracks in [CrackRule::Label, CrackRule::FixSigns, CrackRule::Grow, CrackRule::Off] {
             for averaging in [Averaging::PreferUnmoved, Averaging::Plain] {
                 let opts = FieldOptions { averaging, cracks, ..FieldOptions::default() };
-                let full = vertex_field(&case.lifted, grid, &opts);
+                let full = vertex_field(case.lifted.clone(), grid, &opts);
                 let crossing = crossing_cells(&cells, averaging);
                 let sparse = crossing_field(crossing, &cells, cells.covered_cells(), grid, &opts);
                 let what = format!("{}, {cracks:?}, {averaging:?}", case.what);

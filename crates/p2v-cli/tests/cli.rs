@@ -293,7 +293,8 @@ fn decode_runs_on_the_device_asked_for_and_says_which() {
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let decode = |device: &str| {
         let out = dir.path().join(format!("{device}.ply"));
-        let res = p2v(&["decode", s(&tokens), "-o", s(&out), "--device", device, "--json"]);
+        let res =
+            p2v(&["decode", s(&tokens), "-o", s(&out), "--device", device, "--json", "--topology"]);
         (res, out)
     };
     let report = |res: &Output| -> serde_json::Value {

@@ -6,7 +6,7 @@ use anyhow::Context;
 use p2v_core::DecodeOptions;
 use p2v_core::{TokenSet, io};
 
-use super::{DecodeArgs, check_decodable, check_mesh_output, mesh_summary, open_decoder};
+use super::{DecodeArgs, check_decodable, check_mesh_output, mesh_report, open_decoder};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -25,6 +25,12 @@ pub struct Args {
     /// finer than the tokens' own to lift them (default: the tokens' finest level).
     #[arg(long, value_name = "R", conflicts_with = "decode_res")]
     res: Option<u32>,
+    /// Also check the mesh's topology and report it (watertight, boundary, non-manifold and
+    /// misoriented edges, components, Euler characteristic). It is a pass over every edge,
+    /// 0.12 s and 70 MB at pivot-512 (a fifth of the decode, and its peak memory), for what
+    /// the default `--cracks label` guarantees by construction and the tests hold.
+    #[arg(long)]
+    topology: bool,
     #[command(flatten)]
     decode: DecodeArgs,
 }
@@ -47,7 +53,8 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     stages
         .run("write", || io::write_mesh(&decoded.mesh, &args.output))
         .with_context(|| format!("cannot write {}", args.output.display()))?;
-    let mesh = stages.run("check", || mesh_summary(&decoded.mesh));
+    let topology = args.topology.then(|| stages.run("topology", || decoded.mesh.topology()));
+    let mesh = mesh_report(&decoded.mesh, topology.as_ref());
     progress.finish();
 
     let mut report = Report::default();

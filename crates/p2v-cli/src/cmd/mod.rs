@@ -23,7 +23,7 @@ use p2v_core::encode::rd::Budget;
 use p2v_core::eval::metrics::MetricOptions;
 use p2v_core::geom::grid::Grid;
 use p2v_core::repair::watertight::{Components, WatertightOptions};
-use p2v_core::{CleanReport, TokenSet, TriMesh, io};
+use p2v_core::{CleanReport, TokenSet, Topology, TriMesh, io};
 use p2v_core::{DecodeOptions, EncodeOptions, Preset, Stages};
 use p2v_gpu::{Decoder, DeviceChoice};
 
@@ -391,21 +391,28 @@ pub fn report_mesh(report: &mut Report, key: &str, mesh: &TriMesh) {
 }
 
 /// A mesh's size, topology and bounds, as [`report_mesh`] reports them. On a decoded mesh of
-/// millions of triangles this takes a visible share of the run, so `decode` and `roundtrip`
-/// time it as a stage.
+/// millions of triangles the topology takes a visible share of the run, so `decode` and
+/// `roundtrip` time it as a stage.
 pub fn mesh_summary(mesh: &TriMesh) -> serde_json::Value {
-    let topo = mesh.topology();
+    mesh_report(mesh, Some(&mesh.topology()))
+}
+
+/// A mesh's size and bounds, and its topology when given: what [`mesh_summary`] reports, or
+/// without the pass over every edge that the topology takes.
+pub fn mesh_report(mesh: &TriMesh, topology: Option<&Topology>) -> serde_json::Value {
     let (lo, hi) = mesh.bounds();
-    serde_json::json!({
-        "vertices": mesh.positions.len(),
-        "triangles": mesh.triangles.len(),
-        "watertight": topo.is_watertight(),
-        "boundary_edges": topo.boundary_edges,
-        "non_manifold_edges": topo.non_manifold_edges,
-        "misoriented_edges": topo.misoriented_edges,
-        "components": topo.components,
-        "euler": topo.euler,
-        "bounds_min": lo.to_array(),
-        "bounds_max": hi.to_array(),
-    })
+    let mut report = serde_json::Map::new();
+    report.insert("vertices".into(), mesh.positions.len().into());
+    report.insert("triangles".into(), mesh.triangles.len().into());
+    if let Some(topo) = topology {
+        report.insert("watertight".into(), topo.is_watertight().into());
+        report.insert("boundary_edges".into(), topo.boundary_edges.into());
+        report.insert("non_manifold_edges".into(), topo.non_manifold_edges.into());
+        report.insert("misoriented_edges".into(), topo.misoriented_edges.into());
+        report.insert("components".into(), topo.components.into());
+        report.insert("euler".into(), topo.euler.into());
+    }
+    report.insert("bounds_min".into(), lo.to_array().to_vec().into());
+    report.insert("bounds_max".into(), hi.to_array().to_vec().into());
+    report.into()
 }

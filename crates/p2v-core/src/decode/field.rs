@@ -401,19 +401,26 @@ impl Planes for LiftedPlanes<'_> {
     }
 }
 
-/// The vertex-consistent field of the lifted cells on `grid`, with cracks closed.
-pub fn vertex_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
-    let mut field = average_field(lifted, grid, opts);
-    let planes = LiftedPlanes::new(lifted, grid);
-    let ring = |v| ring_value(&planes, grid, v, opts);
+/// The vertex-consistent field of the lifted cells on `grid`, with cracks closed. It takes the
+/// cells, so that the labels, which read the field alone, run after their memory is freed (a
+/// fifth of a pivot-512 decode's peak).
+pub fn vertex_field(lifted: LiftedCells, grid: Grid, opts: &FieldOptions) -> Field {
+    let mut field = average_field(&lifted, grid, opts);
+    let grow = |field: &mut Field, from: Option<&[usize]>| {
+        let planes = LiftedPlanes::new(&lifted, grid);
+        close_cracks(field, opts, from, |v| ring_value(&planes, grid, v, opts));
+    };
     match opts.cracks {
         CrackRule::Off => {}
-        CrackRule::Grow => close_cracks(&mut field, opts, None, ring),
+        CrackRule::Grow => grow(&mut field, None),
         CrackRule::FixSigns => {
             let touched = fix_crack_signs(&mut field);
-            close_cracks(&mut field, opts, Some(&touched), ring);
+            grow(&mut field, Some(&touched));
         }
-        CrackRule::Label => label_field(&mut field, opts.close_holes),
+        CrackRule::Label => {
+            drop(lifted);
+            label_field(&mut field, opts.close_holes);
+        }
     }
     field
 }

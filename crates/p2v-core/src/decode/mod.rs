@@ -92,7 +92,9 @@ pub fn decode_with(
         }),
         None => {
             let lifted = stages.run("lift", || lift_cells(&planes, grid))?;
-            stages.run("field", || vertex_field(&lifted, grid, &opts.field))
+            // The cells carry the planes from here on: a pivot-512's planes are 30 MB.
+            drop(planes);
+            stages.run("field", || vertex_field(lifted, grid, &opts.field))
         }
     };
     let unit = stages.run("marching cubes", || sparse_mc(&field).mesh);
