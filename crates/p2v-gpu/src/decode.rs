@@ -156,7 +156,7 @@ pub fn decode(
         match (opts.field.cracks, runs) {
             (CrackRule::Label, Some(runs)) => {
                 let close = opts.field.close_holes;
-                let labels = label_fixes(&runs, grid, close, |v| host.vertex_value(v));
+                let labels = label_fixes(&runs, grid, close, |v, _| host.vertex_value(v));
                 labelled = (labels.regions, labels.conflict_vertices);
                 (labels.fixes, Growth::from(labels.growth))
             }

@@ -12,6 +12,7 @@ use p2v_core::TokenSet;
 use p2v_core::decode::cube::CORNER_OFFSETS;
 use p2v_core::decode::field::Averaging;
 use p2v_core::decode::field::{CrackField, Planes, corner_values, vertex_value};
+use p2v_core::decode::label::ALL_CELLS;
 use p2v_core::decode::lift::{CellPlane, TokenPlane, fine_cell_value, lift_token};
 use p2v_core::geom::grid::CellIndex;
 use p2v_core::geom::grid::{Grid, pack, unpack};
@@ -84,7 +85,7 @@ pub fn exact_vertex_values(
             let vertex = unpack(key);
             let infos = std::array::from_fn(|d| r[3 + d]);
             let planes = IncidentPlanes { tokens, grid, vertex, infos };
-            (r[0], key, vertex_value(&planes, grid, vertex, averaging).unwrap_or(0.0))
+            (r[0], key, vertex_value(&planes, grid, vertex, averaging, ALL_CELLS).unwrap_or(0.0))
         })
         .collect()
 }
@@ -132,7 +133,7 @@ impl CrackField for HostCells<'_> {
     }
 
     fn vertex_value(&self, v: UVec3) -> Option<f32> {
-        vertex_value(self, self.grid, v, self.averaging)
+        vertex_value(self, self.grid, v, self.averaging, ALL_CELLS)
     }
 }
 

@@ -314,11 +314,11 @@ impl Planes for TokenGrid<'_> {
 
     /// As the trait's, with one lookup per voxel rather than per cell: a token spans several
     /// cells around most vertices that it touches.
-    fn corner_planes(&self, v: UVec3, res: u32) -> [Option<CellPlane>; 8] {
+    fn corner_planes(&self, v: UVec3, res: u32, cells: u8) -> [Option<CellPlane>; 8] {
         let mut last: Option<Voxel> = None;
         std::array::from_fn(|corner| {
             let o = UVec3::from(CORNER_OFFSETS[corner].map(u32::from));
-            if v.cmplt(o).any() || (v - o).max_element() >= res {
+            if cells & (1 << corner) == 0 || v.cmplt(o).any() || (v - o).max_element() >= res {
                 return None;
             }
             let cell = v - o;

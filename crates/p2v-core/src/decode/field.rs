@@ -57,7 +57,9 @@ use rustc_hash::{FxHashMap, FxHashSet};
 use serde::{Deserialize, Serialize};
 
 use crate::decode::cube::CORNER_OFFSETS;
-use crate::decode::label::{CoveredRuns, FIXED_MAGNITUDE, Grown, VOTE_SATURATION, label_fixes};
+use crate::decode::label::{
+    ALL_CELLS, CoveredRuns, FIXED_MAGNITUDE, Grown, VOTE_SATURATION, label_fixes,
+};
 use crate::decode::lift::{CellPlane, LiftedCells};
 use crate::geom::grid::CellIndex;
 use crate::geom::grid::{Grid, pack, unpack};
@@ -369,11 +371,13 @@ pub trait Planes: Sync {
 
     /// The planes of the 8 cells that have grid vertex `v` as a corner, in [`CORNER_OFFSETS`]
     /// order: cell `v - offset` has `v` as its corner of that index. `None` for cells off the
-    /// grid of resolution `res` or uncovered.
-    fn corner_planes(&self, v: UVec3, res: u32) -> [Option<CellPlane>; 8] {
+    /// grid of resolution `res` or uncovered, and for those whose bit in `cells` is clear:
+    /// the caller knows them uncovered ([`ALL_CELLS`] when it knows nothing), so they are
+    /// not looked up.
+    fn corner_planes(&self, v: UVec3, res: u32, cells: u8) -> [Option<CellPlane>; 8] {
         std::array::from_fn(|corner| {
             let o = UVec3::from(CORNER_OFFSETS[corner].map(u32::from));
-            if v.cmplt(o).any() || (v - o).max_element() >= res {
+            if cells & (1 << corner) == 0 || v.cmplt(o).any() || (v - o).max_element() >= res {
                 return None;
             }
             self.plane(v - o)
@@ -431,7 +435,7 @@ fn label_field(field: &mut Field, close_holes: bool) {
     let grid = field.grid;
     let runs = CoveredRuns::from_cells(grid.res(), &field.cells);
     let labels =
-        label_fixes(&runs, grid, close_holes, |v| field.vertex(v).map(|i| field.values[i]));
+        label_fixes(&runs, grid, close_holes, |v, _| field.vertex(v).map(|i| field.values[i]));
     for &(v, value) in &labels.fixes {
         if let Some(i) = field.vertex(unpack(v)) {
             field.values[i] = value;
@@ -477,16 +481,18 @@ pub fn average_field(lifted: &LiftedCells, grid: Grid, opts: &FieldOptions) -> F
 
 /// The value [`average_field`] gives grid vertex `v`: the mean of the plane values of the
 /// covered cells that have `v` as a corner, in corner order, snapped; `None` when no covered
-/// cell touches `v`.
+/// cell touches `v`. `cells` is what the caller knows of which of them are covered
+/// ([`Planes::corner_planes`]; [`ALL_CELLS`]: nothing).
 pub fn vertex_value(
     planes: &impl Planes,
     grid: Grid,
     v: UVec3,
     averaging: Averaging,
+    cells: u8,
 ) -> Option<f32> {
     let h = grid.h() as f32;
     let mut mean = Mean::default();
-    for (corner, plane) in planes.corner_planes(v, grid.res()).iter().enumerate() {
+    for (corner, plane) in planes.corner_planes(v, grid.res(), cells).iter().enumerate() {
         if let Some(plane) = plane {
             mean.add(plane.corner_value(corner, h), plane.moved);
         }
@@ -796,8 +802,11 @@ pub fn crossing_field(
         let mut labelled = None;
         let (from, growth) = match opts.cracks {
             CrackRule::Label => {
-                let labels =
-                    label_fixes(&covered_runs, grid, opts.close_holes, |v| covered.vertex_value(v));
+                // Before any fix: the averaged values, read from the cells the sweep says are
+                // covered.
+                let labels = label_fixes(&covered_runs, grid, opts.close_holes, |v, cells| {
+                    vertex_value(rest, grid, v, opts.averaging, cells)
+                });
                 fixes = labels.fixes;
                 labelled = Some((labels.regions, labels.conflict_vertices));
                 (fixed_frontier(&fixes, &mut covered), Growth::from(labels.growth))
@@ -936,7 +945,7 @@ impl<P: Planes> CrackField for CoveredCells<'_, P> {
     fn vertex_value(&self, v: UVec3) -> Option<f32> {
         match self.fixed.as_ref().and_then(|f| f.get(&pack(v))) {
             Some(&x) => Some(x),
-            None => vertex_value(self.rest, self.grid, v, self.averaging),
+            None => vertex_value(self.rest, self.grid, v, self.averaging, ALL_CELLS),
         }
     }
 }
@@ -1156,11 +1165,14 @@ mod tests {
             let field = average_field(&lifted, grid, &opts);
             assert!(field.vertices.len() > 500);
             for (&v, &value) in field.vertices.iter().zip(&field.values) {
-                assert_eq!(vertex_value(&planes, grid, unpack(v), averaging), Some(value));
+                assert_eq!(
+                    vertex_value(&planes, grid, unpack(v), averaging, ALL_CELLS),
+                    Some(value)
+                );
             }
             let outside = UVec3::new(8, 8, 8);
             assert!(field.vertex(outside).is_none());
-            assert_eq!(vertex_value(&planes, grid, outside, averaging), None);
+            assert_eq!(vertex_value(&planes, grid, outside, averaging, ALL_CELLS), None);
         }
     }
 }

@@ -396,15 +396,35 @@ type RegionSet = [u32; 8];
 /// (0 outside the grid).
 const COVERED: u32 = u32::MAX;
 
+/// The 8 cells around a grid vertex as a bit set, bit `c` for the cell `v - CORNER_OFFSETS[c]`
+/// that has the vertex as its corner `c`: every one of them, for a value read where nothing
+/// is known of which are covered.
+pub const ALL_CELLS: u8 = u8::MAX;
+
+/// For each corner `c`, the slot of its cell in the sweep's 8 cells of a vertex: rows
+/// `(x - 1, y - 1)`, `(x - 1, y)`, `(x, y - 1)`, `(x, y)`, each below (`z - 1`) then above.
+const SWEEP_SLOT: [usize; 8] = {
+    let mut slots = [0; 8];
+    let mut c = 0;
+    while c < 8 {
+        let [ox, oy, oz] = CORNER_OFFSETS[c];
+        slots[c] = 2 * (2 * (1 - ox as usize) + (1 - oy as usize)) + (1 - oz as usize);
+        c += 1;
+    }
+    slots
+};
+
 /// The labels of the grid of `covered` (module docs): the fixes that make the field follow
-/// them and the cells to add. `value` gives the averaged field at a covered-cell vertex (as
-/// marching cubes would read it, snapped); it is called once per covered-cell vertex that
+/// them and the cells to add. `value(v, cells)` gives the averaged field at a covered-cell
+/// vertex (as marching cubes would read it, snapped); `cells` has the bits of the vertex's
+/// cells that may be covered ([`ALL_CELLS`] where the sweep did not look), so that a lookup
+/// can skip the others, about half of them. It is called once per covered-cell vertex that
 /// touches an uncovered cell or the grid's border, from several threads.
 pub fn label_fixes(
     covered: &CoveredRuns,
     grid: Grid,
     close_holes: bool,
-    value: impl Fn(UVec3) -> Option<f32> + Sync,
+    value: impl Fn(UVec3, u8) -> Option<f32> + Sync,
 ) -> Labels {
     let res = grid.res();
     let h = grid.h() as f32;
@@ -465,7 +485,7 @@ pub fn label_fixes(
     // A vertex's label: a touching vertex's, else that of `side` (a region's vertex), else its
     // value's sign (a vertex of covered and hole cells only), else outside (of hole cells only).
     let vertex_label = |w: u64, side: Option<bool>| {
-        label_of(w).or(side).unwrap_or_else(|| value(unpack(w)).is_some_and(|x| x < 0.0))
+        label_of(w).or(side).unwrap_or_else(|| value(unpack(w), ALL_CELLS).is_some_and(|x| x < 0.0))
     };
     let mixed = |c: UVec3, side: Option<bool>| {
         let mut corners = CORNER_OFFSETS
@@ -538,7 +558,7 @@ pub fn label_fixes(
 fn touching_vertices(
     covered: &CoveredRuns,
     regions: &Regions,
-    value: &(impl Fn(UVec3) -> Option<f32> + Sync),
+    value: &(impl Fn(UVec3, u8) -> Option<f32> + Sync),
 ) -> (Vec<Touching>, Vec<RegionSet>) {
     let res = covered.res;
     let slabs: Vec<(Vec<Touching>, Vec<RegionSet>)> = (0..=res)
@@ -569,7 +589,7 @@ fn column_touching(
     x: u32,
     y: u32,
     rows: &mut [Vec<[u32; 3]>; 4],
-    value: &impl Fn(UVec3) -> Option<f32>,
+    value: &impl Fn(UVec3, u8) -> Option<f32>,
     out: &mut (Vec<Touching>, Vec<RegionSet>),
 ) {
     let res = covered.res;
@@ -624,9 +644,12 @@ fn column_touching(
             sets.push(set);
         }
         let index = sets.len() as u32 - 1;
+        let covered_cells =
+            (0..8).filter(|&c| cells[SWEEP_SLOT[c]] == COVERED).fold(0u8, |m, c| m | 1 << c);
         for z in zs {
             let v = UVec3::new(x, y, z);
-            touching.push(Touching { key: pack(v), value: value(v).unwrap_or(0.0), set: index });
+            let value = value(v, covered_cells).unwrap_or(0.0);
+            touching.push(Touching { key: pack(v), value, set: index });
         }
     };
     for (e, &z) in ends.iter().enumerate() {
@@ -744,7 +767,16 @@ mod tests {
         for case in 0..60 {
             let (res, runs) = random_runs(&mut rng, 1..10u32, 0.05..0.95);
             let regions = Regions::new(&runs);
-            let value = |v: UVec3| Some((v.x * 100 + v.y * 10 + v.z) as f32);
+            let plain = |v: UVec3| Some((v.x * 100 + v.y * 10 + v.z) as f32);
+            // The sweep's covered cells of each vertex are its covered cells.
+            let value = |v: UVec3, cells: u8| {
+                let covered = (0..8).filter(|&c| {
+                    let o = UVec3::from(CORNER_OFFSETS[c].map(u32::from));
+                    v.cmpge(o).all() && (v - o).max_element() < res && runs.covers(v - o)
+                });
+                assert_eq!(cells, covered.fold(0, |m, c| m | 1 << c), "case {case}, vertex {v}");
+                plain(v)
+            };
             let (touching, sets) = touching_vertices(&runs, &regions, &value);
             let mut expected = Vec::new();
             for i in 0..(res + 1).pow(3) {
@@ -757,7 +789,7 @@ mod tests {
                 let mut set: Vec<u32> = cells.iter().flatten().copied().collect();
                 set.sort_unstable();
                 set.dedup();
-                expected.push((pack(v), value(v).expect("a value everywhere"), set));
+                expected.push((pack(v), plain(v).expect("a value everywhere"), set));
             }
             let found: Vec<(u64, f32, Vec<u32>)> = touching
                 .iter()
@@ -817,7 +849,7 @@ mod tests {
         let runs = CoveredRuns::from_cells(res, &keys);
         let grid = Grid::new(res).expect("grid");
         // Planes that say inside within the shell's middle (x, y, z in 3..=7), outside beyond.
-        let value = |v: UVec3| {
+        let value = |v: UVec3, _| {
             let inner = v.min_element() >= 3 && v.max_element() <= 7;
             Some(if inner { -0.5 } else { 0.5 })
         };
@@ -848,7 +880,7 @@ mod tests {
         let grid = Grid::new(res).expect("grid");
         // The planes say inside everywhere but at one wall vertex: the inside votes inside, the
         // outside is outside whatever the votes, and nothing conflicts.
-        let labels = label_fixes(&runs, grid, false, |v| {
+        let labels = label_fixes(&runs, grid, false, |v, _| {
             Some(if v == UVec3::new(4, 4, 3) { 0.5 } else { -0.5 })
         });
         assert_eq!(labels.conflict_vertices, 0);
