@@ -150,6 +150,13 @@ impl CoveredRuns {
         CoveredRuns { res, starts, runs }
     }
 
+    /// The covered cells of slab `i` (every row `(i, j)`).
+    fn cells_in_slab(&self, i: u32) -> usize {
+        let rows = (i * self.res) as usize..((i + 1) * self.res) as usize;
+        let runs = &self.runs[self.starts[rows.start] as usize..self.starts[rows.end] as usize];
+        runs.iter().map(|&[a, b]| (b - a) as usize).sum()
+    }
+
     /// The runs of row `(i, j)`.
     #[inline]
     fn row(&self, i: u32, j: u32) -> &[[u32; 2]] {
@@ -561,13 +568,21 @@ fn touching_vertices(
     value: &(impl Fn(UVec3, u8) -> Option<f32> + Sync),
 ) -> (Vec<Touching>, Vec<RegionSet>) {
     let res = covered.res;
+    // A slab's touching vertices are corners of the covered cells of the cell slabs on its two
+    // sides, 4 per cell: room for them all up front saves regrowing each slab's list (a tenth
+    // of the sweep), and the pages never written are never touched.
+    let cells_in_slab: Vec<usize> =
+        (0..res).into_par_iter().map(|i| covered.cells_in_slab(i)).collect();
     let slabs: Vec<(Vec<Touching>, Vec<RegionSet>)> = (0..=res)
         .into_par_iter()
         .map(|x| {
-            let mut out = (Vec::new(), Vec::new());
-            let mut rows: [Vec<[u32; 3]>; 4] = Default::default();
+            let around = [x.checked_sub(1), Some(x)];
+            let bound: usize =
+                around.iter().flatten().filter_map(|&i| cells_in_slab.get(i as usize)).sum();
+            let mut out = (Vec::with_capacity(4 * bound), Vec::new());
+            let mut scratch = Scratch::default();
             for y in 0..=res {
-                column_touching(covered, regions, x, y, &mut rows, value, &mut out);
+                column_touching(covered, regions, x, y, &mut scratch, value, &mut out);
             }
             out
         })
@@ -582,16 +597,25 @@ fn touching_vertices(
     (touching, sets)
 }
 
-/// [`touching_vertices`] of column `(x, y)`, appended to `out`; `rows` is scratch space.
+/// What [`column_touching`] reuses from column to column: the segments of the 4 rows around
+/// it and the vertices where they begin.
+#[derive(Default)]
+struct Scratch {
+    rows: [Vec<[u32; 3]>; 4],
+    ends: Vec<u32>,
+}
+
+/// [`touching_vertices`] of column `(x, y)`, appended to `out`.
 fn column_touching(
     covered: &CoveredRuns,
     regions: &Regions,
     x: u32,
     y: u32,
-    rows: &mut [Vec<[u32; 3]>; 4],
+    scratch: &mut Scratch,
     value: &impl Fn(UVec3, u8) -> Option<f32>,
     out: &mut (Vec<Touching>, Vec<RegionSet>),
 ) {
+    let Scratch { rows, ends } = scratch;
     let res = covered.res;
     let around = [
         (x.wrapping_sub(1), y.wrapping_sub(1)),
@@ -621,7 +645,8 @@ fn column_touching(
         segments.extend(covered.map(|&[c, d]| [c, d, COVERED]));
     }
     // The vertices where some row's segment begins, and the grid's last one.
-    let mut ends: Vec<u32> = rows.iter().flatten().map(|s| s[0]).chain([res]).collect();
+    ends.clear();
+    ends.extend(rows.iter().flatten().map(|s| s[0]).chain([res]));
     ends.sort_unstable();
     ends.dedup();
     let mut cursor = [0usize; 4];
