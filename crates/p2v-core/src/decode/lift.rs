@@ -230,13 +230,22 @@ pub fn lift_cells(planes: &[Option<TokenPlane>], grid: Grid) -> Result<LiftedCel
     let slabs: Vec<Vec<(u64, f32, u32)>> = (0..grid.res())
         .into_par_iter()
         .map(|x| {
-            let mut slab = Vec::new();
-            for group in &groups {
+            // Each group's tokens of this slab, as a range of `sorted`; each gives `m²` cells.
+            let in_slab: Vec<(std::ops::Range<usize>, u32)> = groups
+                .iter()
+                .map(|group| {
+                    let tokens = &sorted[group.clone()];
+                    let m = tokens[0].factor;
+                    let first = tokens.partition_point(|t| t.cell.x < x / m);
+                    let count = tokens[first..].partition_point(|t| t.cell.x == x / m);
+                    (first..first + count, m)
+                })
+                .collect();
+            let cells = in_slab.iter().map(|(r, m)| r.len() * (m * m) as usize).sum();
+            let mut slab = Vec::with_capacity(cells);
+            for (group, (range, m)) in groups.iter().zip(in_slab) {
                 let tokens = &sorted[group.clone()];
-                let m = tokens[0].factor;
-                let coarse_x = x / m;
-                let first = tokens.partition_point(|t| t.cell.x < coarse_x);
-                let count = tokens[first..].partition_point(|t| t.cell.x == coarse_x);
+                let (first, count) = (range.start, range.len());
                 // Rows of tokens with one voxel y, each row's cells in (y, z) order: the
                 // group's cells of the slab come out sorted.
                 let mut row = first;

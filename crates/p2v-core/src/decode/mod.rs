@@ -97,14 +97,16 @@ pub fn decode_with(
             stages.run("field", || vertex_field(lifted, grid, &opts.field))
         }
     };
-    let unit = stages.run("marching cubes", || sparse_mc(&field).mesh);
-    if unit.triangles.is_empty() {
+    let mut mesh = stages.run("marching cubes", || sparse_mc(&field).mesh);
+    let stats = field.stats;
+    // The field is a third of the decode's memory at this point: it goes before the mesh is
+    // mapped and written.
+    drop(field);
+    if mesh.triangles.is_empty() {
         return Err(Error::token("the tokens decode to an empty surface"));
     }
-    let mesh = if opts.normalized {
-        unit
-    } else {
-        stages.run("input frame", || tokens.meta.normalization.unapply(&unit))
-    };
-    Ok(Decoded { mesh, res, field: field.stats, degenerate_tokens })
+    if !opts.normalized {
+        stages.run("input frame", || tokens.meta.normalization.unapply_in_place(&mut mesh));
+    }
+    Ok(Decoded { mesh, res, field: stats, degenerate_tokens })
 }

@@ -5,6 +5,7 @@
 //! coarsest level (128) free on every side, room for the decoder's crack closing.
 
 use glam::{DVec3, Vec3};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
@@ -66,6 +67,14 @@ impl Normalization {
 
     /// `mesh` mapped from the normalized frame back into the input frame.
     pub fn unapply(&self, mesh: &TriMesh) -> TriMesh {
-        mesh.map_positions(|p| self.inverse(p))
+        let mut out = mesh.clone();
+        self.unapply_in_place(&mut out);
+        out
+    }
+
+    /// [`Normalization::unapply`] in place, for a mesh not needed in the normalized frame:
+    /// no copy of its triangles (a decoded pivot-512's are 20 MB), positions in parallel.
+    pub fn unapply_in_place(&self, mesh: &mut TriMesh) {
+        mesh.positions.par_iter_mut().for_each(|p| *p = self.inverse(*p));
     }
 }
