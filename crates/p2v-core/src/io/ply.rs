@@ -414,22 +414,31 @@ pub(super) fn write(mesh: &TriMesh, w: &mut dyn Write) -> std::io::Result<()> {
         mesh.positions.len(),
         mesh.triangles.len()
     )?;
-    // Encoded in memory and written at once: millions of small writes through `dyn Write`
-    // cost more than the encoding itself.
-    let mut body = vec![0u8; 12 * mesh.positions.len() + 13 * mesh.triangles.len()];
-    let (vertices, faces) = body.split_at_mut(12 * mesh.positions.len());
-    vertices.par_chunks_mut(12).zip(&mesh.positions).for_each(|(out, p)| {
-        for (o, x) in out.chunks_exact_mut(4).zip(p.to_array()) {
-            o.copy_from_slice(&x.to_le_bytes());
-        }
-    });
-    faces.par_chunks_mut(13).zip(&mesh.triangles).for_each(|(out, t)| {
-        out[0] = 3;
-        for (o, i) in out[1..].chunks_exact_mut(4).zip(t) {
-            o.copy_from_slice(&i.to_le_bytes());
-        }
-    });
-    w.write_all(&body)
+    // Encoded in memory in blocks, each written at once: millions of small writes through
+    // `dyn Write` cost more than the encoding itself, and a buffer of the whole body (32 MB for
+    // a decoded pivot-512) would be the decode's peak of memory.
+    const BLOCK: usize = 1 << 18;
+    let mut block = Vec::with_capacity(13 * BLOCK.min(mesh.triangles.len().max(1)));
+    for part in mesh.positions.chunks(BLOCK) {
+        block.resize(12 * part.len(), 0);
+        block.par_chunks_mut(12).zip(part).for_each(|(out, p)| {
+            for (o, x) in out.chunks_exact_mut(4).zip(p.to_array()) {
+                o.copy_from_slice(&x.to_le_bytes());
+            }
+        });
+        w.write_all(&block)?;
+    }
+    for part in mesh.triangles.chunks(BLOCK) {
+        block.resize(13 * part.len(), 0);
+        block.par_chunks_mut(13).zip(part).for_each(|(out, t)| {
+            out[0] = 3;
+            for (o, i) in out[1..].chunks_exact_mut(4).zip(t) {
+                o.copy_from_slice(&i.to_le_bytes());
+            }
+        });
+        w.write_all(&block)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
