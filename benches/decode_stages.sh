@@ -11,8 +11,9 @@
 # A mesh (a path, or a name in $P2V_MESHES, default /work/shared/meshes) is encoded once per
 # preset into $P2V_BENCH_DIR (default target/decode-bench); `pivot-R` for R beyond the named
 # presets is `--res R`. P2V (default target/release/p2v) is the binary under test,
-# P2V_THREADS its --threads, P2V_OUTPUT the mesh's extension (default ply). Times are best of
-# the runs: on a shared machine, the least disturbed one.
+# P2V_THREADS its --threads, P2V_OUTPUT the mesh's extension (default ply), P2V_DECODE_ARGS more
+# decode flags (`--topology` adds its stage). Times are best of the runs: on a shared machine,
+# the least disturbed one.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 input=${1:?usage: benches/decode_stages.sh MESH|TOKENS.p2v [PRESET] [RUNS]}
@@ -23,6 +24,7 @@ dir=${P2V_BENCH_DIR:-target/decode-bench}
 mkdir -p "$dir"
 threads=()
 if [[ -n ${P2V_THREADS:-} ]]; then threads=(--threads "$P2V_THREADS"); fi
+read -r -a extra <<<"${P2V_DECODE_ARGS:-}"
 
 if [[ $input == *.p2v ]]; then
   tokens=$input
@@ -45,7 +47,8 @@ echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -
 echo "load before: $(cut -d' ' -f1-3 /proc/loadavg)"
 for ((i = 0; i < runs; i++)); do
   /usr/bin/time -f '%e %M' -o "$dir/time.$i" \
-    "$p2v" "${threads[@]}" decode "$tokens" -o "$out" --device cpu --json >"$dir/report.$i.json"
+    "$p2v" "${threads[@]}" decode "$tokens" -o "$out" --device cpu --json "${extra[@]}" \
+    >"$dir/report.$i.json"
 done
 echo "load after:  $(cut -d' ' -f1-3 /proc/loadavg)"
 
