@@ -27,7 +27,7 @@ pub struct Args {
     res: Option<u32>,
     /// Also check the mesh's topology and report it (watertight, boundary, non-manifold and
     /// misoriented edges, components, Euler characteristic). It is a pass over every edge,
-    /// 0.12 s and 70 MB at pivot-512 (a fifth of the decode, and its peak memory), for what
+    /// 0.07–0.14 s and about 75 MB at pivot-512 on 2 cores (a sixth of the decode), for what
     /// the default `--cracks label` guarantees by construction and the tests hold.
     #[arg(long)]
     topology: bool,
