@@ -267,7 +267,7 @@ pub(crate) fn compute_pivots_with(
     // meshes: cycloidal's decode lost 99 % of its triangles, p2s 3.2e-3 → 42e-3).
     let overlaps = if winding.is_none() { queries.overlaps() } else { None };
     let h = grid.h() as f32;
-    let results: Vec<((Vec3, i8, u8), bool)> = (0..active.len())
+    let (tokens, internal): (Vec<(Vec3, i8, u8)>, Vec<bool>) = (0..active.len())
         .into_par_iter()
         .map(|v| {
             let hit = active.hits[v];
@@ -296,16 +296,17 @@ pub(crate) fn compute_pivots_with(
             });
             (token, internal)
         })
-        .collect();
-    let (results, internal): (Vec<_>, Vec<bool>) = results.into_iter().unzip();
+        .unzip();
     let mut pivots = Pivots {
         grid,
         keys: active.keys.clone(),
-        points: results.iter().map(|r| r.0).collect(),
-        signs: results.iter().map(|r| r.1).collect(),
+        points: tokens.iter().map(|r| r.0).collect(),
+        signs: tokens.iter().map(|r| r.1).collect(),
         stats: PivotStats::default(),
     };
-    let mut moved: Vec<u8> = results.iter().map(|r| r.2).collect();
+    let mut moved: Vec<u8> = tokens.iter().map(|r| r.2).collect();
+    // Freed before the sign repair, which may build the winding tree: the peak of the encode.
+    drop(tokens);
     if winding.is_none() {
         repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
     }

@@ -141,16 +141,23 @@ impl ActiveHits {
             let slab = &lists[(n.x / SLAB_VOXELS) as usize];
             slab.position(n).map(|w| slab.list(w))
         };
-        let hits: Vec<Vec<Hit>> = lists
-            .par_iter()
-            .map(|slab| {
-                (0..slab.cells.len())
-                    .map(|v| closest_near(grid, tris, slab.cells[v], slab.list(v), list_of))
-                    .collect()
-            })
-            .collect();
+        // Each slab writes its own part of one buffer: no per-slab vectors to join.
+        let unset =
+            Hit { point: Vec3::ZERO, triangle: u32::MAX, feature: Feature::Face, dist_sq: 0.0 };
+        let mut hits = vec![unset; lists.iter().map(|s| s.cells.len()).sum()];
+        let mut parts = Vec::with_capacity(lists.len());
+        let mut rest = hits.as_mut_slice();
+        for slab in &lists {
+            let (part, after) = rest.split_at_mut(slab.cells.len());
+            parts.push(part);
+            rest = after;
+        }
+        parts.into_par_iter().zip(&lists).for_each(|(part, slab)| {
+            for (v, hit) in part.iter_mut().enumerate() {
+                *hit = closest_near(grid, tris, slab.cells[v], slab.list(v), list_of);
+            }
+        });
         let keys: Vec<u64> = lists.iter().flat_map(|s| s.cells.iter().map(|&c| pack(c))).collect();
-        let hits = hits.concat();
         let index = CellIndex::new(grid.res(), &keys);
         ActiveHits { grid, keys, hits, index }
     }
