@@ -364,23 +364,11 @@ mod tests {
         assert_eq!(blocks.len(), 3, "two levels in (1, 0, 0), one in (0, 1, 1)");
         let (s, cells) = map_cells(&tokens, &blocks).expect("cells");
         assert_eq!((s, cells.len()), (Some(4), 3 * 8));
-        let latents = Latents {
-            meta: LatentMeta {
-                format: "p2v-latents".into(),
-                version: LATENT_FORMAT_VERSION,
-                blocks_per_axis: 2,
-                latent_channels: 1,
-                latent_res: 1,
-                model: "test".into(),
-                cells_per_axis: s,
-                tokens: tokens.meta.clone(),
-            },
-            mean: vec![0.0; 3],
-            logvar: vec![0.0; 3],
-            blocks: blocks.index.clone(),
-            block_levels: blocks.level.clone(),
-            cells,
-        };
+        let mut latents =
+            latents(tokens.meta.levels.clone(), blocks.index.clone(), blocks.level.clone());
+        latents.meta.cells_per_axis = s;
+        latents.meta.tokens = tokens.meta.clone();
+        latents.cells = cells;
         latents.validate().expect("valid latents");
         assert_eq!(block_map_of(&latents).expect("map"), (Some(map), Some(8)));
         let mut clash = latents.clone();
