@@ -24,6 +24,7 @@ input=${2:?$usage}
 preset=${3:-pivot-512}
 runs=${4:-3}
 [[ $mode == encode || $mode == decode ]] || { echo "$usage" >&2; exit 2; }
+[[ -x /usr/bin/time ]] || { echo "needs /usr/bin/time (Debian: apt-get install time)" >&2; exit 2; }
 p2v=${P2V:-target/release/p2v}
 dir=${P2V_BENCH_DIR:-target/stages-bench}
 mkdir -p "$dir"

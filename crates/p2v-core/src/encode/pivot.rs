@@ -250,8 +250,8 @@ impl<'a> MeshQueries<'a> {
 const OVERLAP_MARGIN: f32 = 1e-5;
 
 /// [`compute_pivots`] with the mesh's queries built by the caller, from the active voxels'
-/// hits; [`PlaneRule::PatchFit`] reads the triangle lists `lists` of the same voxels, and
-/// without them every token keeps its closest point's plane.
+/// hits; [`PlaneRule::PatchFit`] reads the triangle lists `lists` of the same voxels, which
+/// [`MeshQueries::active_voxels`] makes for that rule.
 pub(crate) fn compute_pivots_with(
     queries: &MeshQueries<'_>,
     active: &ActiveHits,
@@ -259,6 +259,7 @@ pub(crate) fn compute_pivots_with(
     normals: &Pseudonormals,
     opts: &PivotOptions,
 ) -> Pivots {
+    debug_assert!(opts.plane != PlaneRule::PatchFit || lists.is_some(), "fitted planes read lists");
     let mesh = queries.mesh;
     let grid = active.grid;
     let winding = (opts.sign == SignMode::Winding).then(|| queries.winding());

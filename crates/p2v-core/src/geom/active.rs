@@ -115,20 +115,13 @@ pub struct ActiveHits {
 }
 
 /// Voxels per slab along `x`: a triangle across two slabs is bucketed in both (its overlap
-/// tests are not repeated), and thicker slabs hold more pairs per sort. At 8 a slab of igea at
-/// 512 holds about 60,000 pairs (0.5 MB).
+/// tests are not repeated), and thicker slabs hold more pairs at once.
 pub const SLAB_VOXELS: u32 = 8;
 
 impl ActiveHits {
-    /// The active voxels of `mesh` (normalized frame, triangles prepared as `tris`) on `grid`,
-    /// and their closest hits.
-    pub fn find(mesh: &TriMesh, tris: &PreparedTriangles, grid: Grid) -> ActiveHits {
-        Self::find_where(mesh, tris, grid, |_| true)
-    }
-
-    /// [`ActiveHits::find`] among the voxels that `keep` accepts, like
-    /// [`ActiveVoxels::find_where`]: a voxel's closest point is then sought among the
-    /// triangles of its accepted neighbours only.
+    /// The active voxels of `mesh` (normalized frame, triangles prepared as `tris`) on `grid`
+    /// among those `keep` accepts, and their closest hits. Like [`ActiveVoxels::find_where`], a
+    /// voxel's closest point is then sought among the triangles of its accepted neighbours only.
     pub fn find_where(
         mesh: &TriMesh,
         tris: &PreparedTriangles,
@@ -205,23 +198,13 @@ fn slab_lists(
             first.x / SLAB_VOXELS..=last.x / SLAB_VOXELS
         })
         .collect();
-    let mut starts = vec![0u32; slabs + 1];
-    for span in &spans {
-        for s in span.clone() {
-            starts[s as usize + 1] += 1;
-        }
-    }
-    for s in 0..slabs {
-        starts[s + 1] += starts[s];
-    }
-    let mut fill = starts.clone();
-    let mut bucketed = vec![0u32; starts[slabs] as usize];
-    for (t, span) in spans.iter().enumerate() {
-        for s in span.clone() {
-            bucketed[fill[s as usize] as usize] = t as u32;
-            fill[s as usize] += 1;
-        }
-    }
+    let (starts, bucketed) = group_by_bucket(
+        slabs,
+        spans
+            .iter()
+            .enumerate()
+            .flat_map(|(t, span)| span.clone().map(move |s| (s as usize, t as u32))),
+    );
     (0..slabs)
         .into_par_iter()
         .map(|s| {
@@ -229,6 +212,29 @@ fn slab_lists(
             SlabLists::build(mesh, grid, s as u32 * SLAB_VOXELS, bucket, keep)
         })
         .collect()
+}
+
+/// A counting sort: the values of `items` grouped by their bucket (`< buckets`), in their order
+/// within each bucket, and where each bucket starts (`buckets + 1` offsets). `items` is walked
+/// twice, to count and to place.
+fn group_by_bucket<T: Copy + Default>(
+    buckets: usize,
+    items: impl Iterator<Item = (usize, T)> + Clone,
+) -> (Vec<u32>, Vec<T>) {
+    let mut starts = vec![0u32; buckets + 1];
+    for (b, _) in items.clone() {
+        starts[b + 1] += 1;
+    }
+    for b in 0..buckets {
+        starts[b + 1] += starts[b];
+    }
+    let mut fill = starts.clone();
+    let mut out = vec![T::default(); starts[buckets] as usize];
+    for (b, value) in items {
+        out[fill[b] as usize] = value;
+        fill[b] += 1;
+    }
+    (starts, out)
 }
 
 /// The active voxels of one slab `[x0, x0 + SLAB_VOXELS)` with their triangle lists, and a
@@ -271,19 +277,8 @@ impl SlabLists {
                 pairs.push((row_of(idx) as u32, u64::from(idx.z) << 32 | u64::from(t)));
             });
         }
-        let mut row_starts = vec![0u32; nrows + 1];
-        for &(row, _) in &pairs {
-            row_starts[row as usize + 1] += 1;
-        }
-        for i in 0..nrows {
-            row_starts[i + 1] += row_starts[i];
-        }
-        let mut fill = row_starts.clone();
-        let mut sorted = vec![0u64; pairs.len()];
-        for &(row, zt) in &pairs {
-            sorted[fill[row as usize] as usize] = zt;
-            fill[row as usize] += 1;
-        }
+        let (row_starts, mut sorted) =
+            group_by_bucket(nrows, pairs.iter().map(|&(row, zt)| (row as usize, zt)));
         drop(pairs);
         let mut cells = Vec::new();
         let mut offsets = vec![0u32];
