@@ -223,3 +223,73 @@ fn overlapping_and_nested_bodies_decode_as_their_union() {
     let volume = decoded.mesh.signed_volume();
     assert!((volume / union_volume - 1.0).abs() < 0.03, "volume {volume} vs {union_volume}");
 }
+
+/// A tube of radius `r` along the figure-eight curve `(sin t, sin t cos t, 0)`, turned by
+/// `rotation`: one closed, outward part that passes through itself where the curve crosses
+/// (at the origin, at right angles), so that each branch's wall inside the other is inner
+/// surface.
+fn figure_eight_tube(r: f32, along: u32, around: u32, rotation: Quat) -> TriMesh {
+    let mut positions = Vec::new();
+    for i in 0..along {
+        let t = std::f32::consts::TAU * i as f32 / along as f32;
+        let c = Vec3::new(t.sin(), t.sin() * t.cos(), 0.0);
+        let tangent = Vec3::new(t.cos(), (2.0 * t).cos(), 0.0).normalize();
+        let normal = Vec3::Z.cross(tangent);
+        for j in 0..around {
+            let v = std::f32::consts::TAU * j as f32 / around as f32;
+            positions.push(rotation * (c + r * (v.cos() * normal + v.sin() * Vec3::Z)));
+        }
+    }
+    let at = |i: u32, j: u32| (i % along) * around + j % around;
+    let mut triangles = Vec::new();
+    for i in 0..along {
+        for j in 0..around {
+            let [a, b, c, d] = [at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1)];
+            triangles.push([a, b, c]);
+            triangles.push([a, c, d]);
+        }
+    }
+    let mut mesh = TriMesh { positions, triangles };
+    if mesh.signed_volume() < 0.0 {
+        mesh.triangles.iter_mut().for_each(|t| t.swap(1, 2));
+    }
+    mesh
+}
+
+#[test]
+fn a_part_crossing_itself_decodes_as_its_union() {
+    let r = 0.12f32;
+    let rotation = Quat::from_axis_angle(Vec3::new(1.0, 2.0, 0.5).normalize(), 0.4);
+    let mesh = figure_eight_tube(r, 400, 48, rotation);
+    let topology = mesh.topology();
+    assert_eq!(open_edges(&topology), (0, 0, 0), "the tube is closed");
+    assert_eq!(topology.components, 1, "one part");
+    // The tube's volume counts the crossing's Steinmetz solid (16 r³ / 3) twice.
+    let length: f64 = (0..100_000)
+        .map(|k| {
+            let t = std::f64::consts::TAU * (k as f64 + 0.5) / 100_000.0;
+            (t.cos().powi(2) + (2.0 * t).cos().powi(2)).sqrt() * std::f64::consts::TAU / 100_000.0
+        })
+        .sum();
+    let r = f64::from(r);
+    let scale = Normalization::fit(&mesh, EncodeOptions::default().margin).expect("fit").scale;
+    let union_volume =
+        (std::f64::consts::PI * r * r * length - 16.0 * r.powi(3) / 3.0) * scale.powi(3);
+    for name in ["pivot-128", "pivot-256", "pyramid-512"] {
+        let preset: Preset = name.parse().expect("preset");
+        let opts = EncodeOptions { preset, ..EncodeOptions::default() };
+        let encoded = encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode");
+        let dopts = DecodeOptions { normalized: true, ..DecodeOptions::default() };
+        let decoded = decode_with(&encoded.tokens, &dopts, &mut Stages::default()).expect("decode");
+        let topology = decoded.mesh.topology();
+        let volume = decoded.mesh.signed_volume();
+        println!(
+            "{name}: dropped {}, flipped {}, {topology:?}, volume {volume:.5} vs {union_volume:.5}",
+            encoded.pivot_stats.internal_dropped, encoded.pivot_stats.signs_flipped
+        );
+        assert_eq!(open_edges(&topology), (0, 0, 0));
+        // Two loops joined where they cross: one surface of genus 2, no inner walls.
+        assert_eq!((topology.components, topology.euler), (1, -2), "{name}: {topology:?}");
+        assert!((volume / union_volume - 1.0).abs() < 0.02, "{name}: volume {volume}");
+    }
+}

@@ -15,18 +15,30 @@
 //! Only parts whose bounding boxes overlap can hold internal surface, so the test runs only on
 //! tokens whose closest point lies in the overlap of its part's box with another's: a mesh of
 //! one part, or of parts apart, is untouched (same tokens as without this step). Parts are
-//! the vertex-connected components. A single part that crosses through itself is not
-//! detected this way.
+//! the vertex-connected components.
+//!
+//! A single part that crosses through itself (a tube through its own body) has inner walls
+//! too, which no box test finds: surface with the inside on both sides, bounded by the curves
+//! where the mesh crosses itself. On one side of such a wall the pseudonormal calls inside
+//! centres outside, and the sign repair flips them by the winding number; [`InnerWalls`]
+//! floods the walls from the triangles of those voxels' closest points, and the tokens on
+//! them are tested like those of overlapping parts ([`inside_on_both_sides`], then
+//! [`corners_inside`]). A mesh whose signs all stood is untouched. A wall that no flipped sign
+//! borders stays: a singular self-contact (a spindle torus, whose sheets all meet at two
+//! points) calls no pair of planes into question.
 //!
 //! Cost: components and boxes `O(T + V)`, a sweep over the parts' boxes, a winding-number tree
 //! per part that overlaps another (`O(T log T)` in all); then per token on such a part, the
 //! winding numbers of the parts whose boxes hold its closest point (mostly far from their
-//! surfaces: `O(log T)` each), and for the tokens inside them, 8 of the whole mesh.
+//! surfaces: `O(log T)` each), and for the tokens inside them, 8 of the whole mesh. Where signs
+//! flipped: the edges (`O(T log T)`), 2 winding numbers per triangle the flood reaches, and 2
+//! per token on those triangles, 8 more for those on a wall.
 
 use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::decode::cube::CORNER_OFFSETS;
+use crate::encode::sign::Pseudonormals;
 use crate::geom::mesh::{TriMesh, UnionFind};
 use crate::geom::winding::WindingTree;
 
@@ -154,10 +166,126 @@ impl Overlaps {
     ) -> bool {
         let a = self.part[triangle as usize] as usize;
         let others = self.neighbours[a].iter().copied();
-        self.winding_of(others, point) >= 0.5 + CLEAR_MARGIN
-            && CORNER_OFFSETS.iter().all(|o| {
-                tree.winding_number(lo + h * Vec3::from(o.map(f32::from))) >= 0.5 + CLEAR_MARGIN
-            })
+        self.winding_of(others, point) >= 0.5 + CLEAR_MARGIN && corners_inside(tree, lo, h)
+    }
+}
+
+/// Whether the whole mesh (`tree`) is clearly inside a short step off the surface at `point`
+/// (pseudonormal `normal`) on either side: `point` is on an inner wall of a part that crosses
+/// through itself. Dropping its token is safe where [`corners_inside`] also holds (the
+/// argument of [`Overlaps::is_internal`]).
+///
+/// The step is a tenth of a voxel `h`: far enough from the surface for its own triangles to
+/// count fully, near enough that another sheet rarely lies in between, and where one does, a
+/// side reads outside and the token stays.
+fn inside_on_both_sides(tree: &WindingTree, point: Vec3, normal: Vec3, h: f32) -> bool {
+    let step = 0.1 * h * normal;
+    normal != Vec3::ZERO
+        && [point + step, point - step]
+            .iter()
+            .all(|&q| tree.winding_number(q) >= 0.5 + CLEAR_MARGIN)
+}
+
+/// Whether every corner of the voxel `[lo, lo + h]³` is clearly inside the mesh of `tree`.
+fn corners_inside(tree: &WindingTree, lo: Vec3, h: f32) -> bool {
+    CORNER_OFFSETS
+        .iter()
+        .all(|o| tree.winding_number(lo + h * Vec3::from(o.map(f32::from))) >= 0.5 + CLEAR_MARGIN)
+}
+
+/// The triangles where a mesh that crosses itself may have inner walls: the seed triangles
+/// (the closest triangles of voxels whose signs flipped, near a wall or on one, which a
+/// crossing curve may cut into pieces of either kind), and the triangles reached from them
+/// across edges through triangles that have the mesh's inside on both sides.
+pub struct InnerWalls {
+    /// Per triangle, whether tokens on it are to be tested.
+    marked: Vec<bool>,
+}
+
+/// How far off a triangle's centroid, along its normal, [`InnerWalls::find`] reads the
+/// winding number, in normalized units (the mesh spans about 1): clear of the triangle's own
+/// rounding, closer than other sheets but near where the mesh crosses.
+const WALL_STEP: f32 = 1e-4;
+
+impl InnerWalls {
+    /// The inner-wall triangles of `mesh`, flooded from `seeds` (ascending), with the whole
+    /// mesh's winding numbers `tree` and face normals from `normals`.
+    pub fn find(
+        mesh: &TriMesh,
+        tree: &WindingTree,
+        normals: &Pseudonormals,
+        seeds: &[u32],
+    ) -> InnerWalls {
+        let n = mesh.triangles.len();
+        let mut pairs: Vec<(u32, u32)> = Vec::new();
+        mesh.for_each_edge(|edge| {
+            for a in edge {
+                for b in edge {
+                    if a.triangle != b.triangle {
+                        pairs.push((a.triangle, b.triangle));
+                    }
+                }
+            }
+        });
+        pairs.sort_unstable();
+        pairs.dedup();
+        let mut start = vec![0usize; n + 1];
+        for &(a, _) in &pairs {
+            start[a as usize + 1] += 1;
+        }
+        for t in 0..n {
+            start[t + 1] += start[t];
+        }
+        let neighbours =
+            |t: u32| pairs[start[t as usize]..start[t as usize + 1]].iter().map(|p| p.1);
+        let mut marked = vec![false; n];
+        for &t in seeds {
+            marked[t as usize] = true;
+        }
+        let mut frontier: Vec<u32> = seeds.iter().flat_map(|&t| neighbours(t)).collect();
+        let mut seen = marked.clone();
+        while !frontier.is_empty() {
+            frontier.sort_unstable();
+            frontier.dedup();
+            frontier.retain(|&t| !std::mem::replace(&mut seen[t as usize], true));
+            let walls: Vec<u32> = frontier
+                .par_iter()
+                .copied()
+                .filter(|&t| {
+                    let [a, b, c] = mesh.corners(t as usize);
+                    let centroid = (a + b + c) / 3.0;
+                    let step = WALL_STEP * normals.face_normal(t);
+                    step != Vec3::ZERO
+                        && [centroid + step, centroid - step]
+                            .iter()
+                            .all(|&q| tree.winding_number(q) >= 0.5 + CLEAR_MARGIN)
+                })
+                .collect();
+            frontier.clear();
+            for t in walls {
+                marked[t as usize] = true;
+                frontier.extend(neighbours(t));
+            }
+        }
+        InnerWalls { marked }
+    }
+
+    /// Whether the token of the voxel `[lo, lo + h]³`, whose closest point `point` lies on
+    /// triangle `triangle` where the pseudonormal is `normal`, is on an inner wall:
+    /// `triangle` is marked, the mesh is inside on both sides of `point`, and the voxel is
+    /// inside at every corner.
+    pub fn holds(
+        &self,
+        tree: &WindingTree,
+        triangle: u32,
+        point: Vec3,
+        normal: Vec3,
+        lo: Vec3,
+        h: f32,
+    ) -> bool {
+        self.marked[triangle as usize]
+            && inside_on_both_sides(tree, point, normal, h)
+            && corners_inside(tree, lo, h)
     }
 }
 

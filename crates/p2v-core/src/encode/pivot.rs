@@ -23,7 +23,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use smallvec::SmallVec;
 
-use crate::encode::overlap::Overlaps;
+use crate::encode::overlap::{InnerWalls, Overlaps};
 use crate::encode::sign::Pseudonormals;
 use crate::error::{Error, Result};
 use crate::format::PivotRecord;
@@ -103,8 +103,8 @@ pub struct PivotStats {
     pub signs_checked: usize,
     /// Of those, signs the winding number flipped (the pseudonormal was wrong).
     pub signs_flipped: usize,
-    /// Tokens dropped because their surface lies inside another part of the mesh, or has no
-    /// volume on either side ([`crate::encode::overlap`]).
+    /// Tokens dropped because their surface lies inside another part of the mesh, or on an
+    /// inner wall of a part that crosses itself ([`crate::encode::overlap`]).
     pub internal_dropped: usize,
 }
 
@@ -308,8 +308,10 @@ pub(crate) fn compute_pivots_with(
     let mut moved: Vec<u8> = tokens.iter().map(|r| r.2).collect();
     // Freed before the sign repair, which may build the winding tree: the peak of the encode.
     drop(tokens);
+    let mut internal = internal;
     if winding.is_none() {
-        repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
+        let flipped = repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
+        mark_inner_walls(queries, active, normals, &flipped, &mut internal);
     }
     // Dropped after the sign repair, which reads the planes of every active voxel.
     pivots.stats.internal_dropped = internal.iter().filter(|&&i| i).count();
@@ -524,7 +526,8 @@ const SIGN_DISAGREEMENT: f64 = 0.5;
 /// breaks the decoded surface around it. Face-neighbouring voxels whose planes contradict
 /// each other's signs are checked against the generalized winding number ([`WindingTree`]);
 /// every voxel whose sign flips has its 26 neighbours checked too, until nothing flips. The
-/// tree is only built when some pair disagrees. Counts go to [`PivotStats`].
+/// tree is only built when some pair disagrees. Counts go to [`PivotStats`]; returns the
+/// voxels whose signs flipped.
 fn repair_signs(
     queries: &MeshQueries<'_>,
     active: &ActiveHits,
@@ -532,7 +535,7 @@ fn repair_signs(
     opts: &PivotOptions,
     pivots: &mut Pivots,
     moved: &mut [u8],
-) {
+) -> Vec<u32> {
     let grid = active.grid;
     let h = grid.h();
     let res = grid.res() as i32;
@@ -566,8 +569,9 @@ fn repair_signs(
         })
         .flatten()
         .collect();
+    let mut flipped = Vec::new();
     if suspects.is_empty() {
-        return;
+        return flipped;
     }
     let tree = queries.winding();
     let mut checked = vec![false; active.len()];
@@ -592,6 +596,7 @@ fn repair_signs(
         pivots.stats.signs_flipped += flips.len();
         let mut next = Vec::new();
         for &(v, (p, s, m)) in &flips {
+            flipped.push(v);
             let v = v as usize;
             pivots.points[v] = p;
             pivots.signs[v] = s;
@@ -612,6 +617,49 @@ fn repair_signs(
             }
         }
         suspects = next;
+    }
+    flipped
+}
+
+/// Marks the tokens on the inner walls of a mesh that crosses itself ([`InnerWalls`]). On one
+/// side of such a wall the pseudonormal calls inside centres outside, and the sign repair
+/// flips them (`flipped`); the walls are flooded from the triangles of those voxels' closest
+/// points, and every token on them is tested. A mesh whose signs all stood is untouched.
+///
+/// Cost: nothing without flips; else the flood, and a pass over the tokens.
+fn mark_inner_walls(
+    queries: &MeshQueries<'_>,
+    active: &ActiveHits,
+    normals: &Pseudonormals,
+    flipped: &[u32],
+    internal: &mut [bool],
+) {
+    if flipped.is_empty() {
+        return;
+    }
+    let mut seeds: Vec<u32> = flipped
+        .iter()
+        .map(|&v| active.hits[v as usize].triangle)
+        .filter(|&t| t != u32::MAX)
+        .collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    let tree = queries.winding();
+    let walls = InnerWalls::find(queries.mesh, tree, normals, &seeds);
+    let grid = active.grid;
+    let h = grid.h() as f32;
+    let on_walls: Vec<usize> = (0..active.len())
+        .into_par_iter()
+        .filter(|&v| {
+            let hit = &active.hits[v];
+            let lo = grid.vertex_pos(unpack(active.keys[v])).as_vec3();
+            !internal[v]
+                && hit.triangle != u32::MAX
+                && walls.holds(tree, hit.triangle, hit.point, normals.normal(hit), lo, h)
+        })
+        .collect();
+    for v in on_walls {
+        internal[v] = true;
     }
 }
 
