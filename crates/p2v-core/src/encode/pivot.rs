@@ -652,10 +652,10 @@ fn mark_inner_walls(
         .into_par_iter()
         .filter(|&v| {
             let hit = &active.hits[v];
-            let lo = grid.vertex_pos(unpack(active.keys[v])).as_vec3();
-            !internal[v]
-                && hit.triangle != u32::MAX
-                && walls.holds(tree, hit.triangle, hit.point, normals.normal(hit), lo, h)
+            !internal[v] && hit.triangle != u32::MAX && {
+                let lo = grid.vertex_pos(unpack(active.keys[v])).as_vec3();
+                walls.holds(tree, hit.triangle, hit.point, normals.normal(hit), lo, h)
+            }
         })
         .collect();
     for v in on_walls {
