@@ -170,17 +170,16 @@ impl Overlaps {
     }
 }
 
-/// Whether the whole mesh (`tree`) is clearly inside a short step off the surface at `point`
-/// (pseudonormal `normal`) on either side: `point` is on an inner wall of a part that crosses
-/// through itself. Dropping its token is safe where [`corners_inside`] also holds (the
-/// argument of [`Overlaps::is_internal`]).
+/// Whether the whole mesh (`tree`) is clearly inside at `point ± step`, a short step off the
+/// surface along its normal on either side: `point` is on an inner wall of a part that crosses
+/// through itself. Dropping a token there is safe where [`corners_inside`] also holds (the
+/// argument of [`Overlaps::is_internal`]). A zero step (no normal) is never inside.
 ///
-/// The step is a tenth of a voxel `h`: far enough from the surface for its own triangles to
-/// count fully, near enough that another sheet rarely lies in between, and where one does, a
-/// side reads outside and the token stays.
-fn inside_on_both_sides(tree: &WindingTree, point: Vec3, normal: Vec3, h: f32) -> bool {
-    let step = 0.1 * h * normal;
-    normal != Vec3::ZERO
+/// The step must be far enough from the surface for its own triangles to count fully, and
+/// near enough that another sheet rarely lies in between; where one does, a side reads
+/// outside and the surface counts as outer.
+fn inside_on_both_sides(tree: &WindingTree, point: Vec3, step: Vec3) -> bool {
+    step != Vec3::ZERO
         && [point + step, point - step]
             .iter()
             .all(|&q| tree.winding_number(q) >= 0.5 + CLEAR_MARGIN)
@@ -216,7 +215,6 @@ impl InnerWalls {
         normals: &Pseudonormals,
         seeds: &[u32],
     ) -> InnerWalls {
-        let n = mesh.triangles.len();
         let mut pairs: Vec<(u32, u32)> = Vec::new();
         mesh.for_each_edge(|edge| {
             for a in edge {
@@ -229,16 +227,11 @@ impl InnerWalls {
         });
         pairs.sort_unstable();
         pairs.dedup();
-        let mut start = vec![0usize; n + 1];
-        for &(a, _) in &pairs {
-            start[a as usize + 1] += 1;
-        }
-        for t in 0..n {
-            start[t + 1] += start[t];
-        }
-        let neighbours =
-            |t: u32| pairs[start[t as usize]..start[t as usize + 1]].iter().map(|p| p.1);
-        let mut marked = vec![false; n];
+        let neighbours = |t: u32| {
+            let first = pairs.partition_point(|p| p.0 < t);
+            pairs[first..].iter().take_while(move |p| p.0 == t).map(|p| p.1)
+        };
+        let mut marked = vec![false; mesh.triangles.len()];
         for &t in seeds {
             marked[t as usize] = true;
         }
@@ -253,12 +246,8 @@ impl InnerWalls {
                 .copied()
                 .filter(|&t| {
                     let [a, b, c] = mesh.corners(t as usize);
-                    let centroid = (a + b + c) / 3.0;
                     let step = WALL_STEP * normals.face_normal(t);
-                    step != Vec3::ZERO
-                        && [centroid + step, centroid - step]
-                            .iter()
-                            .all(|&q| tree.winding_number(q) >= 0.5 + CLEAR_MARGIN)
+                    inside_on_both_sides(tree, (a + b + c) / 3.0, step)
                 })
                 .collect();
             frontier.clear();
@@ -283,8 +272,9 @@ impl InnerWalls {
         lo: Vec3,
         h: f32,
     ) -> bool {
+        // A tenth of a voxel: see [`inside_on_both_sides`].
         self.marked[triangle as usize]
-            && inside_on_both_sides(tree, point, normal, h)
+            && inside_on_both_sides(tree, point, 0.1 * h * normal)
             && corners_inside(tree, lo, h)
     }
 }

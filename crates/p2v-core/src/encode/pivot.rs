@@ -268,7 +268,7 @@ pub(crate) fn compute_pivots_with(
     // meshes: cycloidal's decode lost 99 % of its triangles, p2s 3.2e-3 → 42e-3).
     let overlaps = if winding.is_none() { queries.overlaps() } else { None };
     let h = grid.h() as f32;
-    let (tokens, internal): (Vec<(Vec3, i8, u8)>, Vec<bool>) = (0..active.len())
+    let (tokens, mut internal): (Vec<(Vec3, i8, u8)>, Vec<bool>) = (0..active.len())
         .into_par_iter()
         .map(|v| {
             let hit = active.hits[v];
@@ -308,7 +308,6 @@ pub(crate) fn compute_pivots_with(
     let mut moved: Vec<u8> = tokens.iter().map(|r| r.2).collect();
     // Freed before the sign repair, which may build the winding tree: the peak of the encode.
     drop(tokens);
-    let mut internal = internal;
     if winding.is_none() {
         let flipped = repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
         mark_inner_walls(queries, active, normals, &flipped, &mut internal);
