@@ -375,52 +375,75 @@ impl TriMesh {
 /// first (lowest-index) vertex of `firsts` within `eps` of it that is not itself welded to an
 /// earlier one, or itself. Entries of other vertices are left as their own index.
 ///
-/// Grid hashing made deterministic: the vertices are sorted by their cell of side `eps`, each
-/// finds its candidates in the 27 cells around it by a binary search per row of them (in parallel), and the
-/// choice runs in index order, so the result depends on neither the thread count nor any hash
-/// order. Welding to a cluster's first vertex, never through a chain of welds, keeps every
-/// vertex within `eps` of where it was. Cost `O(V log V)`.
-fn weld_near(positions: &[Vec3], mut firsts: Vec<u32>, lo: Vec3, eps: f64) -> Vec<u32> {
+/// Grid hashing made deterministic: the vertices are sorted by their cell of side
+/// [`WELD_CELL_SIDE`]` · eps`, each finds its candidates in the cells that its ball of radius
+/// `eps` reaches (in parallel), and the choice runs in index order, so the result depends on
+/// neither the thread count nor any hash order. Welding to a cluster's first vertex, never
+/// through a chain of welds, keeps every vertex within `eps` of where it was. Cost
+/// `O(V log V)`.
+fn weld_near(positions: &[Vec3], firsts: Vec<u32>, lo: Vec3, eps: f64) -> Vec<u32> {
+    let side = WELD_CELL_SIDE * eps;
     // Cells count from the corner `lo`, so that a part far from the origin keeps small cell
     // numbers; unused vertices far outside saturate, and the distance test still decides.
-    let cell =
-        |p: Vec3| ((p.as_dvec3() - lo.as_dvec3()) / eps).floor().to_array().map(|c| c as i64);
+    let cell = |d: DVec3| (d / side).floor().to_array().map(|c| c as i64);
+    let offset = |i: u32| positions[i as usize].as_dvec3() - lo.as_dvec3();
     let mut by_cell: Vec<([i64; 3], u32)> =
-        firsts.par_iter().map(|&i| (cell(positions[i as usize]), i)).collect();
+        firsts.par_iter().map(|&i| (cell(offset(i)), i)).collect();
     by_cell.par_sort_unstable();
-    firsts.par_sort_unstable();
-    let candidates: Vec<Vec<u32>> = firsts
+    let mut runs = Vec::new();
+    let mut start = 0;
+    for run in by_cell.chunk_by(|a, b| a.0 == b.0) {
+        runs.push(start..start + run.len());
+        start += run.len();
+    }
+    // The ball's cells, widened past `f64` rounding: the distance test decides.
+    let reach = DVec3::splat(eps * (1.0 + 1e-6));
+    let mut near: Vec<(u32, Vec<u32>)> = runs
         .par_iter()
-        .map(|&i| {
-            let p = positions[i as usize].as_dvec3();
-            let c = cell(positions[i as usize]);
-            let mut found = Vec::new();
-            // The cells `(x, y, z - 1..=z + 1)` of a row are consecutive in `by_cell`: one
-            // search per row of the 3×3 around the cell.
-            for d in 0..9 {
-                let step = [d % 3 - 1, d / 3 - 1];
-                let row = [0, 1].map(|a| c[a].saturating_add(step[a]));
-                let first = [row[0], row[1], c[2].saturating_sub(1)];
-                let last = [row[0], row[1], c[2].saturating_add(1)];
-                let start = by_cell.partition_point(|e| e.0 < first);
-                for &(_, j) in by_cell[start..].iter().take_while(|e| e.0 <= last) {
-                    if j < i && positions[j as usize].as_dvec3().distance(p) <= eps {
-                        found.push(j);
+        .flat_map_iter(|run| {
+            let own = &by_cell[run.clone()];
+            let by_cell = &by_cell;
+            own.iter().filter_map(move |&(c, i)| {
+                let p = positions[i as usize].as_dvec3();
+                let is_near = |&&(_, j): &&([i64; 3], u32)| {
+                    j < i && positions[j as usize].as_dvec3().distance(p) <= eps
+                };
+                let (first, last) = (cell(offset(i) - reach), cell(offset(i) + reach));
+                let mut found: Vec<u32> = if first == c && last == c {
+                    // Most vertices: the ball stays in the cell, a run of `by_cell`.
+                    own.iter().filter(is_near).map(|e| e.1).collect()
+                } else {
+                    // Cells `(x, y, first z..=last z)` are consecutive in `by_cell`: one
+                    // search per `(x, y)`.
+                    let mut found = Vec::new();
+                    for x in first[0]..=last[0] {
+                        for y in first[1]..=last[1] {
+                            let from = by_cell.partition_point(|e| e.0 < [x, y, first[2]]);
+                            let row = by_cell[from..].iter().take_while(|e| e.0 <= [x, y, last[2]]);
+                            found.extend(row.filter(is_near).map(|e| e.1));
+                        }
                     }
-                }
-            }
-            found.sort_unstable();
-            found
+                    found
+                };
+                found.sort_unstable();
+                (!found.is_empty()).then_some((i, found))
+            })
         })
         .collect();
+    near.sort_unstable_by_key(|e| e.0);
     let mut to: Vec<u32> = (0..positions.len() as u32).collect();
-    for (&i, near) in firsts.iter().zip(&candidates) {
-        if let Some(&j) = near.iter().find(|&&j| to[j as usize] == j) {
+    for (i, candidates) in near {
+        if let Some(&j) = candidates.iter().find(|&&j| to[j as usize] == j) {
             to[i as usize] = j;
         }
     }
     to
 }
+
+/// The side of [`weld_near`]'s cells in tolerances: wide enough that the ball around most
+/// vertices stays in their own cell (a share of about `(1 - 2 / side)³`, 82 % at 32), narrow
+/// enough that a cell holds few vertices.
+const WELD_CELL_SIDE: f64 = 32.0;
 
 /// Disjoint sets with path halving and union by index (deterministic roots).
 pub(crate) struct UnionFind(Vec<u32>);
@@ -588,10 +611,13 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
         let eps = 0.01;
-        let positions: Vec<Vec3> = (0..600)
+        let positions: Vec<Vec3> = (0..3000)
             .map(|_| {
-                // Clusters on a coarse lattice, jittered across cell borders.
-                let base = Vec3::new(0.0, 0.0, 0.0).map(|_| rng.random_range(0..6) as f32 * 0.013);
+                // Clusters on a coarse lattice, jittered across cell borders; along x the
+                // lattice spans several cells of the weld.
+                let mut base =
+                    Vec3::new(0.0, 0.0, 0.0).map(|_| rng.random_range(0..6) as f32 * 0.013);
+                base.x = rng.random_range(0..80) as f32 * 0.013;
                 base + Vec3::new(0.0, 0.0, 0.0).map(|_| rng.random_range(-0.006..0.006))
             })
             .collect();
