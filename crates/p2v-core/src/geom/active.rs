@@ -416,8 +416,8 @@ pub(crate) fn overlapping_voxels(
     mut emit: impl FnMut(UVec3),
 ) {
     let (first, last) = candidate_box(tri, res);
-    let [e0, e1, e2] = [tri[1] - tri[0], tri[2] - tri[1], tri[0] - tri[2]];
-    let normal = e0.cross(tri[2] - tri[0]);
+    let test = TriangleBox::new(tri);
+    let normal = test.edges[0].cross(tri[2] - tri[0]);
     let plane_radius = 0.5 * normal.abs().element_sum();
     for i in first.x.max(xs.start)..=last.x.min(xs.end.saturating_sub(1)) {
         for j in first.y..=last.y {
@@ -427,7 +427,7 @@ pub(crate) fn overlapping_voxels(
                 {
                     continue;
                 }
-                if triangle_box_overlap(tri.map(|v| v - center), [e0, e1, e2]) {
+                if test.overlaps(center) {
                     emit(UVec3::new(i, j, k));
                 }
             }
@@ -435,31 +435,120 @@ pub(crate) fn overlapping_voxels(
     }
 }
 
-/// Separating-axis test of a triangle (relative to the box centre) against the box of half
-/// size 1/2; the box-face and triangle-plane axes are tested by the caller. Closed: a
-/// separating axis must separate strictly.
-fn triangle_box_overlap(v: [DVec3; 3], edges: [DVec3; 3]) -> bool {
-    let (mn, mx) = (v[0].min(v[1]).min(v[2]), v[0].max(v[1]).max(v[2]));
-    if mn.cmpgt(DVec3::splat(0.5)).any() || mx.cmplt(DVec3::splat(-0.5)).any() {
-        return false;
+/// The separating-axis test of one triangle (grid units) against the unit voxels, with what
+/// depends on the triangle alone computed once; the triangle-plane axis is tested by the
+/// caller.
+///
+/// The axes `e × x`, `e × y`, `e × z` of an edge `e` have a zero component, and the products
+/// with it are left out. That changes no comparison: a product with zero adds a zero, which
+/// changes at most the sign of a zero, and a sign of zero decides no `<` or `>`, so the test is
+/// the general one (`tests::general_overlap`) bit for bit, at a third of its arithmetic.
+struct TriangleBox {
+    tri: [DVec3; 3],
+    edges: [DVec3; 3],
+    /// Per edge, the box's half width along `e × x`, `e × y` and `e × z`.
+    radii: [[f64; 3]; 3],
+}
+
+impl TriangleBox {
+    fn new(tri: [DVec3; 3]) -> TriangleBox {
+        let edges = [tri[1] - tri[0], tri[2] - tri[1], tri[0] - tri[2]];
+        let radii = edges.map(|e| {
+            let a = e.abs();
+            [0.5 * (a.z + a.y), 0.5 * (a.z + a.x), 0.5 * (a.y + a.x)]
+        });
+        TriangleBox { tri, edges, radii }
     }
-    for e in edges {
-        for axis in [DVec3::X, DVec3::Y, DVec3::Z] {
-            let a = e.cross(axis);
-            let p = [a.dot(v[0]), a.dot(v[1]), a.dot(v[2])];
+
+    /// Whether the closed voxel of centre `center` meets the triangle on every box-face and
+    /// edge axis. Closed: a separating axis must separate strictly.
+    #[inline]
+    fn overlaps(&self, center: DVec3) -> bool {
+        let v = self.tri.map(|p| p - center);
+        let (mn, mx) = (v[0].min(v[1]).min(v[2]), v[0].max(v[1]).max(v[2]));
+        if mn.cmpgt(DVec3::splat(0.5)).any() || mx.cmplt(DVec3::splat(-0.5)).any() {
+            return false;
+        }
+        let separates = |p: [f64; 3], rad: f64| {
             let (mn, mx) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
-            let rad = 0.5 * a.abs().element_sum();
-            if mn > rad || mx < -rad {
+            mn > rad || mx < -rad
+        };
+        for (e, r) in self.edges.iter().zip(&self.radii) {
+            if separates(v.map(|v| e.z * v.y - e.y * v.z), r[0])
+                || separates(v.map(|v| e.x * v.z - e.z * v.x), r[1])
+                || separates(v.map(|v| e.y * v.x - e.x * v.y), r[2])
+            {
                 return false;
             }
         }
+        true
     }
-    true
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The separating-axis test written out for any axis: the reference of
+    /// [`TriangleBox::overlaps`]. `v` is the triangle relative to the box centre.
+    fn general_overlap(v: [DVec3; 3], edges: [DVec3; 3]) -> bool {
+        let (mn, mx) = (v[0].min(v[1]).min(v[2]), v[0].max(v[1]).max(v[2]));
+        if mn.cmpgt(DVec3::splat(0.5)).any() || mx.cmplt(DVec3::splat(-0.5)).any() {
+            return false;
+        }
+        for e in edges {
+            for axis in [DVec3::X, DVec3::Y, DVec3::Z] {
+                let a = e.cross(axis);
+                let p = [a.dot(v[0]), a.dot(v[1]), a.dot(v[2])];
+                let (mn, mx) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
+                let rad = 0.5 * a.abs().element_sum();
+                if mn > rad || mx < -rad {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    /// The specialised test against the general one on triangles that touch voxels at their
+    /// faces, edges and corners, with edges along the axes and in the grid planes (where the
+    /// left-out products are exact zeros), near misses included.
+    #[test]
+    fn triangle_box_equals_the_general_test() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let (mut hits, mut misses) = (0, 0);
+        for n in 0..20_000 {
+            // Coordinates on a grid of quarters (exact ties) or anywhere.
+            let coord = |rng: &mut rand_pcg::Pcg64| {
+                if n % 2 == 0 {
+                    f64::from(rng.random_range(0..17)) * 0.25
+                } else {
+                    rng.random_range(0.0..4.0)
+                }
+            };
+            let mut tri = [DVec3::ZERO; 3]
+                .map(|_| DVec3::new(coord(&mut rng), coord(&mut rng), coord(&mut rng)));
+            if n % 3 == 0 {
+                // An edge along an axis and the triangle in a grid plane.
+                tri[1] = tri[0] + DVec3::X * coord(&mut rng);
+                tri[2].z = tri[0].z;
+            }
+            let test = TriangleBox::new(tri);
+            let e = [tri[1] - tri[0], tri[2] - tri[1], tri[0] - tri[2]];
+            for i in 0..4 {
+                for j in 0..4 {
+                    for k in 0..4 {
+                        let c = DVec3::new(f64::from(i), f64::from(j), f64::from(k)) + 0.5;
+                        let want = general_overlap(tri.map(|p| p - c), e);
+                        assert_eq!(test.overlaps(c), want, "{tri:?} at {c}");
+                        if want { hits += 1 } else { misses += 1 }
+                    }
+                }
+            }
+        }
+        assert!(hits > 100_000 && misses > 100_000, "{hits} hits, {misses} misses");
+    }
 
     /// Brute force: every voxel of the bounding grid against the SAT with all 13 axes.
     fn brute(tri: [DVec3; 3], res: u32) -> Vec<UVec3> {
@@ -472,7 +561,7 @@ mod tests {
                     let n = (tri[1] - tri[0]).cross(tri[2] - tri[0]);
                     let plane_ok = n.dot(v[0]).abs() <= 0.5 * n.abs().element_sum();
                     let e = [tri[1] - tri[0], tri[2] - tri[1], tri[0] - tri[2]];
-                    if plane_ok && triangle_box_overlap(v, e) {
+                    if plane_ok && general_overlap(v, e) {
                         out.push(UVec3::new(i, j, k));
                     }
                 }
