@@ -19,7 +19,8 @@ use std::time::Duration;
 
 use glam::{DVec3, Vec3, Vec3A};
 use obvhs::BvhBuildParams;
-use obvhs::bvh2::builder::build_bvh2_from_tris;
+use obvhs::aabb::Aabb;
+use obvhs::bvh2::builder::build_bvh2;
 use obvhs::triangle::Triangle;
 use rayon::prelude::*;
 
@@ -31,9 +32,11 @@ const BETA: f64 = 2.0;
 
 /// A mesh prepared for fast winding-number queries.
 pub struct WindingTree {
-    corners: Vec<[DVec3; 3]>,
+    /// The triangles' corners in the tree's order: leaf `node` holds
+    /// `corners[node.first..node.first + node.count]`. Kept in `f32`, as in the mesh, and
+    /// widened per use: the same values at half the memory of `f64`.
+    corners: Vec<[Vec3; 3]>,
     nodes: Vec<Node>,
-    prims: Vec<u32>,
 }
 
 #[derive(Clone, Copy)]
@@ -44,27 +47,34 @@ struct Node {
     center: DVec3,
     /// Largest distance from `center` to a corner of the node's triangles.
     radius: f64,
-    /// Children `first, first + 1` when `count == 0`; else triangles `prims[first..first + count]`.
+    /// Children `first, first + 1` when `count == 0`; else triangles `first..first + count` of
+    /// the tree's order.
     first: u32,
     count: u32,
 }
 
 impl WindingTree {
     /// Builds the tree for `mesh` (any frame; queries in the same frame).
+    ///
+    /// The BVH's build input is freed before the dipole data is made: the build is the encode's
+    /// peak of memory when signs need repair.
     pub fn build(mesh: &TriMesh) -> WindingTree {
-        let corners: Vec<[DVec3; 3]> =
-            (0..mesh.triangles.len()).map(|t| mesh.corners(t).map(Vec3::as_dvec3)).collect();
-        let tris: Vec<Triangle> = corners
-            .iter()
-            .map(|c| {
-                let v = c.map(|p| Vec3A::from(p.as_vec3()));
-                Triangle { v0: v[0], v1: v[1], v2: v[2] }
-            })
-            .collect();
-        let mut params = BvhBuildParams::fast_build();
-        params.max_prims_per_leaf = 8;
-        params.pre_split = false;
-        let bvh = build_bvh2_from_tris(&tris, params, &mut Duration::default());
+        // The builder reads the triangles' boxes only (without pre-splits), so it is given
+        // the boxes: the same tree as from the triangles, with two thirds of the input.
+        let bvh = {
+            let boxes: Vec<Aabb> = (0..mesh.triangles.len())
+                .map(|t| {
+                    let v = mesh.corners(t).map(Vec3A::from);
+                    Triangle { v0: v[0], v1: v[1], v2: v[2] }.aabb()
+                })
+                .collect();
+            let mut params = BvhBuildParams::fast_build();
+            params.max_prims_per_leaf = 8;
+            params.pre_split = false;
+            build_bvh2(&boxes, params, &mut Duration::default())
+        };
+        let corners: Vec<[Vec3; 3]> =
+            bvh.primitive_indices.iter().map(|&t| mesh.corners(t as usize)).collect();
         let mut nodes: Vec<Node> = bvh
             .nodes
             .iter()
@@ -76,16 +86,16 @@ impl WindingTree {
                 count: n.prim_count,
             })
             .collect();
-        let prims = bvh.primitive_indices.clone();
         let boxes: Vec<(DVec3, DVec3)> = bvh
             .nodes
             .iter()
             .map(|n| (Vec3::from(n.aabb.min).as_dvec3(), Vec3::from(n.aabb.max).as_dvec3()))
             .collect();
+        drop(bvh);
         if !nodes.is_empty() {
-            fill(&mut nodes, &prims, &corners, &boxes, 0);
+            fill(&mut nodes, &corners, &boxes, 0);
         }
-        WindingTree { corners, nodes, prims }
+        WindingTree { corners, nodes }
     }
 
     /// The winding number at `q`.
@@ -109,8 +119,8 @@ impl WindingTree {
                 stack.push(node.first);
                 continue;
             }
-            for &t in &self.prims[node.first as usize..(node.first + node.count) as usize] {
-                sum += 2.0 * solid_angle(self.corners[t as usize], q);
+            for t in &self.corners[node.first as usize..(node.first + node.count) as usize] {
+                sum += 2.0 * solid_angle(t.map(Vec3::as_dvec3), q);
             }
         }
         sum / (4.0 * PI)
@@ -142,20 +152,19 @@ fn solid_angle(t: [DVec3; 3], q: DVec3) -> f64 {
 /// every corner of its triangles.
 fn fill(
     nodes: &mut [Node],
-    prims: &[u32],
-    corners: &[[DVec3; 3]],
+    corners: &[[Vec3; 3]],
     boxes: &[(DVec3, DVec3)],
     i: usize,
 ) -> (DVec3, DVec3, f64) {
     let node = nodes[i];
     let (normal_sum, weighted, area) = if node.count == 0 {
-        let l = fill(nodes, prims, corners, boxes, node.first as usize);
-        let r = fill(nodes, prims, corners, boxes, node.first as usize + 1);
+        let l = fill(nodes, corners, boxes, node.first as usize);
+        let r = fill(nodes, corners, boxes, node.first as usize + 1);
         (l.0 + r.0, l.1 + r.1, l.2 + r.2)
     } else {
         let mut acc = (DVec3::ZERO, DVec3::ZERO, 0.0);
-        for &t in &prims[node.first as usize..(node.first + node.count) as usize] {
-            let [p0, p1, p2] = corners[t as usize];
+        for t in &corners[node.first as usize..(node.first + node.count) as usize] {
+            let [p0, p1, p2] = t.map(Vec3::as_dvec3);
             let cross = (p1 - p0).cross(p2 - p0);
             let area = 0.5 * cross.length();
             acc.0 += 0.5 * cross;
