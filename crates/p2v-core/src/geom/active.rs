@@ -357,23 +357,20 @@ fn closest_near<'a>(
     let c = grid.cell_center(idx).as_vec3();
     let mut best =
         Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
-    // A triangle across several of the voxels is in several lists; a second look at it could
-    // not change `best`, so it is skipped.
-    let mut seen: SmallVec<[u32; 32]> = SmallVec::new();
-    let mut consider = |list: &[u32], best: &mut Hit| {
-        for &t in list {
-            if seen.contains(&t) {
-                continue;
-            }
-            seen.push(t);
-            let (p, feature) = tris.closest(t, c);
-            let d = (p - c).length_squared();
-            if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
-                *best = Hit { point: p, triangle: t, feature, dist_sq: d };
-            }
+    let consider = |t: u32, best: &mut Hit| {
+        let (p, feature) = tris.closest(t, c);
+        let d = (p - c).length_squared();
+        if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
+            *best = Hit { point: p, triangle: t, feature, dist_sq: d };
         }
     };
-    consider(own, &mut best);
+    // The own list holds each triangle once.
+    for &t in own {
+        consider(t, &mut best);
+    }
+    // A triangle across several of the voxels is in several lists; a second look at it could
+    // not change `best`, so it is skipped. Most voxels read no neighbour, and skip nothing.
+    let mut seen: SmallVec<[u32; 32]> = SmallVec::new();
     // Neighbours nearest first: once one's box is farther than the best distance so far, so
     // are all after it. The squared distance from the centre to a neighbour's closed box is
     // h²/4 per axis the neighbour is offset along.
@@ -388,7 +385,15 @@ fn closest_near<'a>(
             continue;
         }
         if let Some(list) = list_of(n.as_uvec3()) {
-            consider(list, &mut best);
+            if seen.is_empty() {
+                seen.extend_from_slice(own);
+            }
+            for &t in list {
+                if !seen.contains(&t) {
+                    seen.push(t);
+                    consider(t, &mut best);
+                }
+            }
         }
     }
     best
@@ -417,17 +422,14 @@ pub(crate) fn overlapping_voxels(
 ) {
     let (first, last) = candidate_box(tri, res);
     let test = TriangleBox::new(tri);
-    let normal = test.edges[0].cross(tri[2] - tri[0]);
-    let plane_radius = 0.5 * normal.abs().element_sum();
     for i in first.x.max(xs.start)..=last.x.min(xs.end.saturating_sub(1)) {
         for j in first.y..=last.y {
+            let Some(row) = test.row(f64::from(i) + 0.5, f64::from(j) + 0.5) else {
+                continue;
+            };
             for k in first.z..=last.z {
-                let center = DVec3::new(f64::from(i), f64::from(j), f64::from(k)) + 0.5;
-                if !keep(UVec3::new(i, j, k)) || (normal.dot(center - tri[0])).abs() > plane_radius
-                {
-                    continue;
-                }
-                if test.overlaps(center) {
+                let cz = f64::from(k) + 0.5;
+                if keep(UVec3::new(i, j, k)) && row.overlaps(cz) {
                     emit(UVec3::new(i, j, k));
                 }
             }
@@ -436,18 +438,24 @@ pub(crate) fn overlapping_voxels(
 }
 
 /// The separating-axis test of one triangle (grid units) against the unit voxels, with what
-/// depends on the triangle alone computed once; the triangle-plane axis is tested by the
-/// caller.
+/// depends on the triangle alone computed once, and then what depends on a row of voxels
+/// `(i, j, ·)` alone once per row ([`RowTest`]).
 ///
 /// The axes `e × x`, `e × y`, `e × z` of an edge `e` have a zero component, and the products
 /// with it are left out. That changes no comparison: a product with zero adds a zero, which
-/// changes at most the sign of a zero, and a sign of zero decides no `<` or `>`, so the test is
-/// the general one (`tests::general_overlap`) bit for bit, at a third of its arithmetic.
+/// changes at most the sign of a zero, and a sign of zero decides no `<` or `>`. The products
+/// that are the same along a row are made once for it, and the tests that read only them
+/// (the box's `x` and `y` faces, the axes `e × z`) decide the whole row; the others are the
+/// same operations on the same values. So the test is the general one
+/// (`tests::general_overlap`) bit for bit, at a fraction of its arithmetic.
 struct TriangleBox {
     tri: [DVec3; 3],
     edges: [DVec3; 3],
     /// Per edge, the box's half width along `e × x`, `e × y` and `e × z`.
     radii: [[f64; 3]; 3],
+    /// The triangle's plane normal (unnormalized) and the box's half width along it.
+    normal: DVec3,
+    plane_radius: f64,
 }
 
 impl TriangleBox {
@@ -457,27 +465,70 @@ impl TriangleBox {
             let a = e.abs();
             [0.5 * (a.z + a.y), 0.5 * (a.z + a.x), 0.5 * (a.y + a.x)]
         });
-        TriangleBox { tri, edges, radii }
+        let normal = edges[0].cross(tri[2] - tri[0]);
+        let plane_radius = 0.5 * normal.abs().element_sum();
+        TriangleBox { tri, edges, radii, normal, plane_radius }
     }
 
-    /// Whether the closed voxel of centre `center` meets the triangle on every box-face and
-    /// edge axis. Closed: a separating axis must separate strictly.
+    /// The test along the row of voxels with centres `(cx, cy, ·)`; `None` when no voxel of
+    /// the row can meet the triangle.
     #[inline]
-    fn overlaps(&self, center: DVec3) -> bool {
-        let v = self.tri.map(|p| p - center);
-        let (mn, mx) = (v[0].min(v[1]).min(v[2]), v[0].max(v[1]).max(v[2]));
-        if mn.cmpgt(DVec3::splat(0.5)).any() || mx.cmplt(DVec3::splat(-0.5)).any() {
+    fn row(&self, cx: f64, cy: f64) -> Option<RowTest<'_>> {
+        let vx = self.tri.map(|p| p.x - cx);
+        let vy = self.tri.map(|p| p.y - cy);
+        let min = |v: [f64; 3]| v[0].min(v[1]).min(v[2]);
+        let max = |v: [f64; 3]| v[0].max(v[1]).max(v[2]);
+        if min(vx) > 0.5 || min(vy) > 0.5 || max(vx) < -0.5 || max(vy) < -0.5 {
+            return None;
+        }
+        for (e, r) in self.edges.iter().zip(&self.radii) {
+            let p: [f64; 3] = std::array::from_fn(|n| e.y * vx[n] - e.x * vy[n]);
+            if min(p) > r[2] || max(p) < -r[2] {
+                return None;
+            }
+        }
+        let (n, t0) = (self.normal, self.tri[0]);
+        Some(RowTest {
+            test: self,
+            ez_vy: self.edges.map(|e| vy.map(|v| e.z * v)),
+            ez_vx: self.edges.map(|e| vx.map(|v| e.z * v)),
+            plane_xy: n.x * (cx - t0.x) + n.y * (cy - t0.y),
+        })
+    }
+}
+
+/// [`TriangleBox`] along one row of voxels: the products fixed along it.
+struct RowTest<'a> {
+    test: &'a TriangleBox,
+    /// Per edge and corner, `e.z · v.y` and `e.z · v.x` (`v` the corner from the centre).
+    ez_vy: [[f64; 3]; 3],
+    ez_vx: [[f64; 3]; 3],
+    /// The plane's `x` and `y` terms of `normal · (centre − corner 0)`.
+    plane_xy: f64,
+}
+
+impl RowTest<'_> {
+    /// Whether the closed voxel of the row with centre `z = cz` meets the triangle.
+    /// Closed: a separating axis must separate strictly.
+    #[inline]
+    fn overlaps(&self, cz: f64) -> bool {
+        let t = self.test;
+        let plane = self.plane_xy + t.normal.z * (cz - t.tri[0].z);
+        if plane.abs() > t.plane_radius {
             return false;
         }
-        let separates = |p: [f64; 3], rad: f64| {
-            let (mn, mx) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
-            mn > rad || mx < -rad
-        };
-        for (e, r) in self.edges.iter().zip(&self.radii) {
-            if separates(v.map(|v| e.z * v.y - e.y * v.z), r[0])
-                || separates(v.map(|v| e.x * v.z - e.z * v.x), r[1])
-                || separates(v.map(|v| e.y * v.x - e.x * v.y), r[2])
-            {
+        let vz = t.tri.map(|p| p.z - cz);
+        let min = |v: [f64; 3]| v[0].min(v[1]).min(v[2]);
+        let max = |v: [f64; 3]| v[0].max(v[1]).max(v[2]);
+        if min(vz) > 0.5 || max(vz) < -0.5 {
+            return false;
+        }
+        for ((e, r), (zy, zx)) in
+            t.edges.iter().zip(&t.radii).zip(self.ez_vy.iter().zip(&self.ez_vx))
+        {
+            let px: [f64; 3] = std::array::from_fn(|n| zy[n] - e.y * vz[n]);
+            let py: [f64; 3] = std::array::from_fn(|n| e.x * vz[n] - zx[n]);
+            if min(px) > r[0] || max(px) < -r[0] || min(py) > r[1] || max(py) < -r[1] {
                 return false;
             }
         }
@@ -510,9 +561,9 @@ mod tests {
         true
     }
 
-    /// The specialised test against the general one on triangles that touch voxels at their
-    /// faces, edges and corners, with edges along the axes and in the grid planes (where the
-    /// left-out products are exact zeros), near misses included.
+    /// The row test against the general one (with the plane axis) on triangles that touch
+    /// voxels at their faces, edges and corners, with edges along the axes and in the grid
+    /// planes (where the left-out products are exact zeros), near misses included.
     #[test]
     fn triangle_box_equals_the_general_test() {
         use rand::{Rng, SeedableRng};
@@ -540,8 +591,11 @@ mod tests {
                 for j in 0..4 {
                     for k in 0..4 {
                         let c = DVec3::new(f64::from(i), f64::from(j), f64::from(k)) + 0.5;
-                        let want = general_overlap(tri.map(|p| p - c), e);
-                        assert_eq!(test.overlaps(c), want, "{tri:?} at {c}");
+                        let n = e[0].cross(tri[2] - tri[0]);
+                        let plane_ok = n.dot(c - tri[0]).abs() <= 0.5 * n.abs().element_sum();
+                        let want = plane_ok && general_overlap(tri.map(|p| p - c), e);
+                        let got = test.row(c.x, c.y).is_some_and(|row| row.overlaps(c.z));
+                        assert_eq!(got, want, "{tri:?} at {c}");
                         if want { hits += 1 } else { misses += 1 }
                     }
                 }
