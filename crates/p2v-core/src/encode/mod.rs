@@ -302,9 +302,10 @@ pub fn encode_with(
         Preset::Pivot { res } => {
             let grid = Grid::new(*res)?;
             let plane = opts.pivot.plane;
-            let queries = stages.run("active voxels", || MeshQueries::new(&unit));
+            let mut queries = MeshQueries::new(&unit);
             let (active, lists) =
                 stages.run("active voxels", || queries.active_voxels(grid, plane, |_| true));
+            queries.release_triangles();
             let pivots = stages.run("pivots", || {
                 compute_pivots_with(&queries, &active, lists.as_ref(), &normals, &opts.pivot)
             });

@@ -182,29 +182,41 @@ pub fn compute_pivots(
     opts: &PivotOptions,
 ) -> Pivots {
     let queries = MeshQueries::new(mesh);
-    let hits = ActiveHits::from_active(active, &queries.tris);
+    let hits = ActiveHits::from_active(active, queries.triangles());
     compute_pivots_with(&queries, &hits, Some(active), normals, opts)
 }
 
 /// What [`compute_pivots`] builds from the mesh, kept so that several grids of one mesh (the
-/// levels of a pyramid) build it once: the prepared triangles, and the winding-number tree and
-/// the overlapping parts, both built on first use.
+/// levels of a pyramid) build it once: the prepared triangles, the winding-number tree and the
+/// overlapping parts, each built on first use.
 pub struct MeshQueries<'a> {
     mesh: &'a TriMesh,
-    tris: PreparedTriangles,
+    tris: std::sync::OnceLock<PreparedTriangles>,
     winding: std::sync::OnceLock<WindingTree>,
     overlaps: std::sync::OnceLock<Option<Overlaps>>,
 }
 
 impl<'a> MeshQueries<'a> {
-    /// The queries of `mesh` (normalized frame); the winding tree waits for its first use.
+    /// The queries of `mesh` (normalized frame); each waits for its first use.
     pub fn new(mesh: &'a TriMesh) -> Self {
         MeshQueries {
             mesh,
-            tris: PreparedTriangles::new(mesh),
+            tris: std::sync::OnceLock::new(),
             winding: std::sync::OnceLock::new(),
             overlaps: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The prepared triangles of the closest-point searches.
+    fn triangles(&self) -> &PreparedTriangles {
+        self.tris.get_or_init(|| PreparedTriangles::new(self.mesh))
+    }
+
+    /// Frees the prepared triangles (84 bytes a triangle) once no grid's active voxels are
+    /// wanted any more: the winding tree that the sign repair may build next is the encode's
+    /// peak of memory. A later search prepares them again.
+    pub(crate) fn release_triangles(&mut self) {
+        self.tris.take();
     }
 
     /// The mesh.
@@ -221,10 +233,12 @@ impl<'a> MeshQueries<'a> {
         keep: impl Fn(glam::UVec3) -> bool + Sync,
     ) -> (ActiveHits, Option<ActiveVoxels>) {
         match plane {
-            PlaneRule::Closest => (ActiveHits::find_where(self.mesh, &self.tris, grid, keep), None),
+            PlaneRule::Closest => {
+                (ActiveHits::find_where(self.mesh, self.triangles(), grid, keep), None)
+            }
             PlaneRule::PatchFit => {
                 let active = ActiveVoxels::find_where(self.mesh, grid, keep);
-                (ActiveHits::from_active(&active, &self.tris), Some(active))
+                (ActiveHits::from_active(&active, self.triangles()), Some(active))
             }
         }
     }
