@@ -552,42 +552,38 @@ fn repair_signs(
     let grid = active.grid;
     let h = grid.h();
     let res = grid.res() as i32;
-    let mut suspects: Vec<u32> = {
-        // Every voxel's centre and plane normal, made once: a voxel is in up to six pairs,
-        // each checked both ways.
-        let planes: Vec<(DVec3, DVec3)> = (0..pivots.len())
-            .into_par_iter()
-            .map(|v| {
-                let c = grid.cell_center(unpack(pivots.keys[v]));
-                let p = pivots.points[v].as_dvec3();
-                (c, f64::from(pivots.signs[v]) * (c - p).normalize_or_zero())
-            })
-            .collect();
-        // Each face-neighbouring pair is looked up once, from its lower voxel, and checked both
-        // ways; the +z neighbour, when active, is the next key.
-        let contradicts = |v: usize, w: usize| {
-            let predicted = (planes[w].0 - pivots.points[v].as_dvec3()).dot(planes[v].1);
-            predicted * f64::from(pivots.signs[w]) < 0.0 && predicted.abs() > SIGN_DISAGREEMENT * h
-        };
-        (0..active.len())
-            .into_par_iter()
-            .flat_map_iter(|v| {
-                let idx = unpack(active.keys[v]);
-                let next_z = (v + 1 < active.len() && active.keys[v + 1] == active.keys[v] + 1)
-                    .then_some(v + 1);
-                let up = |a: glam::UVec3| {
-                    let m = idx + a;
-                    (m.max_element() < res as u32).then(|| active.find_cell(m)).flatten()
-                };
-                [next_z, up(glam::UVec3::Y), up(glam::UVec3::X)]
-                    .into_iter()
-                    .flatten()
-                    .filter(move |&w| contradicts(v, w) || contradicts(w, v))
-                    .map(move |w| [v as u32, w as u32])
-            })
-            .flatten()
-            .collect()
+    let center = |v: usize| grid.cell_center(unpack(pivots.keys[v]));
+    let normal = |v: usize| {
+        let c = center(v);
+        f64::from(pivots.signs[v]) * (c - pivots.points[v].as_dvec3()).normalize_or_zero()
     };
+    // Whether the plane of `v` (normal `n`) calls the centre of `w` wrongly.
+    let contradicts = |v: usize, n: DVec3, w: usize| {
+        let predicted = (center(w) - pivots.points[v].as_dvec3()).dot(n);
+        predicted * f64::from(pivots.signs[w]) < 0.0 && predicted.abs() > SIGN_DISAGREEMENT * h
+    };
+    // Each face-neighbouring pair is looked up once, from its lower voxel, and checked both
+    // ways; the +z neighbour, when active, is the next key. Each plane normal is made once per
+    // voxel and once per pair it is the upper voxel of, not once per check.
+    let mut suspects: Vec<u32> = (0..active.len())
+        .into_par_iter()
+        .flat_map_iter(|v| {
+            let idx = unpack(active.keys[v]);
+            let next_z =
+                (v + 1 < active.len() && active.keys[v + 1] == active.keys[v] + 1).then_some(v + 1);
+            let up = |a: glam::UVec3| {
+                let m = idx + a;
+                (m.max_element() < res as u32).then(|| active.find_cell(m)).flatten()
+            };
+            let nv = normal(v);
+            [next_z, up(glam::UVec3::Y), up(glam::UVec3::X)]
+                .into_iter()
+                .flatten()
+                .filter(move |&w| contradicts(v, nv, w) || contradicts(w, normal(w), v))
+                .map(move |w| [v as u32, w as u32])
+        })
+        .flatten()
+        .collect();
     let mut flipped = Vec::new();
     if suspects.is_empty() {
         return flipped;
