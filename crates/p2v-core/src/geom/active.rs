@@ -442,7 +442,8 @@ pub(crate) fn overlapping_voxels(
 /// `(i, j, ·)` alone once per row ([`RowTest`]).
 ///
 /// The axes `e × x`, `e × y`, `e × z` of an edge `e` have a zero component, and the products
-/// with it are left out. That changes no comparison: a product with zero adds a zero, which
+/// with it are left out. That changes no comparison: a product of a finite coordinate with
+/// zero adds a zero, which
 /// changes at most the sign of a zero, and a sign of zero decides no `<` or `>`. The products
 /// that are the same along a row are made once for it, and the tests that read only them
 /// (the box's `x` and `y` faces, the axes `e × z`) decide the whole row; the others are the
@@ -591,8 +592,9 @@ mod tests {
                 for j in 0..4 {
                     for k in 0..4 {
                         let c = DVec3::new(f64::from(i), f64::from(j), f64::from(k)) + 0.5;
-                        let n = e[0].cross(tri[2] - tri[0]);
-                        let plane_ok = n.dot(c - tri[0]).abs() <= 0.5 * n.abs().element_sum();
+                        let normal = e[0].cross(tri[2] - tri[0]);
+                        let plane_ok =
+                            normal.dot(c - tri[0]).abs() <= 0.5 * normal.abs().element_sum();
                         let want = plane_ok && general_overlap(tri.map(|p| p - c), e);
                         let got = test.row(c.x, c.y).is_some_and(|row| row.overlaps(c.z));
                         assert_eq!(got, want, "{tri:?} at {c}");

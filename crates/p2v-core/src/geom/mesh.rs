@@ -188,7 +188,7 @@ impl TriMesh {
         if eps > 0.0 {
             let firsts: Vec<u32> =
                 by_position.chunk_by(|a, b| a.0 == b.0).map(|g| g[0].1).collect();
-            let near = weld_near(&self.positions, firsts, lo, eps);
+            let near = weld_near(&self.positions, firsts, lo, eps, (hi - lo).as_dvec3().length());
             for r in remap.iter_mut() {
                 *r = near[*r as usize];
             }
@@ -375,14 +375,18 @@ impl TriMesh {
 /// first (lowest-index) vertex of `firsts` within `eps` of it that is not itself welded to an
 /// earlier one, or itself. Entries of other vertices are left as their own index.
 ///
-/// Grid hashing made deterministic: the vertices are sorted by their cell of side
-/// [`WELD_CELL_SIDE`]` · eps`, each finds its candidates in the cells that its ball of radius
-/// `eps` reaches (in parallel), and the choice runs in index order, so the result depends on
-/// neither the thread count nor any hash order. Welding to a cluster's first vertex, never
-/// through a chain of welds, keeps every vertex within `eps` of where it was. Cost
-/// `O(V log V)`.
-fn weld_near(positions: &[Vec3], firsts: Vec<u32>, lo: Vec3, eps: f64) -> Vec<u32> {
-    let side = WELD_CELL_SIDE * eps;
+/// Grid hashing made deterministic: the vertices are sorted by their cell, each finds its
+/// candidates in the cells that its ball of radius `eps` reaches (in parallel), and the choice
+/// runs in index order, so the result depends on neither the thread count nor any hash order.
+/// Welding to a cluster's first vertex, never through a chain of welds, keeps every vertex
+/// within `eps` of where it was. The cell side changes only the cost: up to
+/// [`WELD_CELL_SIDE`]` · eps`, so that most balls stay in their own cell, and no more than the
+/// mean vertex spacing (about `diagonal / √V` on a surface), so that a cell holds few vertices
+/// even for a tolerance of the order of that spacing. Cost `O(V log V)` while a ball holds
+/// few vertices.
+fn weld_near(positions: &[Vec3], firsts: Vec<u32>, lo: Vec3, eps: f64, diagonal: f64) -> Vec<u32> {
+    let spacing = diagonal / (firsts.len().max(1) as f64).sqrt();
+    let side = eps * (spacing / eps).clamp(1.0, WELD_CELL_SIDE);
     // Cells count from the corner `lo`, so that a part far from the origin keeps small cell
     // numbers; unused vertices far outside saturate, and the distance test still decides.
     let cell = |d: DVec3| (d / side).floor().to_array().map(|c| c as i64);
@@ -396,8 +400,9 @@ fn weld_near(positions: &[Vec3], firsts: Vec<u32>, lo: Vec3, eps: f64) -> Vec<u3
         runs.push(start..start + run.len());
         start += run.len();
     }
-    // The ball's cells, widened past `f64` rounding: the distance test decides.
-    let reach = DVec3::splat(eps * (1.0 + 1e-6));
+    // The ball's cells, widened past the rounding of the offsets (relative to their size) and
+    // of the distance: the distance test decides.
+    let reach = |d: DVec3| DVec3::splat(eps * (1.0 + 1e-6)) + 4.0 * f64::EPSILON * d.abs();
     let mut near: Vec<(u32, Vec<u32>)> = runs
         .par_iter()
         .flat_map_iter(|run| {
@@ -408,7 +413,8 @@ fn weld_near(positions: &[Vec3], firsts: Vec<u32>, lo: Vec3, eps: f64) -> Vec<u3
                 let is_near = |&&(_, j): &&([i64; 3], u32)| {
                     j < i && positions[j as usize].as_dvec3().distance(p) <= eps
                 };
-                let (first, last) = (cell(offset(i) - reach), cell(offset(i) + reach));
+                let d = offset(i);
+                let (first, last) = (cell(d - reach(d)), cell(d + reach(d)));
                 let mut found: Vec<u32> = if first == c && last == c {
                     // Most vertices: the ball stays in the cell, a run of `by_cell`.
                     own.iter().filter(is_near).map(|e| e.1).collect()
@@ -440,9 +446,8 @@ fn weld_near(positions: &[Vec3], firsts: Vec<u32>, lo: Vec3, eps: f64) -> Vec<u3
     to
 }
 
-/// The side of [`weld_near`]'s cells in tolerances: wide enough that the ball around most
-/// vertices stays in their own cell (a share of about `(1 - 2 / side)³`, 82 % at 32), narrow
-/// enough that a cell holds few vertices.
+/// The widest side of [`weld_near`]'s cells, in tolerances: wide enough that the ball around
+/// most vertices stays in their own cell (a share of about `(1 - 2 / side)³`, 82 % at 32).
 const WELD_CELL_SIDE: f64 = 32.0;
 
 /// Disjoint sets with path halving and union by index (deterministic roots).
@@ -635,8 +640,13 @@ mod tests {
         let lo = Vec3::splat(-0.006);
         let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
         let four = rayon::ThreadPoolBuilder::new().num_threads(4).build().expect("pool");
-        assert_eq!(one.install(|| weld_near(&positions, firsts.clone(), lo, eps)), want);
-        assert_eq!(four.install(|| weld_near(&positions, firsts.clone(), lo, eps)), want);
+        let weld = |diagonal| weld_near(&positions, firsts.clone(), lo, eps, diagonal);
+        // Cells of about two tolerances (the spacing of 3,000 vertices on the diagonal 1.05),
+        // and of 32 (a diagonal as if the vertices were sparse): both search other cells.
+        for diagonal in [1.05, 1e4] {
+            assert_eq!(one.install(|| weld(diagonal)), want);
+            assert_eq!(four.install(|| weld(diagonal)), want);
+        }
     }
 
     #[test]
