@@ -142,8 +142,8 @@ pub struct Pivots {
 
 impl Pivots {
     /// Keeps the pivots whose voxel `keep` accepts, in order.
-    pub fn retain(&mut self, keep: impl Fn(glam::UVec3) -> bool) {
-        let keep: Vec<bool> = self.keys.iter().map(|&k| keep(unpack(k))).collect();
+    pub fn retain(&mut self, keep: impl Fn(glam::UVec3) -> bool + Sync) {
+        let keep: Vec<bool> = self.keys.par_iter().map(|&k| keep(unpack(k))).collect();
         self.retain_where(&keep);
     }
 
@@ -192,6 +192,7 @@ pub fn compute_pivots(
 pub struct MeshQueries<'a> {
     mesh: &'a TriMesh,
     tris: std::sync::OnceLock<PreparedTriangles>,
+    face_normals: std::sync::OnceLock<Vec<DVec3>>,
     winding: std::sync::OnceLock<WindingTree>,
     overlaps: std::sync::OnceLock<Option<Overlaps>>,
 }
@@ -202,6 +203,7 @@ impl<'a> MeshQueries<'a> {
         MeshQueries {
             mesh,
             tris: std::sync::OnceLock::new(),
+            face_normals: std::sync::OnceLock::new(),
             winding: std::sync::OnceLock::new(),
             overlaps: std::sync::OnceLock::new(),
         }
@@ -210,6 +212,17 @@ impl<'a> MeshQueries<'a> {
     /// The prepared triangles of the closest-point searches.
     fn triangles(&self) -> &PreparedTriangles {
         self.tris.get_or_init(|| PreparedTriangles::new(self.mesh))
+    }
+
+    /// Every triangle's unit normal in `f64` ([`patch_plane`]'s), zero for a degenerate one:
+    /// made once for all the grids whose planes are fitted, not once per voxel of each.
+    fn face_normals(&self) -> &[DVec3] {
+        self.face_normals.get_or_init(|| {
+            (0..self.mesh.triangles.len())
+                .into_par_iter()
+                .map(|t| face_normal(&self.mesh.corners(t).map(Vec3::as_dvec3)))
+                .collect()
+        })
     }
 
     /// Frees the prepared triangles (84 bytes a triangle) once no grid's active voxels are
@@ -281,6 +294,10 @@ pub(crate) fn compute_pivots_with(
     // sides, and a test of both sides would drop it (measured at pivot-256 on the shared open
     // meshes: cycloidal's decode lost 99 % of its triangles, p2s 3.2e-3 → 42e-3).
     let overlaps = if winding.is_none() { queries.overlaps() } else { None };
+    let face_normals = match opts.plane {
+        PlaneRule::PatchFit => queries.face_normals(),
+        PlaneRule::Closest => &[],
+    };
     let h = grid.h() as f32;
     let (tokens, mut internal): (Vec<(Vec3, i8, u8)>, Vec<bool>) = (0..active.len())
         .into_par_iter()
@@ -300,7 +317,7 @@ pub(crate) fn compute_pivots_with(
             let closest = pivot_of(grid, active.keys[v], normals, &hit, s, opts);
             let token = match (opts.plane, lists) {
                 (PlaneRule::PatchFit, Some(lists)) => {
-                    fitted_pivot(mesh, lists, v, s, opts).unwrap_or(closest)
+                    fitted_pivot(mesh, face_normals, lists, v, s, opts).unwrap_or(closest)
                 }
                 _ => closest,
             };
@@ -378,9 +395,11 @@ pub(crate) const PATCH_INSET: f64 = 1.0 / 32.0;
 pub(crate) const PATCH_RIM_WEIGHT: f64 = 0.3;
 
 /// The token of active voxel `v` (sign `s`) for the plane that fits its surface patch
-/// ([`PlaneRule::PatchFit`]), or `None` where the rule falls back to the closest point.
+/// ([`PlaneRule::PatchFit`]), or `None` where the rule falls back to the closest point;
+/// `face_normals` are the mesh's triangles' ([`face_normal`]).
 fn fitted_pivot(
     mesh: &TriMesh,
+    face_normals: &[DVec3],
     active: &ActiveVoxels,
     v: usize,
     s: f32,
@@ -389,7 +408,7 @@ fn fitted_pivot(
     let grid = active.grid;
     let idx = unpack(active.keys[v]);
     let (lo, h) = (grid.vertex_pos(idx), grid.h());
-    let (q, n) = patch_plane(mesh, active.triangles_of(v), lo, h)?;
+    let (q, n) = patch_plane(mesh, face_normals, active.triangles_of(v), lo, h)?;
     let c = grid.cell_center(idx);
     let side = (c - q).dot(n);
     // The centre must lie clearly on the side its sign says, or the decoded normal flips.
@@ -414,9 +433,10 @@ fn fitted_pivot(
 /// weighted mean unit normal, normalized, the part outside the voxel's core weighing
 /// [`PATCH_RIM_WEIGHT`]; `None` when the patch has no area or its normals spread (mean normal
 /// shorter than [`PATCH_COHERENCE`]). Each triangle is clipped to the boxes
-/// (Sutherland–Hodgman).
+/// (Sutherland–Hodgman). `face_normals` holds every triangle's [`face_normal`].
 pub(crate) fn patch_plane(
     mesh: &TriMesh,
+    face_normals: &[DVec3],
     tris: &[u32],
     lo: DVec3,
     h: f64,
@@ -426,11 +446,11 @@ pub(crate) fn patch_plane(
     let mut whole = Moments::default();
     let mut core = Moments::default();
     for &t in tris {
-        let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
-        let n = (corners[1] - corners[0]).cross(corners[2] - corners[0]).normalize_or_zero();
+        let n = face_normals[t as usize];
         if n == DVec3::ZERO {
             continue;
         }
+        let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
         // Most triangles of a fine mesh lie wholly inside a coarse voxel: no clipping then.
         let (box_lo, box_hi) = (lo + inset, lo + (h - inset));
         let clipped;
@@ -460,6 +480,11 @@ pub(crate) fn patch_plane(
     }
     let mean = normal / area;
     (mean.length() >= PATCH_COHERENCE).then(|| (centroid / area, mean.normalize()))
+}
+
+/// The unit normal of the triangle `corners`, zero where it has no area.
+fn face_normal(corners: &[DVec3; 3]) -> DVec3 {
+    (corners[1] - corners[0]).cross(corners[2] - corners[0]).normalize_or_zero()
 }
 
 /// Area, area-weighted centroid sum and area-weighted unit-normal sum of polygons.
@@ -494,23 +519,34 @@ fn within(poly: &[DVec3], lo: DVec3, hi: DVec3) -> bool {
 type Polygon = SmallVec<[DVec3; 16]>;
 
 /// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
-/// half-space at a time; a half-space holding every vertex is skipped, which changes nothing).
+/// half-space at a time; a half-space holding every vertex is skipped, which changes nothing,
+/// and one holding none ends it: nothing is left).
 fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
-    // Two buffers taken in turn: a step writes the other one, no polygon is moved.
-    let mut bufs: [Polygon; 2] = [poly.iter().copied().collect(), Polygon::new()];
-    let mut at = 0;
+    // Two buffers taken in turn: a step writes the other one, no polygon is moved, and the
+    // input is read in place until a half-space cuts it.
+    let mut bufs: [Polygon; 2] = [Polygon::new(), Polygon::new()];
+    let mut at = None;
     for axis in 0..3 {
         for (bound, keep_below) in [(lo[axis], false), (hi[axis], true)] {
-            let inside = |x: f64| if keep_below { x <= bound } else { x >= bound };
+            let inside = |p: DVec3| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
             let [first, second] = &mut bufs;
-            let (cur, next) = if at == 0 { (&*first, second) } else { (&*second, first) };
-            if cur.iter().all(|p| inside(p[axis])) {
+            let (cur, next): (&[DVec3], &mut Polygon) = match at {
+                None => (poly, first),
+                Some(0) => (first, second),
+                Some(_) => (second, first),
+            };
+            let kept = cur.iter().filter(|&&p| inside(p)).count();
+            if kept == cur.len() {
                 continue;
             }
+            if kept == 0 {
+                return Polygon::new();
+            }
             next.clear();
+            let mut ia = inside(cur[0]);
             for (i, &a) in cur.iter().enumerate() {
                 let b = if i + 1 == cur.len() { cur[0] } else { cur[i + 1] };
-                let (ia, ib) = (inside(a[axis]), inside(b[axis]));
+                let ib = inside(b);
                 if ia {
                     next.push(a);
                 }
@@ -518,15 +554,15 @@ fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
                     let t = (bound - a[axis]) / (b[axis] - a[axis]);
                     next.push(a + t * (b - a));
                 }
+                ia = ib;
             }
-            at = 1 - at;
-            if bufs[at].is_empty() {
-                return Polygon::new();
-            }
+            at = Some(usize::from(at == Some(0)));
         }
     }
-    let [first, second] = bufs;
-    if at == 0 { first } else { second }
+    match at {
+        None => poly.iter().copied().collect(),
+        Some(k) => std::mem::take(&mut bufs[k]),
+    }
 }
 
 /// A neighbour's plane must predict a voxel centre's sign wrongly by more than this (fraction
@@ -792,7 +828,9 @@ mod tests {
         let at = |a: f64, b: f64| (origin + a * u + b * v).as_vec3();
         let positions = vec![at(-0.9, -0.9), at(0.9, -0.8), at(0.8, 0.9), at(-0.8, 0.7)];
         let mesh = TriMesh::new(positions, vec![[0, 1, 2], [0, 2, 3]]).expect("mesh");
-        let (q, m) = patch_plane(&mesh, &[0, 1], DVec3::splat(0.3), 0.4).expect("a plane");
+        let normals = [0, 1].map(|t| face_normal(&mesh.corners(t).map(Vec3::as_dvec3)));
+        let (q, m) =
+            patch_plane(&mesh, &normals, &[0, 1], DVec3::splat(0.3), 0.4).expect("a plane");
         let q0 = mesh.positions[0].as_dvec3();
         assert!((m - n).length() < 1e-6, "{m} vs {n}");
         assert!((q - q0).dot(n).abs() < 1e-6);

@@ -472,9 +472,11 @@ mod tests {
 
     #[test]
     fn the_block_wise_near_level_test_agrees_with_near_level() {
-        // 4³ blocks: blocks far from, beside and of level 1, on grids of 1 and 4 voxels per block.
+        // 4³ blocks: blocks far from, beside and of level 1, on grids of 1 and 4 voxels per
+        // block; one block of level 1 inside, one on the map's corner.
         let mut levels = vec![0u8; 64];
         levels[(4 + 2) * 4 + 1] = 1; // block (1, 2, 1)
+        levels[(3 * 4) * 4 + 3] = 1; // block (3, 0, 3)
         levels[3] = BlockMap::INACTIVE;
         let map = BlockMap::new(4, levels).expect("map");
         for res in [4, 16] {

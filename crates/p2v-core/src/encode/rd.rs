@@ -77,6 +77,11 @@ struct Neighbours {
 impl Neighbours {
     fn new(blocks: u32, active: &[u32]) -> Neighbours {
         let n = i64::from(blocks);
+        // Each block's position in `active`: one lookup per neighbour instead of a search.
+        let mut position = vec![u32::MAX; (blocks as usize).pow(3)];
+        for (p, &flat) in active.iter().enumerate() {
+            position[flat as usize] = p as u32;
+        }
         let mut start = vec![0];
         let mut list = Vec::new();
         for &flat in active {
@@ -89,8 +94,9 @@ impl Neighbours {
                 if (dx, dy, dz) == (0, 0, 0) || [i, j, k].iter().any(|&c| c < 0 || c >= n) {
                     continue;
                 }
-                if let Ok(p) = active.binary_search(&(((i * n + j) * n + k) as u32)) {
-                    list.push(p as u32);
+                let p = position[((i * n + j) * n + k) as usize];
+                if p != u32::MAX {
+                    list.push(p);
                 }
             }
             start.push(list.len());

@@ -42,6 +42,7 @@
 
 use glam::{DVec3, IVec3, UVec3, Vec3};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
 use crate::decode::lift::is_moved;
 use crate::encode::pivot::{PivotOptions, Pivots};
@@ -231,6 +232,9 @@ fn row_at(
             }
         }
     }
+    // Read once here rather than per corner: the planes lie far apart in memory.
+    let moved: [bool; 8] =
+        std::array::from_fn(|s| tokens[s] != u32::MAX && planes[tokens[s] as usize].moved);
     // Per voxel slot: the total weight `α` of its plane in the field at `x` and the
     // weighted sum `β` of the corner positions it is read at (from the first corner).
     let mut alpha = [0.0f64; 8];
@@ -239,7 +243,7 @@ fn row_at(
     let axes = (0..3).fold(0usize, |b, a| b | usize::from(lo[a] != hi[a]) << (2 - a));
     let complete = (0..8)
         .filter(|s| s & !axes == 0)
-        .all(|s| tokens[s] != u32::MAX && !planes[tokens[s] as usize].moved);
+        .all(|s| tokens[s] != u32::MAX && !moved[s]);
     if complete {
         // Every voxel of the block carries an unmoved plane: each corner's mean is over all
         // the voxels it touches, and `α`, `β` factor per axis into (weight, weighted offset)
@@ -284,7 +288,7 @@ fn row_at(
                 for dz in rz.0..=rz.1 {
                     let s = slot([dx, dy, dz]);
                     if tokens[s] != u32::MAX {
-                        unmoved += usize::from(!planes[tokens[s] as usize].moved);
+                        unmoved += usize::from(!moved[s]);
                         incident[k] = s;
                         k += 1;
                     }
@@ -298,7 +302,7 @@ fn row_at(
         let share = w / count as f64;
         let corner = off.as_dvec3() * fine.h();
         for &s in &incident[..k] {
-            if unmoved == 0 || !planes[tokens[s] as usize].moved {
+            if unmoved == 0 || !moved[s] {
                 alpha[s] += share;
                 beta[s] += share * corner;
             }
@@ -363,28 +367,9 @@ pub fn refine_planes(
     let n = coarse.len();
     let index = CellIndex::new(grid.res(), &coarse.keys);
     let planes: Vec<Plane> = (0..n).into_par_iter().map(|t| Plane::of(coarse, t, opts)).collect();
-    let (rows, mut residual): (Vec<Row>, Vec<f64>) =
+    let (rows, residual): (Vec<Row>, Vec<f64>) =
         points.par_iter().map(|&x| row_at(x, &planes, &coarse.keys, &index, grid, fine)).unzip();
-    // Each token's points, in point order.
-    let mut start = vec![0usize; n + 1];
-    for r in &rows {
-        for &t in r.tokens.iter().filter(|&&t| t != NONE) {
-            start[t as usize + 1] += 1;
-        }
-    }
-    for t in 0..n {
-        start[t + 1] += start[t];
-    }
-    let mut fill = start.clone();
-    let mut entries = vec![(0u32, [0.0f32; 3]); start[n]];
-    for (p, r) in rows.iter().enumerate() {
-        for (&t, a) in r.tokens.iter().zip(&r.coefs) {
-            if t != NONE {
-                entries[fill[t as usize]] = (p as u32, *a);
-                fill[t as usize] += 1;
-            }
-        }
-    }
+    let (start, entries) = points_by_token(&rows, n);
     let initial: Vec<[f64; 3]> = planes.iter().map(|p| [p.d, 0.0, 0.0]).collect();
     let mut u = initial.clone();
     drop(rows);
@@ -416,6 +401,12 @@ pub fn refine_planes(
             inverse3(hess)
         })
         .collect();
+    // Within a colour no two tokens share a point, so each token updates the residuals of its
+    // own points as soon as its step is known, in parallel: the same values, in the same
+    // order per point, as one update after another.
+    let residual: Vec<AtomicU64> =
+        residual.into_par_iter().map(|r| AtomicU64::new(r.to_bits())).collect();
+    let read = |p: u32| f64::from_bits(residual[p as usize].load(Ordering::Relaxed));
     for _ in 0..REFINE_SWEEPS {
         for tokens in &colours {
             let steps: Vec<(u32, [f64; 3])> = tokens
@@ -425,7 +416,7 @@ pub fn refine_planes(
                     let mut grad: [f64; 3] =
                         std::array::from_fn(|a| REFINE_PULL * (u[t][a] - initial[t][a]));
                     for (p, a) in &entries[start[t]..start[t + 1]] {
-                        let r = residual[*p as usize];
+                        let r = read(*p);
                         for i in 0..3 {
                             grad[i] += f64::from(a[i]) * r;
                         }
@@ -441,7 +432,13 @@ pub fn refine_planes(
                         let next: [f64; 3] = std::array::from_fn(|a| u[t][a] - scale * step[a]);
                         let (normal, d) = plane.with(next, h);
                         if feasible(normal, d, plane.d.signum(), h, opts) {
-                            return Some((t as u32, std::array::from_fn(|a| next[a] - u[t][a])));
+                            let d: [f64; 3] = std::array::from_fn(|a| next[a] - u[t][a]);
+                            for (p, a) in &entries[start[t]..start[t + 1]] {
+                                let r =
+                                    read(*p) + (0..3).map(|i| f64::from(a[i]) * d[i]).sum::<f64>();
+                                residual[*p as usize].store(r.to_bits(), Ordering::Relaxed);
+                            }
+                            return Some((t as u32, d));
                         }
                         scale *= 0.5;
                     }
@@ -449,16 +446,14 @@ pub fn refine_planes(
                 })
                 .collect();
             for (t, d) in steps {
-                let t = t as usize;
                 for a in 0..3 {
-                    u[t][a] += d[a];
-                }
-                for (p, a) in &entries[start[t]..start[t + 1]] {
-                    residual[*p as usize] += (0..3).map(|i| f64::from(a[i]) * d[i]).sum::<f64>();
+                    u[t as usize][a] += d[a];
                 }
             }
         }
     }
+    let residual: Vec<f64> =
+        residual.into_par_iter().map(|r| f64::from_bits(r.into_inner())).collect();
     for t in 0..n {
         if free[t] && u[t] != initial[t] {
             let (normal, d) = planes[t].with(u[t], h);
@@ -466,6 +461,52 @@ pub fn refine_planes(
         }
     }
     residual
+}
+
+/// The terms of `rows` per token, for the `n` tokens: `entries[start[t]..start[t + 1]]` holds
+/// token `t`'s `(point, coefficients)` in point order. Tokens are cut into one range per thread
+/// of about equal entries, and each range scans every row for its own tokens, so the order
+/// within a token is the points' whatever the thread count.
+fn points_by_token(rows: &[Row], n: usize) -> (Vec<usize>, Vec<(u32, [f32; 3])>) {
+    let counts: Vec<AtomicU32> = (0..n).map(|_| AtomicU32::new(0)).collect();
+    rows.par_iter().for_each(|r| {
+        for &t in r.tokens.iter().filter(|&&t| t != NONE) {
+            counts[t as usize].fetch_add(1, Ordering::Relaxed);
+        }
+    });
+    let mut start = vec![0usize; n + 1];
+    for (t, c) in counts.into_iter().enumerate() {
+        start[t + 1] = start[t] + c.into_inner() as usize;
+    }
+    let total = start[n];
+    let ranges = rayon::current_num_threads().max(1);
+    let bounds: Vec<usize> = (0..=ranges)
+        .map(|j| {
+            if j == ranges { n } else { start.partition_point(|&s| s < j * total / ranges).min(n) }
+        })
+        .collect();
+    let mut entries = vec![(0u32, [0.0f32; 3]); total];
+    let mut parts = Vec::with_capacity(ranges);
+    let mut rest = &mut entries[..];
+    for w in bounds.windows(2) {
+        let (t0, t1) = (w[0], w[1]);
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(start[t1] - start[t0]);
+        parts.push((t0, t1, head));
+        rest = tail;
+    }
+    parts.into_par_iter().for_each(|(t0, t1, out)| {
+        let mut fill: Vec<usize> = start[t0..t1].iter().map(|&s| s - start[t0]).collect();
+        for (p, r) in rows.iter().enumerate() {
+            for (&t, a) in r.tokens.iter().zip(&r.coefs) {
+                let t = t as usize;
+                if (t0..t1).contains(&t) {
+                    out[fill[t - t0]] = (p as u32, *a);
+                    fill[t - t0] += 1;
+                }
+            }
+        }
+    });
+    (start, entries)
 }
 
 #[cfg(test)]

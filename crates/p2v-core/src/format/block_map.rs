@@ -105,26 +105,27 @@ impl BlockMap {
     /// it, decides for all its voxels, and only in blocks beside one are voxels checked alone.
     pub fn near_level_test(&self, res: u32, level: u8) -> impl Fn(UVec3) -> bool + Sync + '_ {
         const NEAR: u8 = 2;
+        // The blocks of `level` and the blocks beside them, marked from the former: the map
+        // holds few blocks of any one level, and visiting every block's 26 neighbours was most
+        // of the cost.
         let n = self.blocks as i32;
-        let class: Vec<u8> = (0..self.levels.len())
-            .map(|i| {
-                if self.levels[i] == level {
-                    return 1;
+        let mut class = vec![0u8; self.levels.len()];
+        for i in (0..self.levels.len()).filter(|&i| self.levels[i] == level) {
+            let b = glam::IVec3::new(i as i32 / (n * n), (i as i32 / n) % n, i as i32 % n);
+            for x in (b.x - 1).max(0)..=(b.x + 1).min(n - 1) {
+                for y in (b.y - 1).max(0)..=(b.y + 1).min(n - 1) {
+                    for z in (b.z - 1).max(0)..=(b.z + 1).min(n - 1) {
+                        let c = ((x * n + y) * n + z) as usize;
+                        class[c] = class[c].max(NEAR);
+                    }
                 }
-                let b = glam::IVec3::new(i as i32 / (n * n), (i as i32 / n) % n, i as i32 % n);
-                let beside = (-1..=1).any(|x| {
-                    (-1..=1).any(|y| {
-                        (-1..=1).any(|z| {
-                            let c = b + glam::IVec3::new(x, y, z);
-                            c.cmpge(glam::IVec3::ZERO).all()
-                                && c.cmplt(glam::IVec3::splat(n)).all()
-                                && self.levels[self.index(c.as_uvec3())] == level
-                        })
-                    })
-                });
-                if beside { NEAR } else { 0 }
-            })
-            .collect();
+            }
+        }
+        for (c, &l) in class.iter_mut().zip(&self.levels) {
+            if l == level {
+                *c = 1;
+            }
+        }
         // Tables instead of integer divisions: the test runs for every voxel that a triangle's
         // bounding box touches, which costs more than the overlap tests it saves. Per grid
         // coordinate: its block, and the first and last block within one voxel of it.
