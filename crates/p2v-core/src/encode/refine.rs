@@ -241,9 +241,7 @@ fn row_at(
     let mut beta = [DVec3::ZERO; 8];
     let origin = fine.vertex_pos(f);
     let axes = (0..3).fold(0usize, |b, a| b | usize::from(lo[a] != hi[a]) << (2 - a));
-    let complete = (0..8)
-        .filter(|s| s & !axes == 0)
-        .all(|s| tokens[s] != u32::MAX && !moved[s]);
+    let complete = (0..8).filter(|s| s & !axes == 0).all(|s| tokens[s] != u32::MAX && !moved[s]);
     if complete {
         // Every voxel of the block carries an unmoved plane: each corner's mean is over all
         // the voxels it touches, and `α`, `β` factor per axis into (weight, weighted offset)
