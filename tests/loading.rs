@@ -137,8 +137,9 @@ fn issue_15_float_noise_cad_parts_close_and_take_pseudonormal_signs() {
         assert_eq!(report.welded_near_vertices, exact_vertices - welded_vertices, "{name}");
         let topo = mesh.topology();
         assert!(topo.is_watertight() && topo.misoriented_edges == 0, "{name}: {topo:?}");
+        assert_eq!(report.topology, topo, "{name}: the report's topology is the clean mesh's");
         let mut opts = EncodeOptions::default();
-        assert_eq!(choose_sign(&mesh, &mut opts), None, "{name}: pseudonormal signs");
+        assert_eq!(choose_sign(&report.topology, &mut opts), None, "{name}: pseudonormal signs");
         assert_eq!(opts.pivot.sign, SignMode::Pseudonormal, "{name}");
     }
 }

@@ -36,7 +36,7 @@ fn run() -> p2v_core::Result<()> {
 
     // Encode, with the sign mode the mesh needs (winding numbers for open meshes).
     let mut opts = EncodeOptions { preset, ..Default::default() };
-    if let Some(choice) = choose_sign(&mesh, &mut opts) {
+    if let Some(choice) = choose_sign(&cleaned.topology, &mut opts) {
         println!("note: {choice}");
     }
     let mut stages = Stages::default();

@@ -229,9 +229,9 @@ fn try_encode_item(item: &Item, opts: &BatchOptions) -> std::result::Result<Outc
     let within = |what: &str, e: Error| e.context(format!("{what} {}", item.input.display()));
     let (raw, read) =
         io::read_mesh_with_report(&item.input).map_err(|e| within("cannot read", e))?;
-    let (mesh, _) = raw.clean_with(&opts.clean).map_err(|e| within("cannot use", e))?;
+    let (mesh, clean) = raw.clean_with(&opts.clean).map_err(|e| within("cannot use", e))?;
     let mut encode = opts.encode.clone();
-    let winding_chosen = !opts.sign_given && choose_sign(&mesh, &mut encode).is_some();
+    let winding_chosen = !opts.sign_given && choose_sign(&clean.topology, &mut encode).is_some();
     let source = SourceInfo::of_file(&item.input)?;
     let mut stages = Stages::default();
     let encoded = encode_with(&mesh, &encode, Some(source), &mut stages)

@@ -40,7 +40,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let progress = Progress::new(global, "encode");
     let mut stages = progress.stages();
     let (mesh, clean) = load_mesh(&args.input, global, &mut stages)?;
-    if let Some(note) = args.encode.choose_sign(&mesh, &mut opts) {
+    if let Some(note) = args.encode.choose_sign(&clean, &mut opts) {
         progress.note(global, &format!("{}: {note}", args.input.display()));
     }
     let source = SourceInfo::of_file(&args.input)?;

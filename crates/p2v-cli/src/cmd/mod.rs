@@ -222,14 +222,14 @@ impl EncodeArgs {
         self.sign.is_some()
     }
 
-    /// The sign mode for `mesh` when `--sign` was not given
+    /// The sign mode for a clean mesh (cleaning report `clean`) when `--sign` was not given
     /// ([`p2v_core::encode::policy::choose_sign`]); returns the one-line note to tell the user,
     /// if any.
-    pub fn choose_sign(&self, mesh: &TriMesh, opts: &mut EncodeOptions) -> Option<String> {
+    pub fn choose_sign(&self, clean: &CleanReport, opts: &mut EncodeOptions) -> Option<String> {
         if self.sign.is_some() {
             return None;
         }
-        choose_sign(mesh, opts).map(|choice| choice.to_string())
+        choose_sign(&clean.topology, opts).map(|choice| choice.to_string())
     }
 }
 

@@ -59,7 +59,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         }
     };
     let name = source.name.clone();
-    if let Some(note) = args.encode.choose_sign(&mesh, &mut opts) {
+    if let Some(note) = args.encode.choose_sign(&clean, &mut opts) {
         progress.note(global, &format!("{name}: {note}"));
     }
     let encoded = encode_with(&mesh, &opts, Some(source), &mut stages)

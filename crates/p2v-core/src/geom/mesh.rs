@@ -73,7 +73,8 @@ impl Default for CleanOptions {
     }
 }
 
-/// What [`TriMesh::clean`] changed. Best value of every field: 0.
+/// What [`TriMesh::clean`] changed (best value of every count: 0), and the clean mesh's
+/// topology.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct CleanReport {
     /// Vertices removed because another vertex had the exact same position.
@@ -89,6 +90,10 @@ pub struct CleanReport {
     pub unused_vertices: usize,
     /// Whether the whole mesh was flipped because it was closed with inward-facing triangles.
     pub flipped_inside_out: bool,
+    /// The clean mesh's [`TriMesh::topology`], which decided the flip (a flip of every
+    /// triangle leaves it as it was): kept so that what reads it next
+    /// ([`crate::encode::policy::choose_sign`]) does not count every edge again.
+    pub topology: Topology,
 }
 
 /// Edge-based topology of a mesh. A watertight (closed 2-manifold) mesh has zero boundary and
@@ -251,6 +256,7 @@ impl TriMesh {
             }
             report.flipped_inside_out = true;
         }
+        report.topology = topo;
         Ok((mesh, report))
     }
 
@@ -579,6 +585,7 @@ mod tests {
         assert!(report.flipped_inside_out);
         assert_eq!(clean.triangles.len(), 12);
         assert!(clean.signed_volume() > 0.0);
+        assert_eq!(report.topology, clean.topology(), "counted before the flip, the same after");
     }
 
     #[test]
