@@ -40,7 +40,7 @@ use rayon::prelude::*;
 use crate::decode::cube::CORNER_OFFSETS;
 use crate::encode::sign::Pseudonormals;
 use crate::geom::mesh::{TriMesh, UnionFind};
-use crate::geom::winding::WindingTree;
+use crate::geom::winding::{WindingNumber, WindingTree};
 
 /// The parts of a mesh whose boxes overlap, each with its own winding-number tree.
 pub struct Overlaps {
@@ -158,7 +158,7 @@ impl Overlaps {
     /// union's surface.
     pub fn is_internal(
         &self,
-        tree: &WindingTree,
+        tree: &dyn WindingNumber,
         triangle: u32,
         point: Vec3,
         lo: Vec3,
@@ -178,7 +178,7 @@ impl Overlaps {
 /// The step must be far enough from the surface for its own triangles to count fully, and
 /// near enough that another sheet rarely lies in between; where one does, a side reads
 /// outside and the surface counts as outer.
-fn inside_on_both_sides(tree: &WindingTree, point: Vec3, step: Vec3) -> bool {
+fn inside_on_both_sides(tree: &dyn WindingNumber, point: Vec3, step: Vec3) -> bool {
     step != Vec3::ZERO
         && [point + step, point - step]
             .iter()
@@ -186,7 +186,7 @@ fn inside_on_both_sides(tree: &WindingTree, point: Vec3, step: Vec3) -> bool {
 }
 
 /// Whether every corner of the voxel `[lo, lo + h]³` is clearly inside the mesh of `tree`.
-fn corners_inside(tree: &WindingTree, lo: Vec3, h: f32) -> bool {
+fn corners_inside(tree: &dyn WindingNumber, lo: Vec3, h: f32) -> bool {
     CORNER_OFFSETS
         .iter()
         .all(|o| tree.winding_number(lo + h * Vec3::from(o.map(f32::from))) >= 0.5 + CLEAR_MARGIN)
@@ -211,7 +211,7 @@ impl InnerWalls {
     /// mesh's winding numbers `tree` and face normals from `normals`.
     pub fn find(
         mesh: &TriMesh,
-        tree: &WindingTree,
+        tree: &dyn WindingNumber,
         normals: &Pseudonormals,
         seeds: &[u32],
     ) -> InnerWalls {
@@ -265,7 +265,7 @@ impl InnerWalls {
     /// inside at every corner.
     pub fn holds(
         &self,
-        tree: &WindingTree,
+        tree: &dyn WindingNumber,
         triangle: u32,
         point: Vec3,
         normal: Vec3,

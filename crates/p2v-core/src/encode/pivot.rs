@@ -32,7 +32,8 @@ use crate::geom::active::{ActiveHits, ActiveVoxels};
 use crate::geom::closest::PreparedTriangles;
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
-use crate::geom::winding::WindingTree;
+use crate::geom::ray_winding::RayWinding;
+use crate::geom::winding::{WindingNumber, WindingTree};
 
 /// How pivots are made feasible and signed. Stored in token files so that decoders know.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -187,13 +188,14 @@ pub fn compute_pivots(
 }
 
 /// What [`compute_pivots`] builds from the mesh, kept so that several grids of one mesh (the
-/// levels of a pyramid) build it once: the prepared triangles, the winding-number tree and the
-/// overlapping parts, each built on first use.
+/// levels of a pyramid) build it once: the prepared triangles, the winding numbers (counted
+/// along rays on closed meshes, a tree on the others) and the overlapping parts, each built on
+/// first use.
 pub struct MeshQueries<'a> {
     mesh: &'a TriMesh,
     tris: std::sync::OnceLock<PreparedTriangles>,
     face_normals: std::sync::OnceLock<Vec<DVec3>>,
-    winding: std::sync::OnceLock<WindingTree>,
+    winding: std::sync::OnceLock<Box<dyn WindingNumber + 'a>>,
     overlaps: std::sync::OnceLock<Option<Overlaps>>,
 }
 
@@ -226,8 +228,8 @@ impl<'a> MeshQueries<'a> {
     }
 
     /// Frees the prepared triangles (84 bytes a triangle) once no grid's active voxels are
-    /// wanted any more: the winding tree that the sign repair may build next is the encode's
-    /// peak of memory. A later search prepares them again.
+    /// wanted any more: on an open mesh the winding tree that the sign repair may build next is
+    /// the encode's peak of memory. A later search prepares them again.
     pub(crate) fn release_triangles(&mut self) {
         self.tris.take();
     }
@@ -256,8 +258,20 @@ impl<'a> MeshQueries<'a> {
         }
     }
 
-    fn winding(&self) -> &WindingTree {
-        self.winding.get_or_init(|| WindingTree::build(self.mesh))
+    /// The mesh's winding numbers: counted along rays where the mesh is closed and
+    /// consistently oriented ([`RayWinding`]: exact, and its build a few milliseconds where the
+    /// tree's takes 0.1 s on igea), else the generalized ones of the [`WindingTree`].
+    fn winding(&self) -> &dyn WindingNumber {
+        self.winding
+            .get_or_init(|| {
+                let topology = self.mesh.topology();
+                if topology.is_watertight() && topology.misoriented_edges == 0 {
+                    Box::new(RayWinding::new(self.mesh))
+                } else {
+                    Box::new(WindingTree::build(self.mesh))
+                }
+            })
+            .as_ref()
     }
 
     fn overlaps(&self) -> Option<&Overlaps> {
@@ -337,7 +351,8 @@ pub(crate) fn compute_pivots_with(
         stats: PivotStats::default(),
     };
     let mut moved: Vec<u8> = tokens.iter().map(|r| r.2).collect();
-    // Freed before the sign repair, which may build the winding tree: the peak of the encode.
+    // Freed before the sign repair, which may build the winding tree of an open mesh: the peak
+    // of its encode.
     drop(tokens);
     if winding.is_none() {
         let flipped = repair_signs(queries, active, normals, opts, &mut pivots, &mut moved);
@@ -573,9 +588,9 @@ const SIGN_DISAGREEMENT: f64 = 0.5;
 /// Repairs signs that the pseudonormal got wrong (SPEC §2): where a mesh self-intersects or
 /// folds, the pseudonormal of the nearest feature can face the wrong way, and one wrong sign
 /// breaks the decoded surface around it. Face-neighbouring voxels whose planes contradict
-/// each other's signs are checked against the generalized winding number ([`WindingTree`]);
+/// each other's signs are checked against the winding number ([`MeshQueries`]' rays or tree);
 /// every voxel whose sign flips has its 26 neighbours checked too, until nothing flips. The
-/// tree is only built when some pair disagrees. Counts go to [`PivotStats`]; returns the
+/// winding numbers are only prepared when some pair disagrees. Counts go to [`PivotStats`]; returns the
 /// voxels whose signs flipped.
 fn repair_signs(
     queries: &MeshQueries<'_>,

@@ -21,9 +21,10 @@ pub enum SignMode {
     /// neighbouring planes contradict it (`repair_signs`).
     #[default]
     Pseudonormal,
-    /// The generalized winding number of every voxel centre (`WindingTree`, inside where
-    /// `w ≥ 1/2`): consistent on open, self-intersecting and badly oriented meshes; one
-    /// winding-number query per active voxel.
+    /// The winding number of every voxel centre (inside where `w ≥ 1/2`): generalized
+    /// (`WindingTree`) on open and badly oriented meshes, where it stays consistent, and
+    /// counted along a ray (`RayWinding`, exact) on closed ones, self-intersecting ones
+    /// included; one winding-number query per active voxel.
     Winding,
 }
 

@@ -137,6 +137,25 @@ impl WindingTree {
     }
 }
 
+/// Winding numbers at points of a mesh's frame: [`WindingTree`] for any mesh,
+/// [`crate::geom::ray_winding::RayWinding`], exact and cheaper to build, for closed and
+/// consistently oriented ones.
+pub trait WindingNumber: Send + Sync {
+    /// The winding number at `q`.
+    fn winding_number(&self, q: Vec3) -> f64;
+
+    /// Whether `q` is inside (`w ≥ 1/2`).
+    fn is_inside(&self, q: Vec3) -> bool {
+        self.winding_number(q) >= 0.5
+    }
+}
+
+impl WindingNumber for WindingTree {
+    fn winding_number(&self, q: Vec3) -> f64 {
+        WindingTree::winding_number(self, q)
+    }
+}
+
 /// Half the signed solid angle of triangle `t` seen from `q` (van Oosterom & Strackee):
 /// `atan2(a·(b×c), |a||b||c| + (a·b)|c| + (b·c)|a| + (c·a)|b|)`.
 fn solid_angle(t: [DVec3; 3], q: DVec3) -> f64 {

@@ -1,0 +1,251 @@
+//! Exact winding numbers of a closed, consistently oriented mesh, by signed ray crossings.
+//!
+//! Where every edge has two triangles that run it in opposite directions (a closed, oriented
+//! surface: a [`crate::geom::mesh::Topology`] without boundary, non-manifold or misoriented
+//! edges), the winding number at `q` is the signed count of the triangles that the ray from `q`
+//! towards `+z` passes through: +1 for a triangle whose normal points up, −1 for one whose
+//! normal points down. It is an integer (2 where two closed parts overlap), the same as the
+//! generalized winding number of [`crate::geom::winding`] away from the surface, without its
+//! far-field approximation and without a tree to build.
+//!
+//! **Exact.** The tests are Shewchuk's orientation predicates (`robust`) on the mesh's `f32`
+//! coordinates. A ray through an edge or a vertex of the projection is settled by moving `q`
+//! by an infinitesimal `(ε, ε²)` in `x, y` (simulation of simplicity): the two triangles of an
+//! edge run it in opposite directions, so the moved point lies inside exactly one of them where
+//! both project to the same side, and in both or neither across a fold of the projection, where
+//! their signs cancel. Vertical triangles have no area in the projection: the moved ray misses
+//! them. A point on a triangle's plane counts as above it.
+//!
+//! Cost: the triangles are bucketed by the cells of a uniform grid over the mesh's `x, y`
+//! bounds that their boxes overlap, `O(T)` to build (about 2 cells a triangle), coarser where
+//! long triangles would put more than [`ENTRY_BUDGET`] entries a triangle; a query reads the
+//! triangles of one cell. On igea (268,686 triangles) the build takes a few milliseconds, where
+//! the winding tree's takes about 0.1 s.
+
+use glam::Vec3;
+use rayon::prelude::*;
+use robust::{Coord, Coord3D};
+
+use crate::geom::mesh::TriMesh;
+use crate::geom::winding::WindingNumber;
+
+/// Entries (triangle, cell) a triangle may take on average before the grid is made coarser.
+pub const ENTRY_BUDGET: u64 = 8;
+
+/// A closed, consistently oriented mesh prepared for ray-crossing winding numbers.
+pub struct RayWinding<'a> {
+    mesh: &'a TriMesh,
+    /// Lower `x, y` bounds of the mesh and cells per unit, per axis.
+    lo: [f64; 2],
+    hi: [f64; 2],
+    scale: [f64; 2],
+    /// Cells per axis.
+    cells: usize,
+    /// The triangles of cell `(i, j)`: `list[start[c]..start[c + 1]]`, `c = i · cells + j`.
+    start: Vec<u32>,
+    list: Vec<u32>,
+}
+
+impl<'a> RayWinding<'a> {
+    /// Buckets the triangles of `mesh`, which must be closed and consistently oriented (else
+    /// the counts are not winding numbers).
+    pub fn new(mesh: &'a TriMesh) -> RayWinding<'a> {
+        let (lo3, hi3) = mesh.bounds();
+        let (lo, hi) = ([f64::from(lo3.x), f64::from(lo3.y)], [f64::from(hi3.x), f64::from(hi3.y)]);
+        let n = mesh.triangles.len();
+        // About two cells per triangle on a mesh of even triangles.
+        let mut cells = ((n as f64 / 2.0).sqrt().ceil() as usize).clamp(1, 1024);
+        loop {
+            let scale = std::array::from_fn(|a| {
+                let extent = hi[a] - lo[a];
+                if extent > 0.0 { cells as f64 / extent } else { 0.0 }
+            });
+            let grid = RayWinding { mesh, lo, hi, scale, cells, start: vec![], list: vec![] };
+            let spans: Vec<[usize; 4]> = (0..n).into_par_iter().map(|t| grid.span(t)).collect();
+            let total: u64 =
+                spans.iter().map(|s| ((s[1] - s[0] + 1) * (s[3] - s[2] + 1)) as u64).sum();
+            if cells > 1 && total > ENTRY_BUDGET * n as u64 + (cells * cells) as u64 {
+                cells /= 2;
+                continue;
+            }
+            return grid.filled(&spans);
+        }
+    }
+
+    /// The cell of coordinate `x` along axis `a`: monotone in `x`, so a point in a triangle's
+    /// box lies in a cell of the box's span.
+    fn cell(&self, x: f64, a: usize) -> usize {
+        (((x - self.lo[a]) * self.scale[a]).floor().max(0.0) as usize).min(self.cells - 1)
+    }
+
+    /// The cells `[x0, x1] × [y0, y1]` that the box of triangle `t` overlaps.
+    fn span(&self, t: usize) -> [usize; 4] {
+        let p = self.mesh.corners(t);
+        let (lo, hi) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
+        [
+            self.cell(f64::from(lo.x), 0),
+            self.cell(f64::from(hi.x), 0),
+            self.cell(f64::from(lo.y), 1),
+            self.cell(f64::from(hi.y), 1),
+        ]
+    }
+
+    /// The grid with its cells' triangle lists, in triangle order (a counting sort).
+    fn filled(mut self, spans: &[[usize; 4]]) -> Self {
+        let cells = self.cells;
+        let mut start = vec![0u32; cells * cells + 1];
+        for s in spans {
+            for i in s[0]..=s[1] {
+                for j in s[2]..=s[3] {
+                    start[i * cells + j + 1] += 1;
+                }
+            }
+        }
+        for c in 0..cells * cells {
+            start[c + 1] += start[c];
+        }
+        let mut next = start.clone();
+        let mut list = vec![0u32; start[cells * cells] as usize];
+        for (t, s) in spans.iter().enumerate() {
+            for i in s[0]..=s[1] {
+                for j in s[2]..=s[3] {
+                    let at = &mut next[i * cells + j];
+                    list[*at as usize] = t as u32;
+                    *at += 1;
+                }
+            }
+        }
+        self.start = start;
+        self.list = list;
+        self
+    }
+}
+
+impl WindingNumber for RayWinding<'_> {
+    /// An integer, 0 outside the mesh's `x, y` bounds.
+    fn winding_number(&self, q: Vec3) -> f64 {
+        let (x, y) = (f64::from(q.x), f64::from(q.y));
+        // Also false for NaN. On the upper bound the moved point is past every triangle.
+        if !(x >= self.lo[0] && x <= self.hi[0] && y >= self.lo[1] && y <= self.hi[1]) {
+            return 0.0;
+        }
+        let c = self.cell(x, 0) * self.cells + self.cell(y, 1);
+        let tris = &self.list[self.start[c] as usize..self.start[c + 1] as usize];
+        let w: i64 = tris.iter().map(|&t| crossing(self.mesh.corners(t as usize), q)).sum();
+        w as f64
+    }
+}
+
+/// What the ray from `q` towards `+z` counts for triangle `t`: ±1 (the sign of its normal's
+/// `z`) where it passes through the triangle (module docs: `q` moved by `(ε, ε²)`), else 0.
+fn crossing(t: [Vec3; 3], q: Vec3) -> i64 {
+    let xy = |p: Vec3| Coord { x: f64::from(p.x), y: f64::from(p.y) };
+    let [a, b, c] = t.map(xy);
+    let orientation = robust::orient2d(a, b, c);
+    if orientation == 0.0 {
+        return 0;
+    }
+    let s = orientation.signum();
+    let p = xy(q);
+    let inside = [(a, b), (b, c), (c, a)].iter().all(|&(u, v)| side(u, v, p) == s);
+    if !inside {
+        return 0;
+    }
+    let xyz = |p: Vec3| Coord3D { x: f64::from(p.x), y: f64::from(p.y), z: f64::from(p.z) };
+    // Positive where `q` lies below the plane for a triangle counterclockwise from above.
+    let below = robust::orient3d(xyz(t[0]), xyz(t[1]), xyz(t[2]), xyz(q)) * s > 0.0;
+    if below { s as i64 } else { 0 }
+}
+
+/// The side (±1) of the directed line `u → v` (`u ≠ v`) that `p` moved by `(ε, ε²)` lies on:
+/// the sign of `orient2d(u, v, p) + ε (u.y − v.y) + ε² (v.x − u.x)`.
+fn side(u: Coord<f64>, v: Coord<f64>, p: Coord<f64>) -> f64 {
+    let d = robust::orient2d(u, v, p);
+    if d != 0.0 {
+        d.signum()
+    } else if u.y != v.y {
+        (u.y - v.y).signum()
+    } else {
+        (v.x - u.x).signum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_pcg::Pcg64;
+
+    use super::*;
+    use crate::geom::winding::WindingTree;
+
+    /// Points on the cube's grid lines, its faces' diagonals and its vertices' verticals: every
+    /// tie the moved ray has to settle. On the walls `x = 0` and `y = 0` the point moved by
+    /// `(ε, ε²)` is inside, on `x = 1` and `y = 1` outside.
+    #[test]
+    fn a_cube_is_one_inside_and_zero_outside_even_through_its_edges() {
+        let cube = crate::io::tests::cube();
+        let rays = RayWinding::new(&cube);
+        for &x in &[0.0, 0.25, 0.5, 1.0] {
+            for &y in &[0.0, 0.5, 0.75, 1.0] {
+                let inside = (0.0..1.0).contains(&x) && (0.0..1.0).contains(&y);
+                for &z in &[-1.0, 0.5, 2.0] {
+                    let q = Vec3::new(x, y, z);
+                    let expected = if inside && z == 0.5 { 1.0 } else { 0.0 };
+                    assert_eq!(rays.winding_number(q), expected, "{q}");
+                }
+            }
+        }
+        for q in [Vec3::new(2.0, 0.5, 0.5), Vec3::new(0.5, -1.0, 0.5), Vec3::splat(f32::NAN)] {
+            assert_eq!(rays.winding_number(q), 0.0, "{q}");
+        }
+    }
+
+    /// Two cubes that overlap: 2 in the overlap, as the generalized winding number.
+    #[test]
+    fn overlapping_parts_count_twice() {
+        let a = crate::io::tests::cube();
+        let shifted: Vec<Vec3> = a.positions.iter().map(|&p| p + Vec3::splat(0.5)).collect();
+        let k = a.positions.len() as u32;
+        let positions = a.positions.iter().copied().chain(shifted).collect();
+        let triangles =
+            a.triangles.iter().copied().chain(a.triangles.iter().map(|t| t.map(|i| i + k)));
+        let mesh = TriMesh::new(positions, triangles.collect()).expect("mesh");
+        let rays = RayWinding::new(&mesh);
+        assert_eq!(rays.winding_number(Vec3::splat(0.75)), 2.0);
+        assert_eq!(rays.winding_number(Vec3::splat(0.25)), 1.0);
+        assert_eq!(rays.winding_number(Vec3::splat(1.25)), 1.0);
+        assert_eq!(rays.winding_number(Vec3::new(1.25, 0.25, 0.25)), 0.0);
+    }
+
+    /// On a real closed mesh the counts are the winding tree's, rounded, at random points
+    /// and at points on the mesh's own vertex coordinates (ties in `x, y`). The tree is read
+    /// a little way along the move of the ray's point: a point on a vertical face (fandisk has
+    /// one at `x = 0`) is on the surface, where both answers are right, and the move decides.
+    #[test]
+    fn counts_equal_the_winding_tree_on_a_closed_mesh() {
+        let bytes = crate::io::tests::mesh_bytes("fandisk.obj");
+        let raw = crate::io::read_mesh_bytes(&bytes, crate::io::MeshFormat::Obj).expect("fandisk");
+        let (mesh, _) = raw.clean().expect("clean fandisk");
+        let topo = mesh.topology();
+        assert!(topo.is_watertight() && topo.misoriented_edges == 0);
+        let (rays, tree) = (RayWinding::new(&mesh), WindingTree::build(&mesh));
+        let (lo, hi) = mesh.bounds();
+        let mut rng = Pcg64::seed_from_u64(7);
+        let mut inside = 0;
+        for n in 0..4000 {
+            let q = if n % 2 == 0 {
+                lo + (hi - lo) * Vec3::new(rng.random(), rng.random(), rng.random())
+            } else {
+                let v = mesh.positions[rng.random_range(0..mesh.positions.len())];
+                Vec3::new(v.x, v.y, lo.z + (hi.z - lo.z) * rng.random::<f32>())
+            };
+            let w = tree.winding_number(q + 1e-5 * (hi - lo).length() * Vec3::new(1.0, 1e-3, 0.0));
+            // Within rounding of the surface the tree's value is not an integer.
+            if (w - w.round()).abs() < 0.05 {
+                assert_eq!(rays.winding_number(q), w.round(), "{q}: tree {w}");
+                inside += usize::from(w > 0.5);
+            }
+        }
+        assert!(inside > 200, "{inside} points inside");
+    }
+}
