@@ -308,6 +308,9 @@ pub(crate) fn compute_pivots_with(
     // sides, and a test of both sides would drop it (measured at pivot-256 on the shared open
     // meshes: cycloidal's decode lost 99 % of its triangles, p2s 3.2e-3 → 42e-3).
     let overlaps = if winding.is_none() { queries.overlaps() } else { None };
+    // Prepared here, not on first use inside the parallel loop: its build is parallel too, and
+    // a worker waiting on it could take up a task that waits on it again.
+    let whole = overlaps.map(|_| queries.winding());
     let face_normals = match opts.plane {
         PlaneRule::PatchFit => queries.face_normals(),
         PlaneRule::Closest => &[],
@@ -335,10 +338,9 @@ pub(crate) fn compute_pivots_with(
                 }
                 _ => closest,
             };
-            let internal = overlaps.is_some_and(|o| {
+            let internal = overlaps.zip(whole).is_some_and(|(o, whole)| {
                 let lo = grid.vertex_pos(unpack(active.keys[v])).as_vec3();
-                hit.triangle != u32::MAX
-                    && o.is_internal(queries.winding(), hit.triangle, hit.point, lo, h)
+                hit.triangle != u32::MAX && o.is_internal(whole, hit.triangle, hit.point, lo, h)
             });
             (token, internal)
         })

@@ -14,7 +14,9 @@
 //! edge run it in opposite directions, so the moved point lies inside exactly one of them where
 //! both project to the same side, and in both or neither across a fold of the projection, where
 //! their signs cancel. Vertical triangles have no area in the projection: the moved ray misses
-//! them. A point on a triangle's plane counts as above it.
+//! them. A point on a triangle's plane counts as above it, and a point on the surface itself
+//! has winding number 1/2, the mean of its two sides: it is neither clearly inside nor clearly
+//! outside, which the thresholds above 1/2 of [`crate::encode::overlap`] rely on.
 //!
 //! Cost: the triangles are bucketed by the cells of a uniform grid over the mesh's `x, y`
 //! bounds that their boxes overlap, `O(T)` to build (about 2 cells a triangle), coarser where
@@ -122,7 +124,7 @@ impl<'a> RayWinding<'a> {
 }
 
 impl WindingNumber for RayWinding<'_> {
-    /// An integer, 0 outside the mesh's `x, y` bounds.
+    /// An integer, 0 outside the mesh's `x, y` bounds; 1/2 on the surface.
     fn winding_number(&self, q: Vec3) -> f64 {
         let (x, y) = (f64::from(q.x), f64::from(q.y));
         // Also false for NaN. On the upper bound the moved point is past every triangle.
@@ -131,7 +133,15 @@ impl WindingNumber for RayWinding<'_> {
         }
         let c = self.cell(x, 0) * self.cells + self.cell(y, 1);
         let tris = &self.list[self.start[c] as usize..self.start[c + 1] as usize];
-        let w: i64 = tris.iter().map(|&t| crossing(self.mesh.corners(t as usize), q)).sum();
+        let mut w = 0i64;
+        for &t in tris {
+            let corners = self.mesh.corners(t as usize);
+            // The cell holds every triangle whose box holds `q`'s `x, y`.
+            if on_triangle(corners, q) {
+                return 0.5;
+            }
+            w += crossing(corners, q);
+        }
         w as f64
     }
 }
@@ -157,6 +167,29 @@ fn crossing(t: [Vec3; 3], q: Vec3) -> i64 {
     if below { s as i64 } else { 0 }
 }
 
+/// Whether `q` lies on the closed triangle `t`: in its plane and, in a projection on a
+/// coordinate plane where it has area (one exists unless it has none), inside it or on its
+/// border. Exact.
+fn on_triangle(t: [Vec3; 3], q: Vec3) -> bool {
+    let (lo, hi) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
+    let xyz = |p: Vec3| Coord3D { x: f64::from(p.x), y: f64::from(p.y), z: f64::from(p.z) };
+    if !(q.cmpge(lo).all() && q.cmple(hi).all())
+        || robust::orient3d(xyz(t[0]), xyz(t[1]), xyz(t[2]), xyz(q)) != 0.0
+    {
+        return false;
+    }
+    for (i, j) in [(0, 1), (0, 2), (1, 2)] {
+        let on = |p: Vec3| Coord { x: f64::from(p[i]), y: f64::from(p[j]) };
+        let area = robust::orient2d(on(t[0]), on(t[1]), on(t[2]));
+        if area != 0.0 {
+            return [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])]
+                .iter()
+                .all(|&(u, v)| robust::orient2d(on(u), on(v), on(q)) * area >= 0.0);
+        }
+    }
+    false
+}
+
 /// The side (±1) of the directed line `u → v` (`u ≠ v`) that `p` moved by `(ε, ε²)` lies on:
 /// the sign of `orient2d(u, v, p) + ε (u.y − v.y) + ε² (v.x − u.x)`.
 fn side(u: Coord<f64>, v: Coord<f64>, p: Coord<f64>) -> f64 {
@@ -178,25 +211,34 @@ mod tests {
     use super::*;
     use crate::geom::winding::WindingTree;
 
-    /// Points on the cube's grid lines, its faces' diagonals and its vertices' verticals: every
-    /// tie the moved ray has to settle. On the walls `x = 0` and `y = 0` the point moved by
-    /// `(ε, ε²)` is inside, on `x = 1` and `y = 1` outside.
+    /// Points whose rays run through the cube's face diagonals, edges and vertices: every tie
+    /// the moved ray has to settle; 1/2 on the walls.
     #[test]
     fn a_cube_is_one_inside_and_zero_outside_even_through_its_edges() {
         let cube = crate::io::tests::cube();
         let rays = RayWinding::new(&cube);
         for &x in &[0.0, 0.25, 0.5, 1.0] {
             for &y in &[0.0, 0.5, 0.75, 1.0] {
-                let inside = (0.0..1.0).contains(&x) && (0.0..1.0).contains(&y);
+                let wall = x == 0.0 || x == 1.0 || y == 0.0 || y == 1.0;
                 for &z in &[-1.0, 0.5, 2.0] {
                     let q = Vec3::new(x, y, z);
-                    let expected = if inside && z == 0.5 { 1.0 } else { 0.0 };
+                    let expected = match (z == 0.5, wall) {
+                        (true, true) => 0.5,
+                        (true, false) => 1.0,
+                        (false, _) => 0.0,
+                    };
                     assert_eq!(rays.winding_number(q), expected, "{q}");
                 }
             }
         }
         for q in [Vec3::new(2.0, 0.5, 0.5), Vec3::new(0.5, -1.0, 0.5), Vec3::splat(f32::NAN)] {
             assert_eq!(rays.winding_number(q), 0.0, "{q}");
+        }
+        // On the surface: faces (the top one, horizontal, too), edges, a vertex.
+        for q in
+            [[0.0, 0.5, 0.5], [0.5, 0.5, 1.0], [0.5, 0.5, 0.0], [1.0, 1.0, 0.5], [0.0, 0.0, 0.0]]
+        {
+            assert_eq!(rays.winding_number(Vec3::from(q)), 0.5, "{q:?}");
         }
     }
 
@@ -219,8 +261,9 @@ mod tests {
 
     /// On a real closed mesh the counts are the winding tree's, rounded, at random points
     /// and at points on the mesh's own vertex coordinates (ties in `x, y`). The tree is read
-    /// a little way along the move of the ray's point: a point on a vertical face (fandisk has
-    /// one at `x = 0`) is on the surface, where both answers are right, and the move decides.
+    /// a little way along the move of the ray's point, which decides where the vertical line
+    /// of a vertex meets the surface; on the surface itself (fandisk has a face at `x = 0`)
+    /// the count is 1/2.
     #[test]
     fn counts_equal_the_winding_tree_on_a_closed_mesh() {
         let bytes = crate::io::tests::mesh_bytes("fandisk.obj");
@@ -231,7 +274,7 @@ mod tests {
         let (rays, tree) = (RayWinding::new(&mesh), WindingTree::build(&mesh));
         let (lo, hi) = mesh.bounds();
         let mut rng = Pcg64::seed_from_u64(7);
-        let mut inside = 0;
+        let (mut inside, mut on_surface) = (0, 0);
         for n in 0..4000 {
             let q = if n % 2 == 0 {
                 lo + (hi - lo) * Vec3::new(rng.random(), rng.random(), rng.random())
@@ -240,12 +283,15 @@ mod tests {
                 Vec3::new(v.x, v.y, lo.z + (hi.z - lo.z) * rng.random::<f32>())
             };
             let w = tree.winding_number(q + 1e-5 * (hi - lo).length() * Vec3::new(1.0, 1e-3, 0.0));
-            // Within rounding of the surface the tree's value is not an integer.
-            if (w - w.round()).abs() < 0.05 {
-                assert_eq!(rays.winding_number(q), w.round(), "{q}: tree {w}");
+            let r = rays.winding_number(q);
+            if r == 0.5 {
+                on_surface += 1;
+            } else if (w - w.round()).abs() < 0.05 {
+                // Within rounding of the surface the tree's value is not an integer.
+                assert_eq!(r, w.round(), "{q}: tree {w}");
                 inside += usize::from(w > 0.5);
             }
         }
-        assert!(inside > 200, "{inside} points inside");
+        assert!(inside > 200 && on_surface < 400, "{inside} inside, {on_surface} on the surface");
     }
 }
