@@ -9,7 +9,7 @@ use p2v_core::encode::sign::Pseudonormals;
 use p2v_core::eval::metrics::sample_surface;
 use p2v_core::geom::closest::MeshBvh;
 use p2v_core::geom::normalize::Normalization;
-use p2v_core::geom::winding::WindingTree;
+use p2v_core::geom::winding::{WindingNumber, WindingTree};
 use p2v_core::glam::Vec3;
 use p2v_core::repair::watertight::WatertightOptions;
 use p2v_core::{

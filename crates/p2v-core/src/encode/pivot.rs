@@ -259,8 +259,9 @@ impl<'a> MeshQueries<'a> {
     }
 
     /// The mesh's winding numbers: counted along rays where the mesh is closed and
-    /// consistently oriented ([`RayWinding`]: exact, and its build a few milliseconds where the
-    /// tree's takes 0.1 s on igea), else the generalized ones of the [`WindingTree`].
+    /// consistently oriented ([`RayWinding`]: exact; on igea its build and the topology check
+    /// take 25–30 ms, the tree's build 80–110 ms), else the generalized ones of the
+    /// [`WindingTree`].
     fn winding(&self) -> &dyn WindingNumber {
         self.winding
             .get_or_init(|| {
@@ -592,8 +593,8 @@ const SIGN_DISAGREEMENT: f64 = 0.5;
 /// breaks the decoded surface around it. Face-neighbouring voxels whose planes contradict
 /// each other's signs are checked against the winding number ([`MeshQueries`]' rays or tree);
 /// every voxel whose sign flips has its 26 neighbours checked too, until nothing flips. The
-/// winding numbers are only prepared when some pair disagrees. Counts go to [`PivotStats`]; returns the
-/// voxels whose signs flipped.
+/// winding numbers are only prepared when some pair disagrees. Counts go to [`PivotStats`];
+/// returns the voxels whose signs flipped.
 fn repair_signs(
     queries: &MeshQueries<'_>,
     active: &ActiveHits,

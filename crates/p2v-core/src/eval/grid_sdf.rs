@@ -17,7 +17,7 @@ use glam::UVec3;
 use crate::decode::field::{Field, FieldOptions, close_cracks};
 use crate::decode::mc::{drop_unsupported, sparse_mc};
 use crate::geom::mesh::TriMesh;
-use crate::geom::winding::WindingTree;
+use crate::geom::winding::{WindingNumber, WindingTree};
 
 /// The exact signed-distance field (normalized units, negative inside) of the mesh behind `bvh`
 /// and `winding` (normalized frame) on the corners of the active voxels `active`. The sign is

@@ -115,8 +115,7 @@ impl BlockMap {
             for x in (b.x - 1).max(0)..=(b.x + 1).min(n - 1) {
                 for y in (b.y - 1).max(0)..=(b.y + 1).min(n - 1) {
                     for z in (b.z - 1).max(0)..=(b.z + 1).min(n - 1) {
-                        let c = ((x * n + y) * n + z) as usize;
-                        class[c] = class[c].max(NEAR);
+                        class[((x * n + y) * n + z) as usize] = NEAR;
                     }
                 }
             }

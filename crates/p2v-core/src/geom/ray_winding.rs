@@ -19,10 +19,10 @@
 //! outside, which the thresholds above 1/2 of [`crate::encode::overlap`] rely on.
 //!
 //! Cost: the triangles are bucketed by the cells of a uniform grid over the mesh's `x, y`
-//! bounds that their boxes overlap, `O(T)` to build (about 2 cells a triangle), coarser where
-//! long triangles would put more than [`ENTRY_BUDGET`] entries a triangle; a query reads the
-//! triangles of one cell. On igea (268,686 triangles) the build takes a few milliseconds, where
-//! the winding tree's takes about 0.1 s.
+//! bounds that their boxes overlap, `O(T)` to build, coarser where long triangles would put
+//! more than [`ENTRY_BUDGET`] entries a triangle; a query reads the triangles of one cell. On
+//! igea (268,686 triangles, 367² cells, 5.8 entries a triangle) the build takes 14–18 ms on
+//! the 2-core machine, where the winding tree's takes 80–110 ms.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -37,7 +37,7 @@ pub const ENTRY_BUDGET: u64 = 8;
 /// A closed, consistently oriented mesh prepared for ray-crossing winding numbers.
 pub struct RayWinding<'a> {
     mesh: &'a TriMesh,
-    /// Lower `x, y` bounds of the mesh and cells per unit, per axis.
+    /// The mesh's `x, y` bounds, and cells per unit length, per axis.
     lo: [f64; 2],
     hi: [f64; 2],
     scale: [f64; 2],
@@ -161,9 +161,8 @@ fn crossing(t: [Vec3; 3], q: Vec3) -> i64 {
     if !inside {
         return 0;
     }
-    let xyz = |p: Vec3| Coord3D { x: f64::from(p.x), y: f64::from(p.y), z: f64::from(p.z) };
     // Positive where `q` lies below the plane for a triangle counterclockwise from above.
-    let below = robust::orient3d(xyz(t[0]), xyz(t[1]), xyz(t[2]), xyz(q)) * s > 0.0;
+    let below = orient3d(t, q) * s > 0.0;
     if below { s as i64 } else { 0 }
 }
 
@@ -172,10 +171,7 @@ fn crossing(t: [Vec3; 3], q: Vec3) -> i64 {
 /// border. Exact.
 fn on_triangle(t: [Vec3; 3], q: Vec3) -> bool {
     let (lo, hi) = (t[0].min(t[1]).min(t[2]), t[0].max(t[1]).max(t[2]));
-    let xyz = |p: Vec3| Coord3D { x: f64::from(p.x), y: f64::from(p.y), z: f64::from(p.z) };
-    if !(q.cmpge(lo).all() && q.cmple(hi).all())
-        || robust::orient3d(xyz(t[0]), xyz(t[1]), xyz(t[2]), xyz(q)) != 0.0
-    {
+    if !(q.cmpge(lo).all() && q.cmple(hi).all()) || orient3d(t, q) != 0.0 {
         return false;
     }
     for (i, j) in [(0, 1), (0, 2), (1, 2)] {
@@ -188,6 +184,12 @@ fn on_triangle(t: [Vec3; 3], q: Vec3) -> bool {
         }
     }
     false
+}
+
+/// Shewchuk's exact `orient3d` of triangle `t` and point `q`.
+fn orient3d(t: [Vec3; 3], q: Vec3) -> f64 {
+    let c = |p: Vec3| Coord3D { x: f64::from(p.x), y: f64::from(p.y), z: f64::from(p.z) };
+    robust::orient3d(c(t[0]), c(t[1]), c(t[2]), c(q))
 }
 
 /// The side (±1) of the directed line `u → v` (`u ≠ v`) that `p` moved by `(ε, ε²)` lies on:

@@ -98,8 +98,27 @@ impl WindingTree {
         WindingTree { corners, nodes }
     }
 
+    /// Winding numbers of many points, in parallel, in query order.
+    pub fn winding_numbers(&self, queries: &[Vec3]) -> Vec<f64> {
+        queries.par_iter().map(|&q| self.winding_number(q)).collect()
+    }
+}
+
+/// Winding numbers at points of a mesh's frame: [`WindingTree`] for any mesh,
+/// [`crate::geom::ray_winding::RayWinding`], exact and cheaper to build, for closed and
+/// consistently oriented ones.
+pub trait WindingNumber: Send + Sync {
     /// The winding number at `q`.
-    pub fn winding_number(&self, q: Vec3) -> f64 {
+    fn winding_number(&self, q: Vec3) -> f64;
+
+    /// Whether `q` is inside (`w ≥ 1/2`).
+    fn is_inside(&self, q: Vec3) -> bool {
+        self.winding_number(q) >= 0.5
+    }
+}
+
+impl WindingNumber for WindingTree {
+    fn winding_number(&self, q: Vec3) -> f64 {
         if self.nodes.is_empty() {
             return 0.0;
         }
@@ -124,35 +143,6 @@ impl WindingTree {
             }
         }
         sum / (4.0 * PI)
-    }
-
-    /// Whether `q` is inside (`w ≥ 1/2`).
-    pub fn is_inside(&self, q: Vec3) -> bool {
-        self.winding_number(q) >= 0.5
-    }
-
-    /// Winding numbers of many points, in parallel, in query order.
-    pub fn winding_numbers(&self, queries: &[Vec3]) -> Vec<f64> {
-        queries.par_iter().map(|&q| self.winding_number(q)).collect()
-    }
-}
-
-/// Winding numbers at points of a mesh's frame: [`WindingTree`] for any mesh,
-/// [`crate::geom::ray_winding::RayWinding`], exact and cheaper to build, for closed and
-/// consistently oriented ones.
-pub trait WindingNumber: Send + Sync {
-    /// The winding number at `q`.
-    fn winding_number(&self, q: Vec3) -> f64;
-
-    /// Whether `q` is inside (`w ≥ 1/2`).
-    fn is_inside(&self, q: Vec3) -> bool {
-        self.winding_number(q) >= 0.5
-    }
-}
-
-impl WindingNumber for WindingTree {
-    fn winding_number(&self, q: Vec3) -> f64 {
-        WindingTree::winding_number(self, q)
     }
 }
 
