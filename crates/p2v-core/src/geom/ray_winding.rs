@@ -296,4 +296,50 @@ mod tests {
         }
         assert!(inside > 200 && on_surface < 400, "{inside} inside, {on_surface} on the surface");
     }
+    /// Arbitrary closed meshes: icospheres with random radii per vertex, their vertices
+    /// snapped to a lattice of 1/16 and queried on a lattice of 1/32, so that rays run through
+    /// vertices and along edges all the time; each with a shifted copy, so that parts overlap
+    /// (winding number 2). The counts equal the tree's read a little way along the move.
+    #[test]
+    fn counts_equal_the_winding_tree_on_random_lattice_meshes() {
+        let snap = |x: f32| (x * 16.0).round() / 16.0;
+        let (mut checked, mut twice) = (0, 0);
+        for seed in 0..6 {
+            let mut rng = crate::geom::closest::test_meshes::rng(seed);
+            let sphere = crate::geom::closest::test_meshes::icosphere(2, 1.0);
+            let positions: Vec<Vec3> = sphere
+                .positions
+                .iter()
+                .map(|&p| (p * rng.random_range(0.6..1.0f32)).map(snap))
+                .collect();
+            let k = positions.len() as u32;
+            let shifted = positions.iter().map(|&p| p + Vec3::new(0.5, 0.25, 0.0));
+            let triangles = sphere.triangles.iter().copied();
+            let mesh = TriMesh::new(
+                positions.iter().copied().chain(shifted).collect(),
+                triangles.clone().chain(triangles.map(|t| t.map(|i| i + k))).collect(),
+            )
+            .expect("mesh");
+            let topo = mesh.topology();
+            if !(topo.is_watertight() && topo.misoriented_edges == 0) {
+                continue; // snapping folded a triangle onto another
+            }
+            let (rays, tree) = (RayWinding::new(&mesh), WindingTree::build(&mesh));
+            for n in 0..3000 {
+                let q = Vec3::new(
+                    rng.random_range(-40..56) as f32,
+                    rng.random_range(-40..48) as f32,
+                    rng.random_range(-40..40) as f32,
+                ) / 32.0;
+                let w = tree.winding_number(q + Vec3::new(1e-5, 1e-8, 0.0));
+                let r = rays.winding_number(q);
+                if r != 0.5 && (w - w.round()).abs() < 0.05 {
+                    assert_eq!(r, w.round(), "seed {seed}, point {n} {q}: tree {w}");
+                    checked += 1;
+                    twice += usize::from(r == 2.0);
+                }
+            }
+        }
+        assert!(checked > 6000 && twice > 100, "{checked} points checked, {twice} at 2");
+    }
 }
