@@ -125,6 +125,48 @@ fn issue_19_pyramid_512_beats_pivot_256_lifted_to_512_with_fewer_tokens() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// The closed corpus files of at least 1,000 triangles (MANIFEST.md): CAD parts, faceted
+/// spheres and tori, overlapping bodies (`rabbit.obj`, whose inner walls every level drops).
+fn closed_corpus_files() -> Vec<std::path::PathBuf> {
+    let manifest = std::fs::read_to_string(p2v_tests::corpus_dir().join("MANIFEST.md"))
+        .expect("corpus manifest");
+    manifest
+        .lines()
+        .filter_map(|line| {
+            let cols: Vec<&str> = line.split('|').map(str::trim).collect();
+            let big = cols.get(3).and_then(|t| t.parse::<usize>().ok()).is_some_and(|t| t >= 1000);
+            (cols.len() > 4 && cols[4] == "yes" && big)
+                .then(|| p2v_tests::corpus_dir().join(cols[1]))
+        })
+        .collect()
+}
+
+/// The budget's share is of the tokens of pivot-512 itself (its active voxels counted per
+/// block), not of an estimate: with `4 N₂₅₆` for them, round.stl got 0.2052 of them.
+#[test]
+fn issue_19_the_default_budget_holds_on_the_closed_corpus() {
+    let files = closed_corpus_files();
+    assert!(files.len() >= 20, "only {} closed corpus files", files.len());
+    let failures: Vec<String> = files
+        .par_iter()
+        .filter_map(|path| {
+            let mesh = p2v_core::io::read_mesh(path).expect("load");
+            let count = |preset| tokens(&mesh, preset, Score::Error).len();
+            let (pivot_512, pivot_256) =
+                (count(Preset::Pivot { res: 512 }), count(Preset::Pivot { res: 256 }));
+            let pyramid = count(preset("pyramid-512"));
+            let name = path.file_name().expect("name").to_string_lossy();
+            println!("{name}: pyramid-512 {pyramid}, pivot-512 {pivot_512}, pivot-256 {pivot_256}");
+            (pyramid as f64 > TOKEN_SHARE * pivot_512 as f64 || pyramid > pivot_256).then(|| {
+                format!(
+                    "{name}: pyramid-512 {pyramid}, pivot-512 {pivot_512}, pivot-256 {pivot_256}"
+                )
+            })
+        })
+        .collect();
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
 fn custom(levels: &[u32], ratios: &[f64]) -> Preset {
     Preset::Pyramid { levels: levels.to_vec(), ratios: ratios.to_vec() }
 }

@@ -34,6 +34,7 @@ use crate::error::{Error, Result};
 use crate::format::{
     AllocationRecord, BudgetRecord, FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet,
 };
+use crate::geom::active::active_counts;
 use crate::geom::grid::{Grid, MAX_RESOLUTION};
 use crate::geom::mesh::TriMesh;
 use crate::geom::normalize::{DEFAULT_MARGIN, Normalization};
@@ -47,7 +48,8 @@ use pyramid::{
 };
 use rd::{Budget, LevelCosts, allocate_budget};
 use refine::{
-    REFINE_POINTS, even_points, even_points_from, level_points, lifted_field, refine_planes,
+    REFINE_POINTS, even_points, even_points_from, in_row_order, level_points, lifted_field,
+    refine_planes,
 };
 use sign::Pseudonormals;
 
@@ -444,12 +446,16 @@ const CHECK_POINTS_SKIP: usize = 1 << 20;
 
 /// The budgeted pyramid stages of [`encode_with`] ([`rd`]): every level below the finest on the
 /// whole grid, its planes refined for the decoder's lifting ([`refine_planes`]) and its decoded
-/// error measured per block at evenly spread points; the finest level's error and tokens
-/// estimated from the two below it; the allocation that fits the budget; each level's tokens
-/// kept in its own blocks, and the finest level's pivots computed in its blocks only.
+/// error measured per block at evenly spread points; the finest level's tokens counted per
+/// block ([`active_counts`]) and its error estimated from the two levels below; the allocation
+/// that fits the budget; each level's tokens kept in its own blocks, and the finest level's
+/// pivots computed in its blocks only.
 ///
-/// The finest level is not computed everywhere because that alone is the encode of
-/// `pivot-r_max`; the levels below it cost a quarter of that and less.
+/// The finest level's pivots are not computed everywhere because that alone is the encode of
+/// `pivot-r_max`; the levels below it cost a quarter of that and less, and the count of the
+/// finest level's active voxels less again. The count makes a share of the budget one of
+/// `pivot-r_max`'s tokens, not of an estimate of them: with `4 N₂₅₆` for them, the default
+/// budget of 0.2 spent between 0.1965 and 0.2052 of them on the shared meshes and corpus.
 fn encode_budgeted(
     unit: &TriMesh,
     normals: &Pseudonormals,
@@ -464,8 +470,9 @@ fn encode_budgeted(
     let coarse_grid = Grid::new(levels[0])?;
     let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
     let queries = MeshQueries::new(unit);
-    let check_points =
-        stages.run("refine points", || even_points_from(unit, REFINE_POINTS, CHECK_POINTS_SKIP));
+    let check_points = stages.run("refine points", || {
+        in_row_order(&even_points_from(unit, REFINE_POINTS, CHECK_POINTS_SKIP), coarse_grid)
+    });
     // Each check point stands for the same area.
     let per_point = unit.area() / check_points.len().max(1) as f64;
     let mut below = Vec::with_capacity(top);
@@ -473,6 +480,8 @@ fn encode_budgeted(
     // Per level below the finest, per active block.
     let mut errors: Vec<Vec<f64>> = Vec::with_capacity(top);
     let mut tokens: Vec<Vec<u64>> = Vec::with_capacity(top);
+    // Per active block, the active voxels of the level below the finest.
+    let mut voxels = Vec::new();
     for &r in &levels[..top] {
         let grid = Grid::new(r)?;
         let (active, lists) = stages
@@ -483,7 +492,8 @@ fn encode_budgeted(
         if blocks_active.is_empty() {
             blocks_active = active_blocks(&pivots.keys, r, blocks);
         }
-        let points = stages.run("refine points", || even_points(unit, level_points(r)));
+        let points =
+            stages.run("refine points", || in_row_order(&even_points(unit, level_points(r)), grid));
         stages.run("refine", || refine_planes(&mut pivots, &points, r_max, &coarse_opts));
         // The error is measured at points the planes were not fitted to: the fit's own
         // residual is smaller the more unknowns a block has per point, which would favour the
@@ -497,22 +507,38 @@ fn encode_budgeted(
         });
         errors.push(sums.into_iter().map(|e| e * per_point).collect());
         tokens.push(block_token_counts(&pivots.keys, r, blocks, &blocks_active));
+        voxels = block_token_counts(&active.keys, r, blocks, &blocks_active);
         below.push(pivots);
     }
-    let costs =
-        stages.run("allocation", || finest_estimate(levels, &errors, &tokens, blocks_active.len()));
+    let grid = Grid::new(r_max)?;
+    let counts = stages.run("finest count", || active_counts(unit, grid, BUDGET_BLOCK_VOXELS));
+    // The finest level's tokens per block: its active voxels, less the share of them that the
+    // level below dropped in the block (inner walls of overlapping parts). Blocks without a
+    // token of the coarsest level count none: every level drops their surface as inner wall.
+    let kept = &tokens[top - 1];
+    let finest: Vec<u64> = (0..blocks_active.len())
+        .map(|b| {
+            let count = u64::from(counts[blocks_active[b] as usize]);
+            if kept[b] < voxels[b] {
+                (count as f64 * kept[b] as f64 / voxels[b] as f64).round() as u64
+            } else {
+                count
+            }
+        })
+        .collect();
+    let costs = stages.run("allocation", || finest_estimate(levels, &errors, &tokens, &finest));
     let (mut map, mut record) =
         stages.run("allocation", || allocate_budget(blocks, &blocks_active, &costs, budget))?;
     let below_top = below[top - 1].clone();
     let mut pivots: Vec<Pivots> =
         below.into_iter().enumerate().map(|(l, p)| keep_level(p, &mut map, l as u8)).collect();
-    let grid = Grid::new(r_max)?;
     let mut finest = stages.run("pivots", || {
         pivots_in_blocks(&queries, normals, grid, &mut map, top as u8, &opts.pivot)
     });
-    // The finest level's tokens were estimated; where they came out over the budget, the
-    // finest blocks of least estimated gain per token go down one level, whose tokens are
-    // known, until the budget holds.
+    // The finest level's blocks also adopt the pivots beside them in empty blocks, and the
+    // sign repair may drop some; where that came out over the budget, the finest blocks of
+    // least estimated gain per token go down one level, whose tokens are known, until the
+    // budget holds.
     let spent = |p: &[Pivots], f: &Pivots| p.iter().map(Pivots::len).sum::<usize>() + f.len();
     let excess = (spent(&pivots, &finest) as u64).saturating_sub(record.tokens);
     if excess > 0 {
@@ -557,8 +583,8 @@ fn keep_level(mut p: Pivots, map: &mut BlockMap, level: u8) -> Pivots {
 }
 
 /// The costs of every level per active block: the measured ones of the levels below the
-/// finest, and for the finest an estimate, since it is not computed before the allocation:
-/// tokens scale with the area in voxels, `(r_max / r)²` times those of the level `r` below, and
+/// finest, and for the finest its tokens `finest` as counted ([`encode_budgeted`]) and an
+/// estimated error, since it is not computed before the allocation:
 /// the error falls by the block's own rate between the two levels below, taken between `1/4`
 /// (second order: a smooth patch's distance from a plane grows with `h²`) and 1 (no gain), or
 /// by `r / r_max` (first order, as at a sharp edge) where there is only one level below.
@@ -566,11 +592,11 @@ fn finest_estimate(
     levels: &[u32],
     errors: &[Vec<f64>],
     tokens: &[Vec<u64>],
-    blocks: usize,
+    finest: &[u64],
 ) -> LevelCosts {
     let top = levels.len() - 1;
     let step = f64::from(levels[top]) / f64::from(levels[top - 1]);
-    let (errors, tokens) = (0..blocks)
+    let (errors, tokens) = (0..finest.len())
         .map(|b| {
             let mut e: Vec<f64> = errors.iter().map(|level| level[b]).collect();
             let mut t: Vec<u64> = tokens.iter().map(|level| level[b]).collect();
@@ -581,7 +607,7 @@ fn finest_estimate(
                 1.0 / step
             };
             e.push(last * rate);
-            t.push((t[top - 1] as f64 * step * step).round() as u64);
+            t.push(finest[b]);
             (e, t)
         })
         .unzip();

@@ -46,6 +46,7 @@ use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
 use crate::decode::lift::is_moved;
 use crate::encode::pivot::{PivotOptions, Pivots};
+use crate::geom::active::group_by_bucket;
 use crate::geom::grid::CellIndex;
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
@@ -132,6 +133,19 @@ pub fn even_points_from(mesh: &TriMesh, n: usize, skip: usize) -> Vec<Vec3> {
         }
     });
     points
+}
+
+/// `points` grouped by the row `(i, j)` of their voxel of `grid`, rows in key order, each row's
+/// points in their order (a counting sort, `O(P + r²)`): the tokens are in key order, so the
+/// fields of points in this order read the planes and the cell index nearly in memory order,
+/// where the triangles' order reads them all over.
+pub fn in_row_order(points: &[Vec3], grid: Grid) -> Vec<Vec3> {
+    let res = grid.res() as usize;
+    let row = |p: &Vec3| {
+        let c = grid.cell_of(*p);
+        c.x as usize * res + c.y as usize
+    };
+    group_by_bucket(res * res, points.iter().map(|p| (row(p), *p))).1
 }
 
 /// A token's plane as the decoder reads it, with the frame of its unknowns.

@@ -142,7 +142,8 @@ pub enum Budget {
     /// At most this many tokens.
     Tokens(u64),
     /// At most this share, in `(0, 1]`, of the tokens of `pivot-r_max` (the finest level on
-    /// every block), as estimated before the finest level is computed.
+    /// every block), counted before the finest level is computed: its active voxels per block,
+    /// less the share of them that the level below drops there (inner walls).
     Share(f64),
 }
 
@@ -158,7 +159,7 @@ impl Budget {
         }
     }
 
-    /// The budget in tokens, given the estimated tokens of the finest level on every block.
+    /// The budget in tokens, given the tokens of the finest level on every block.
     pub fn tokens(&self, finest: u64) -> u64 {
         match *self {
             Budget::Tokens(n) => n,

@@ -187,25 +187,8 @@ fn slab_lists(
     grid: Grid,
     keep: &(impl Fn(UVec3) -> bool + Sync),
 ) -> Vec<SlabLists> {
-    let res = grid.res();
-    let slabs = res.div_ceil(SLAB_VOXELS) as usize;
-    let r = f64::from(res);
-    let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
-    let spans: Vec<std::ops::RangeInclusive<u32>> = (0..mesh.triangles.len())
-        .into_par_iter()
-        .map(|t| {
-            let (first, last) = candidate_box(mesh.corners(t).map(to_grid), res);
-            first.x / SLAB_VOXELS..=last.x / SLAB_VOXELS
-        })
-        .collect();
-    let (starts, bucketed) = group_by_bucket(
-        slabs,
-        spans
-            .iter()
-            .enumerate()
-            .flat_map(|(t, span)| span.clone().map(move |s| (s as usize, t as u32))),
-    );
-    (0..slabs)
+    let (starts, bucketed) = triangles_by_slab(mesh, grid.res(), SLAB_VOXELS);
+    (0..starts.len() - 1)
         .into_par_iter()
         .map(|s| {
             let bucket = &bucketed[starts[s] as usize..starts[s + 1] as usize];
@@ -214,10 +197,86 @@ fn slab_lists(
         .collect()
 }
 
+/// The triangles of `mesh` (normalized frame) whose overlap tests on the grid of resolution
+/// `res` visit each slab of `thickness` voxels along `x`, ascending in every slab: the slabs'
+/// starts (one more than the slabs) and the bucketed triangle indices.
+fn triangles_by_slab(mesh: &TriMesh, res: u32, thickness: u32) -> (Vec<u32>, Vec<u32>) {
+    let slabs = res.div_ceil(thickness) as usize;
+    let r = f64::from(res);
+    let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
+    let spans: Vec<std::ops::RangeInclusive<u32>> = (0..mesh.triangles.len())
+        .into_par_iter()
+        .map(|t| {
+            let (first, last) = candidate_box(mesh.corners(t).map(to_grid), res);
+            first.x / thickness..=last.x / thickness
+        })
+        .collect();
+    group_by_bucket(
+        slabs,
+        spans
+            .iter()
+            .enumerate()
+            .flat_map(|(t, span)| span.clone().map(move |s| (s as usize, t as u32))),
+    )
+}
+
+/// The number of active voxels of `grid` (those [`ActiveVoxels::find`] finds, by the same
+/// overlap test) in each block of `block³` voxels, flat index `(bx n + by) n + bz` for
+/// `n = res / block` blocks per side; `block` must divide the resolution.
+///
+/// Why: a budgeted pyramid needs the finest level's tokens per block before it decides which
+/// blocks to compute at that level. Neither closest points nor triangle lists are made: one
+/// bit per voxel of a slab `block` voxels thick, so memory is `block · res² / 8` bytes a
+/// thread. Cost: the overlap tests of the active-voxel stage alone (igea at 512: 0.16 s on one
+/// thread, 0.08 s on two).
+pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
+    let res = grid.res();
+    assert!(block > 0 && res.is_multiple_of(block), "blocks of {block} voxels do not tile {res}");
+    let n = (res / block) as usize;
+    let r = f64::from(res);
+    let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
+    let (starts, bucketed) = triangles_by_slab(mesh, res, block);
+    let per_slab: Vec<Vec<u32>> = (0..n)
+        .into_par_iter()
+        .map(|s| {
+            let x0 = s as u32 * block;
+            let bucket = &bucketed[starts[s] as usize..starts[s + 1] as usize];
+            let (plane, row) = (res as usize * res as usize, res as usize);
+            let mut bits = vec![0u64; (block as usize * plane).div_ceil(64)];
+            for &t in bucket {
+                let tri = mesh.corners(t as usize).map(to_grid);
+                overlapping_voxels(
+                    tri,
+                    res,
+                    x0..x0 + block,
+                    |_| true,
+                    |idx| {
+                        let at =
+                            (idx.x - x0) as usize * plane + idx.y as usize * row + idx.z as usize;
+                        bits[at / 64] |= 1 << (at % 64);
+                    },
+                );
+            }
+            let mut counts = vec![0u32; n * n];
+            for (w, &word) in bits.iter().enumerate() {
+                let mut rest = word;
+                while rest != 0 {
+                    let at = w * 64 + rest.trailing_zeros() as usize;
+                    rest &= rest - 1;
+                    let (y, z) = ((at % plane) / row, at % row);
+                    counts[(y / block as usize) * n + z / block as usize] += 1;
+                }
+            }
+            counts
+        })
+        .collect();
+    per_slab.concat()
+}
+
 /// A counting sort: the values of `items` grouped by their bucket (`< buckets`), in their order
 /// within each bucket, and where each bucket starts (`buckets + 1` offsets). `items` is walked
 /// twice, to count and to place.
-fn group_by_bucket<T: Copy + Default>(
+pub(crate) fn group_by_bucket<T: Copy + Default>(
     buckets: usize,
     items: impl Iterator<Item = (usize, T)> + Clone,
 ) -> (Vec<u32>, Vec<T>) {
@@ -725,6 +784,37 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// The counts per block are the reference's active voxels counted per block, for blocks
+    /// of 1, 4 and 8 voxels (slabs as thick), on a real mesh and on the soup with faces on
+    /// grid planes, where touching counts on both sides.
+    #[test]
+    fn block_counts_equal_the_reference_voxels() {
+        use crate::geom::closest::test_meshes::{in_cube, rng, shared_obj};
+        let mut r = rng(11);
+        let mut soup = TriMesh::default();
+        for t in 0..200u32 {
+            let a = in_cube(&mut r, 0.45);
+            let z = (a.z * 32.0).round() / 32.0;
+            let [a, b, c] = [a, a + in_cube(&mut r, 0.08), a + in_cube(&mut r, 0.08)]
+                .map(|p| if t % 2 == 0 { Vec3::new(p.x, p.y, z) } else { p });
+            soup.positions.extend([a, b, c]);
+            soup.triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
+        }
+        for (name, mesh) in [("spot", shared_obj("spot.obj")), ("soup", soup)] {
+            for (res, block) in [(8u32, 1u32), (32, 4), (64, 8), (64, 4)] {
+                let grid = Grid::new(res).expect("grid");
+                let n = res / block;
+                let mut expected = vec![0u32; (n as usize).pow(3)];
+                for &k in &sorted_pairs(&mesh, grid, |_| true).keys {
+                    let b = unpack(k) / block;
+                    expected[((b.x * n + b.y) * n + b.z) as usize] += 1;
+                }
+                assert!(expected.iter().any(|&c| c > 0), "{name} at {res}");
+                assert_eq!(active_counts(&mesh, grid, block), expected, "{name} {res}/{block}");
             }
         }
     }
