@@ -187,20 +187,25 @@ fn slab_lists(
     grid: Grid,
     keep: &(impl Fn(UVec3) -> bool + Sync),
 ) -> Vec<SlabLists> {
-    let (starts, bucketed) = triangles_by_slab(mesh, grid.res(), SLAB_VOXELS);
-    (0..starts.len() - 1)
+    let (starts, bucketed, spans) = triangles_by_slab(mesh, grid.res(), SLAB_VOXELS);
+    let lists = (0..starts.len() - 1)
         .into_par_iter()
         .map(|s| {
             let bucket = &bucketed[starts[s] as usize..starts[s + 1] as usize];
             SlabLists::build(mesh, grid, s as u32 * SLAB_VOXELS, bucket, keep)
         })
-        .collect()
+        .collect();
+    // Freed only now: freed before the slabs are built, its 12 bytes a triangle raise glibc's
+    // mmap threshold, the slabs' buffers then come from the heap, which gives memory back
+    // later (igea pivot-512: 5.5 MB more at the peak).
+    drop(spans);
+    lists
 }
 
 /// The triangles of `mesh` (normalized frame) whose overlap tests on the grid of resolution
 /// `res` visit each slab of `thickness` voxels along `x`, ascending in every slab: the slabs'
-/// starts (one more than the slabs) and the bucketed triangle indices.
-fn triangles_by_slab(mesh: &TriMesh, res: u32, thickness: u32) -> (Vec<u32>, Vec<u32>) {
+/// starts (one more than the slabs), the bucketed triangle indices, and each triangle's slabs.
+fn triangles_by_slab(mesh: &TriMesh, res: u32, thickness: u32) -> SlabBuckets {
     let slabs = res.div_ceil(thickness) as usize;
     let r = f64::from(res);
     let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
@@ -211,14 +216,18 @@ fn triangles_by_slab(mesh: &TriMesh, res: u32, thickness: u32) -> (Vec<u32>, Vec
             first.x / thickness..=last.x / thickness
         })
         .collect();
-    group_by_bucket(
+    let (starts, bucketed) = group_by_bucket(
         slabs,
         spans
             .iter()
             .enumerate()
             .flat_map(|(t, span)| span.clone().map(move |s| (s as usize, t as u32))),
-    )
+    );
+    (starts, bucketed, spans)
 }
+
+/// What [`triangles_by_slab`] returns.
+type SlabBuckets = (Vec<u32>, Vec<u32>, Vec<std::ops::RangeInclusive<u32>>);
 
 /// The number of active voxels of `grid` (those [`ActiveVoxels::find`] finds, by the same
 /// overlap test) in each block of `block³` voxels, flat index `(bx n + by) n + bz` for
@@ -235,7 +244,7 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
     let n = (res / block) as usize;
     let r = f64::from(res);
     let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
-    let (starts, bucketed) = triangles_by_slab(mesh, res, block);
+    let (starts, bucketed, _) = triangles_by_slab(mesh, res, block);
     let per_slab: Vec<Vec<u32>> = (0..n)
         .into_par_iter()
         .map(|s| {
