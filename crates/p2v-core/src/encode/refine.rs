@@ -211,6 +211,24 @@ struct Row {
 /// No token.
 const NONE: u32 = u32::MAX;
 
+/// Per set of axes (bits as in [`row_at`]'s slots: `x` 4, `y` 2, `z` 1), the slots offset along
+/// those axes alone, as a bit set of slots.
+const SLOTS_WITHIN: [u8; 8] = {
+    let mut out = [0u8; 8];
+    let mut axes = 0;
+    while axes < 8 {
+        let mut s = 0;
+        while s < 8 {
+            if s & !axes == 0 {
+                out[axes] |= 1 << s;
+            }
+            s += 1;
+        }
+        axes += 1;
+    }
+    out
+};
+
 /// The colour of voxel `v`: its parity per axis. The voxels of a 2×2×2 block have 8 colours.
 fn colour(v: UVec3) -> usize {
     ((v.x & 1) | (v.y & 1) << 1 | (v.z & 1) << 2) as usize
@@ -282,42 +300,31 @@ fn row_at(
                 );
         }
     }
+    // The slots as bit sets: those with a token, and those with an unmoved one.
+    let present = (0..8).filter(|&s| tokens[s] != u32::MAX).fold(0u8, |b, s| b | 1 << s);
+    let unmoved = present & !(0..8).filter(|&s| moved[s]).fold(0u8, |b, s| b | 1 << s);
     for o in (0..8u32).filter(|_| !complete) {
         let off = UVec3::new(o & 1, (o >> 1) & 1, o >> 2);
         let w: f64 = (0..3).map(|a| if off[a] == 1 { q[a] } else { 1.0 - q[a] }).product();
-        // A corner at local vertex index 0 (m) also touches the voxel before (after) it.
+        // A corner at local vertex index 0 (m) also touches the voxel before (after) it: the
+        // slots it reads are those offset along such axes alone.
         let vertex = local + off;
-        let range = |a: usize| match vertex[a] {
-            0 => (lo[a], 0),
-            v if v == m => (0, hi[a]),
-            _ => (0, 0),
+        let touches = |a: usize| match vertex[a] {
+            0 => lo[a] < 0,
+            v if v == m => hi[a] > 0,
+            _ => false,
         };
-        let (rx, ry, rz) = (range(0), range(1), range(2));
-        let mut incident = [0usize; 8];
-        let (mut k, mut unmoved) = (0, 0);
-        for dx in rx.0..=rx.1 {
-            for dy in ry.0..=ry.1 {
-                for dz in rz.0..=rz.1 {
-                    let s = slot([dx, dy, dz]);
-                    if tokens[s] != u32::MAX {
-                        unmoved += usize::from(!moved[s]);
-                        incident[k] = s;
-                        k += 1;
-                    }
-                }
-            }
-        }
-        let count = if unmoved > 0 { unmoved } else { k };
-        if count == 0 {
+        let along = (0..3).fold(0usize, |b, a| b | usize::from(touches(a)) << (2 - a));
+        let within = SLOTS_WITHIN[along];
+        let read = if unmoved & within != 0 { unmoved & within } else { present & within };
+        if read == 0 {
             continue;
         }
-        let share = w / count as f64;
+        let share = w / f64::from(read.count_ones());
         let corner = off.as_dvec3() * fine.h();
-        for &s in &incident[..k] {
-            if unmoved == 0 || !moved[s] {
-                alpha[s] += share;
-                beta[s] += share * corner;
-            }
+        for s in (0..8).filter(|&s| read & 1 << s != 0) {
+            alpha[s] += share;
+            beta[s] += share * corner;
         }
     }
     let mut row = Row { tokens: [NONE; MAX_TERMS], coefs: [[0.0; 3]; MAX_TERMS] };
