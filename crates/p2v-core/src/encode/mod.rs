@@ -34,7 +34,7 @@ use crate::error::{Error, Result};
 use crate::format::{
     AllocationRecord, BudgetRecord, FORMAT_VERSION, SourceInfo, TokenMeta, TokenSet,
 };
-use crate::geom::active::active_counts;
+use crate::geom::active::{VoxelFilter, active_counts};
 use crate::geom::grid::{Grid, MAX_RESOLUTION};
 use crate::geom::mesh::TriMesh;
 use crate::geom::normalize::{DEFAULT_MARGIN, Normalization};
@@ -574,7 +574,7 @@ fn keep_level(mut p: Pivots, map: &mut BlockMap, level: u8) -> Pivots {
     let res = p.grid.res();
     if level > 0 {
         let near = map.near_level_test(res, level);
-        p.retain(near);
+        p.retain(|v| near.keeps(v));
         keep_in_blocks(&mut p, map, level);
     } else {
         p.retain(|v| map.level_of_voxel(v, res) == Some(0));

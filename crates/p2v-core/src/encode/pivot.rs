@@ -28,7 +28,7 @@ use crate::encode::sign::Pseudonormals;
 use crate::error::{Error, Result};
 use crate::format::PivotRecord;
 pub use crate::format::{PlaneRule, SignMode};
-use crate::geom::active::{ActiveHits, ActiveVoxels};
+use crate::geom::active::{ActiveHits, ActiveVoxels, VoxelFilter};
 use crate::geom::closest::PreparedTriangles;
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
@@ -245,7 +245,7 @@ impl<'a> MeshQueries<'a> {
         &self,
         grid: Grid,
         plane: PlaneRule,
-        keep: impl Fn(glam::UVec3) -> bool + Sync,
+        keep: impl VoxelFilter,
     ) -> (ActiveHits, Option<ActiveVoxels>) {
         match plane {
             PlaneRule::Closest => {

@@ -437,6 +437,7 @@ pub fn level_map_mesh(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geom::active::VoxelFilter;
 
     #[test]
     fn quantile_counts_add_up_and_follow_the_ratios() {
@@ -485,10 +486,31 @@ mod tests {
                 for y in 0..res {
                     for z in 0..res {
                         let v = UVec3::new(x, y, z);
-                        assert_eq!(test(v), map.near_level(v, res, 1), "{v} at {res}");
+                        assert_eq!(test.keeps(v), map.near_level(v, res, 1), "{v} at {res}");
                     }
                 }
             }
+            // Boxes of 1 to 3 voxels a side: refused only where no voxel is kept, and some
+            // refused.
+            let mut refused = 0;
+            for size in 0..3 {
+                for x in 0..res {
+                    for y in 0..res {
+                        for z in 0..res {
+                            let lo = UVec3::new(x, y, z);
+                            let hi = (lo + size).min(UVec3::splat(res - 1));
+                            let kept = (lo.x..=hi.x).any(|i| {
+                                (lo.y..=hi.y)
+                                    .any(|j| (lo.z..=hi.z).any(|k| test.keeps(UVec3::new(i, j, k))))
+                            });
+                            let may = test.may_keep(lo, hi);
+                            assert!(may || !kept, "{lo}..={hi} at {res}");
+                            refused += usize::from(!may);
+                        }
+                    }
+                }
+            }
+            assert!(refused > 0, "at {res}");
         }
     }
 }

@@ -5,6 +5,8 @@
 
 use glam::UVec3;
 
+use crate::geom::active::VoxelFilter;
+
 use crate::error::{Error, Result};
 
 /// The allocation map `M`: the level (an index into the token levels) of every macro-block,
@@ -103,26 +105,27 @@ impl BlockMap {
     /// [`near_level`](Self::near_level) as a test of voxels of the grid of resolution `res`,
     /// one block lookup per voxel: a block of `level`, or one with no block of `level` around
     /// it, decides for all its voxels, and only in blocks beside one are voxels checked alone.
-    pub fn near_level_test(&self, res: u32, level: u8) -> impl Fn(UVec3) -> bool + Sync + '_ {
-        const NEAR: u8 = 2;
+    /// As a [`VoxelFilter`] it also refuses boxes of voxels in blocks far from the level's, so
+    /// that an active-voxel pass skips the triangles there whole.
+    pub fn near_level_test(&self, res: u32, level: u8) -> NearLevel<'_> {
         // The blocks of `level` and the blocks beside them, marked from the former: the map
         // holds few blocks of any one level, and visiting every block's 26 neighbours was most
         // of the cost.
         let n = self.blocks as i32;
-        let mut class = vec![0u8; self.levels.len()];
+        let mut class = vec![FAR; self.levels.len()];
         for i in (0..self.levels.len()).filter(|&i| self.levels[i] == level) {
             let b = glam::IVec3::new(i as i32 / (n * n), (i as i32 / n) % n, i as i32 % n);
             for x in (b.x - 1).max(0)..=(b.x + 1).min(n - 1) {
                 for y in (b.y - 1).max(0)..=(b.y + 1).min(n - 1) {
                     for z in (b.z - 1).max(0)..=(b.z + 1).min(n - 1) {
-                        class[((x * n + y) * n + z) as usize] = NEAR;
+                        class[((x * n + y) * n + z) as usize] = BESIDE;
                     }
                 }
             }
         }
         for (c, &l) in class.iter_mut().zip(&self.levels) {
             if l == level {
-                *c = 1;
+                *c = OF_LEVEL;
             }
         }
         // Tables instead of integer divisions: the test runs for every voxel that a triangle's
@@ -133,18 +136,7 @@ impl BlockMap {
         let block: Vec<[u32; 3]> = (0..res)
             .map(|c| [c / per, c.saturating_sub(1) / per, ((c + 1) / per).min(top)])
             .collect();
-        move |v| {
-            let [x, y, z] = [v.x, v.y, v.z].map(|c| block[c as usize]);
-            match class[self.index(UVec3::new(x[0], y[0], z[0]))] {
-                0 => false,
-                NEAR => (x[1]..=x[2]).any(|i| {
-                    (y[1]..=y[2]).any(|j| {
-                        (z[1]..=z[2]).any(|k| self.level(UVec3::new(i, j, k)) == Some(level))
-                    })
-                }),
-                _ => true,
-            }
-        }
+        NearLevel { map: self, level, class, block }
     }
 
     /// Active blocks per level, for `levels` levels.
@@ -156,5 +148,48 @@ impl BlockMap {
             }
         }
         counts
+    }
+}
+
+/// The blocks' classes of [`NearLevel`].
+const FAR: u8 = 0;
+const OF_LEVEL: u8 = 1;
+const BESIDE: u8 = 2;
+
+/// The voxels of a grid in a block of one level or within one voxel of one
+/// ([`BlockMap::near_level_test`]).
+pub struct NearLevel<'a> {
+    map: &'a BlockMap,
+    level: u8,
+    /// Per block: [`FAR`] from every block of the level, [`OF_LEVEL`], or [`BESIDE`] one.
+    class: Vec<u8>,
+    /// Per grid coordinate: its block, and the first and last block within one voxel of it.
+    block: Vec<[u32; 3]>,
+}
+
+impl VoxelFilter for NearLevel<'_> {
+    fn keeps(&self, v: UVec3) -> bool {
+        let [x, y, z] = [v.x, v.y, v.z].map(|c| self.block[c as usize]);
+        match self.class[self.map.index(UVec3::new(x[0], y[0], z[0]))] {
+            FAR => false,
+            BESIDE => (x[1]..=x[2]).any(|i| {
+                (y[1]..=y[2]).any(|j| {
+                    (z[1]..=z[2]).any(|k| self.map.level(UVec3::new(i, j, k)) == Some(self.level))
+                })
+            }),
+            _ => true,
+        }
+    }
+
+    /// A voxel it keeps lies in a block of the level or beside one, so a box all of whose
+    /// blocks are far holds none.
+    fn may_keep(&self, lo: UVec3, hi: UVec3) -> bool {
+        let (a, b) = ([lo.x, lo.y, lo.z], [hi.x, hi.y, hi.z]);
+        let (a, b) = (a.map(|c| self.block[c as usize][0]), b.map(|c| self.block[c as usize][0]));
+        (a[0]..=b[0]).any(|i| {
+            (a[1]..=b[1]).any(|j| {
+                (a[2]..=b[2]).any(|k| self.class[self.map.index(UVec3::new(i, j, k))] != FAR)
+            })
+        })
     }
 }

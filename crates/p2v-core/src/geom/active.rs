@@ -28,6 +28,26 @@ use crate::geom::closest::{Feature, Hit, PreparedTriangles};
 use crate::geom::grid::{CellIndex, Grid, pack, unpack};
 use crate::geom::mesh::TriMesh;
 
+/// Which voxels an active-voxel pass considers ([`ActiveVoxels::find_where`]): any
+/// `Fn(UVec3) -> bool`, or a filter that can also refuse whole boxes of voxels.
+pub trait VoxelFilter: Sync {
+    /// Whether voxel `v` is considered.
+    fn keeps(&self, v: UVec3) -> bool;
+
+    /// Whether some voxel of the box `lo..=hi` may be considered: `false` only where
+    /// [`VoxelFilter::keeps`] refuses them all, so that a triangle whose candidate voxels lie
+    /// in such a box is skipped before its overlap tests. Same voxels either way.
+    fn may_keep(&self, _lo: UVec3, _hi: UVec3) -> bool {
+        true
+    }
+}
+
+impl<F: Fn(UVec3) -> bool + Sync> VoxelFilter for F {
+    fn keeps(&self, v: UVec3) -> bool {
+        self(v)
+    }
+}
+
 /// The active voxels of a mesh with, per voxel, the triangles that intersect it (CSR layout).
 #[derive(Debug, Clone)]
 pub struct ActiveVoxels {
@@ -50,11 +70,7 @@ impl ActiveVoxels {
 
     /// Finds the active voxels of `mesh` (normalized frame) on `grid` among the voxels that
     /// `keep` accepts; the others are skipped before their overlap test.
-    pub fn find_where(
-        mesh: &TriMesh,
-        grid: Grid,
-        keep: impl Fn(UVec3) -> bool + Sync,
-    ) -> ActiveVoxels {
+    pub fn find_where(mesh: &TriMesh, grid: Grid, keep: impl VoxelFilter) -> ActiveVoxels {
         let slabs = slab_lists(mesh, grid, &keep);
         let total = slabs.iter().map(|s| s.cells.len()).sum();
         let mut keys = Vec::with_capacity(total);
@@ -126,7 +142,7 @@ impl ActiveHits {
         mesh: &TriMesh,
         tris: &PreparedTriangles,
         grid: Grid,
-        keep: impl Fn(UVec3) -> bool + Sync,
+        keep: impl VoxelFilter,
     ) -> ActiveHits {
         let lists = slab_lists(mesh, grid, &keep);
         // A neighbour of a slab's voxel lies in that slab or the one before or after it.
@@ -182,12 +198,8 @@ impl ActiveHits {
 /// The active voxels of `grid` that `keep` accepts, slab by slab: each triangle is bucketed in
 /// the slabs its overlap test visits (a counting sort, so triangles stay ascending in every
 /// bucket), and the slabs are solved in parallel.
-fn slab_lists(
-    mesh: &TriMesh,
-    grid: Grid,
-    keep: &(impl Fn(UVec3) -> bool + Sync),
-) -> Vec<SlabLists> {
-    let (starts, bucketed, spans) = triangles_by_slab(mesh, grid.res(), SLAB_VOXELS);
+fn slab_lists(mesh: &TriMesh, grid: Grid, keep: &impl VoxelFilter) -> Vec<SlabLists> {
+    let (starts, bucketed, spans) = triangles_by_slab(mesh, grid.res(), SLAB_VOXELS, keep);
     let lists = (0..starts.len() - 1)
         .into_par_iter()
         .map(|s| {
@@ -205,7 +217,13 @@ fn slab_lists(
 /// The triangles of `mesh` (normalized frame) whose overlap tests on the grid of resolution
 /// `res` visit each slab of `thickness` voxels along `x`, ascending in every slab: the slabs'
 /// starts (one more than the slabs), the bucketed triangle indices, and each triangle's slabs.
-fn triangles_by_slab(mesh: &TriMesh, res: u32, thickness: u32) -> SlabBuckets {
+/// A triangle whose candidate voxels `keep` refuses as a box is in no slab.
+fn triangles_by_slab(
+    mesh: &TriMesh,
+    res: u32,
+    thickness: u32,
+    keep: &impl VoxelFilter,
+) -> SlabBuckets {
     let slabs = res.div_ceil(thickness) as usize;
     let r = f64::from(res);
     let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
@@ -213,7 +231,11 @@ fn triangles_by_slab(mesh: &TriMesh, res: u32, thickness: u32) -> SlabBuckets {
         .into_par_iter()
         .map(|t| {
             let (first, last) = candidate_box(mesh.corners(t).map(to_grid), res);
-            first.x / thickness..=last.x / thickness
+            if keep.may_keep(first, last) {
+                first.x / thickness..=last.x / thickness
+            } else {
+                1..=0
+            }
         })
         .collect();
     let (starts, bucketed) = group_by_bucket(
@@ -244,7 +266,7 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
     let n = (res / block) as usize;
     let r = f64::from(res);
     let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
-    let (starts, bucketed, _) = triangles_by_slab(mesh, res, block);
+    let (starts, bucketed, _) = triangles_by_slab(mesh, res, block, &|_| true);
     let per_slab: Vec<Vec<u32>> = (0..n)
         .into_par_iter()
         .map(|s| {
@@ -327,7 +349,7 @@ impl SlabLists {
         grid: Grid,
         x0: u32,
         bucket: &[u32],
-        keep: &(impl Fn(UVec3) -> bool + Sync),
+        keep: &impl VoxelFilter,
     ) -> SlabLists {
         let res = grid.res();
         let x1 = (x0 + SLAB_VOXELS).min(res);
@@ -341,9 +363,15 @@ impl SlabLists {
         let mut pairs: Vec<(u32, u64)> = Vec::with_capacity(bucket.len() * 4);
         for &t in bucket {
             let tri = mesh.corners(t as usize).map(to_grid);
-            overlapping_voxels(tri, res, x0..x1, keep, |idx| {
-                pairs.push((row_of(idx) as u32, u64::from(idx.z) << 32 | u64::from(t)));
-            });
+            overlapping_voxels(
+                tri,
+                res,
+                x0..x1,
+                |v| keep.keeps(v),
+                |idx| {
+                    pairs.push((row_of(idx) as u32, u64::from(idx.z) << 32 | u64::from(t)));
+                },
+            );
         }
         let (row_starts, mut sorted) =
             group_by_bucket(nrows, pairs.iter().map(|&(row, zt)| (row as usize, zt)));
