@@ -207,7 +207,7 @@ fn slab_lists(mesh: &TriMesh, grid: Grid, keep: &impl VoxelFilter) -> Vec<SlabLi
             SlabLists::build(mesh, grid, s as u32 * SLAB_VOXELS, bucket, keep)
         })
         .collect();
-    // Freed only now: freed before the slabs are built, its 12 bytes a triangle raise glibc's
+    // Freed only now: freed before the slabs are built, its 8 bytes a triangle raise glibc's
     // mmap threshold, the slabs' buffers then come from the heap, which gives memory back
     // later (igea pivot-512: 5.5 MB more at the peak).
     drop(spans);
@@ -227,14 +227,14 @@ fn triangles_by_slab(
     let slabs = res.div_ceil(thickness) as usize;
     let r = f64::from(res);
     let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
-    let spans: Vec<std::ops::RangeInclusive<u32>> = (0..mesh.triangles.len())
+    let spans: Vec<std::ops::Range<u32>> = (0..mesh.triangles.len())
         .into_par_iter()
         .map(|t| {
             let (first, last) = candidate_box(mesh.corners(t).map(to_grid), res);
             if keep.may_keep(first, last) {
-                first.x / thickness..=last.x / thickness
+                first.x / thickness..last.x / thickness + 1
             } else {
-                1..=0
+                0..0
             }
         })
         .collect();
@@ -249,7 +249,7 @@ fn triangles_by_slab(
 }
 
 /// What [`triangles_by_slab`] returns.
-type SlabBuckets = (Vec<u32>, Vec<u32>, Vec<std::ops::RangeInclusive<u32>>);
+type SlabBuckets = (Vec<u32>, Vec<u32>, Vec<std::ops::Range<u32>>);
 
 /// The number of active voxels of `grid` (those [`ActiveVoxels::find`] finds, by the same
 /// overlap test) in each block of `block³` voxels, flat index `(bx n + by) n + bz` for
