@@ -771,29 +771,32 @@ mod tests {
         ActiveVoxels { grid, keys, offsets, tris, index }
     }
 
+    /// `n` random triangles of sides up to about `size` in the unit cube, every `every`-th laid
+    /// on the nearest grid plane `z = k / planes`.
+    fn soup(seed: u64, n: u32, size: f32, planes: f32, every: u32) -> TriMesh {
+        use crate::geom::closest::test_meshes::{in_cube, rng};
+        let mut r = rng(seed);
+        let mut soup = TriMesh::default();
+        for t in 0..n {
+            let a = in_cube(&mut r, 0.45);
+            let tri = [a, a + in_cube(&mut r, size), a + in_cube(&mut r, size)];
+            let z = (a.z * planes).round() / planes;
+            let on_plane = t % every == 0;
+            soup.positions.extend(tri.map(|p| if on_plane { Vec3::new(p.x, p.y, z) } else { p }));
+            soup.triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
+        }
+        soup
+    }
+
     /// The slab passes equal the reference (every pair sorted at once, lists, `closest_hit`):
     /// same keys and lists, same hits bit for bit, on real meshes, on a soup of random triangles with
     /// faces on grid planes, at resolutions below, at and off the slab size, with a filter.
     #[test]
     fn slab_hits_equal_the_reference() {
-        use crate::geom::closest::test_meshes::{in_cube, rng, shared_obj};
-        let mut r = rng(7);
-        let mut soup = TriMesh::default();
-        for t in 0..300u32 {
-            let a = in_cube(&mut r, 0.45);
-            let b = a + in_cube(&mut r, 0.05);
-            let mut c = a + in_cube(&mut r, 0.05);
-            if t % 3 == 0 {
-                // On a grid plane of every resolution below (a power of two times 1/64).
-                let z = (a.z * 64.0).round() / 64.0;
-                let [a, b] = [a, b].map(|p| Vec3::new(p.x, p.y, z));
-                c.z = z;
-                soup.positions.extend([a, b, c]);
-            } else {
-                soup.positions.extend([a, b, c]);
-            }
-            soup.triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
-        }
+        use crate::geom::closest::test_meshes::shared_obj;
+        // Every third triangle on a grid plane of every resolution below (a power of two
+        // times 1/64).
+        let soup = soup(7, 300, 0.05, 64.0, 3);
         let meshes = [("spot", shared_obj("spot.obj")), ("soup", soup)];
         for (name, mesh) in &meshes {
             let tris = PreparedTriangles::new(mesh);
@@ -830,17 +833,8 @@ mod tests {
     /// grid planes, where touching counts on both sides.
     #[test]
     fn block_counts_equal_the_reference_voxels() {
-        use crate::geom::closest::test_meshes::{in_cube, rng, shared_obj};
-        let mut r = rng(11);
-        let mut soup = TriMesh::default();
-        for t in 0..200u32 {
-            let a = in_cube(&mut r, 0.45);
-            let z = (a.z * 32.0).round() / 32.0;
-            let [a, b, c] = [a, a + in_cube(&mut r, 0.08), a + in_cube(&mut r, 0.08)]
-                .map(|p| if t % 2 == 0 { Vec3::new(p.x, p.y, z) } else { p });
-            soup.positions.extend([a, b, c]);
-            soup.triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
-        }
+        use crate::geom::closest::test_meshes::shared_obj;
+        let soup = soup(11, 200, 0.08, 32.0, 2);
         for (name, mesh) in [("spot", shared_obj("spot.obj")), ("soup", soup)] {
             for (res, block) in [(8u32, 1u32), (32, 4), (64, 8), (64, 4)] {
                 let grid = Grid::new(res).expect("grid");
