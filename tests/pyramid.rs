@@ -142,7 +142,8 @@ fn closed_corpus_files() -> Vec<std::path::PathBuf> {
 }
 
 /// The budget's share is of the tokens of pivot-512 itself (its active voxels counted per
-/// block), not of an estimate: with `4 N₂₅₆` for them, round.stl got 0.2052 of them.
+/// block, less the inner walls the level below drops), not of `4 N₂₅₆`, with which round.stl
+/// got 0.2052 of them. Meshes cleaned as the CLI cleans them. About 20 s in release.
 #[test]
 fn issue_19_the_default_budget_holds_on_the_closed_corpus() {
     let files = closed_corpus_files();
@@ -150,7 +151,7 @@ fn issue_19_the_default_budget_holds_on_the_closed_corpus() {
     let failures: Vec<String> = files
         .par_iter()
         .filter_map(|path| {
-            let mesh = p2v_core::io::read_mesh(path).expect("load");
+            let mesh = p2v_core::io::read_mesh(path).and_then(TriMesh::clean).expect("load").0;
             let count = |preset| tokens(&mesh, preset, Score::Error).len();
             let (pivot_512, pivot_256) =
                 (count(Preset::Pivot { res: 512 }), count(Preset::Pivot { res: 256 }));

@@ -454,8 +454,9 @@ const CHECK_POINTS_SKIP: usize = 1 << 20;
 /// The finest level's pivots are not computed everywhere because that alone is the encode of
 /// `pivot-r_max`; the levels below it cost a quarter of that and less, and the count of the
 /// finest level's active voxels less again. The count makes a share of the budget one of
-/// `pivot-r_max`'s tokens, not of an estimate of them: with `4 N₂₅₆` for them, the default
-/// budget of 0.2 spent between 0.1965 and 0.2052 of them on the shared meshes and corpus.
+/// `pivot-r_max`'s tokens up to the inner walls it drops, which the level below's share
+/// estimates: with `4 N₂₅₆` for them, the default budget of 0.2 spent between 0.1965 and
+/// 0.2052 of them on the shared meshes and corpus, with the count 0.1990–0.2000.
 fn encode_budgeted(
     unit: &TriMesh,
     normals: &Pseudonormals,
@@ -507,7 +508,9 @@ fn encode_budgeted(
         });
         errors.push(sums.into_iter().map(|e| e * per_point).collect());
         tokens.push(block_token_counts(&pivots.keys, r, blocks, &blocks_active));
-        voxels = block_token_counts(&active.keys, r, blocks, &blocks_active);
+        if r == levels[top - 1] {
+            voxels = block_token_counts(&active.keys, r, blocks, &blocks_active);
+        }
         below.push(pivots);
     }
     let grid = Grid::new(r_max)?;

@@ -471,6 +471,44 @@ mod tests {
         assert!(map.near_level(UVec3::new(4, 3, 5), 8, 1));
     }
 
+    /// The active voxels, their lists and hits among the voxels near a level's blocks are the
+    /// same whether the filter refuses the far triangles whole or voxel by voxel.
+    #[test]
+    fn skipping_far_triangles_changes_no_voxel_list_or_hit() {
+        use crate::geom::active::{ActiveHits, ActiveVoxels};
+        use crate::geom::closest::PreparedTriangles;
+        use crate::geom::closest::test_meshes::shared_obj;
+        let mesh = shared_obj("spot.obj");
+        let tris = PreparedTriangles::new(&mesh);
+        let res = 64;
+        let grid = Grid::new(res).expect("grid");
+        // 8³ blocks, a few of them of level 1.
+        let levels: Vec<u8> = (0..512).map(|b| u8::from(b % 37 == 5)).collect();
+        let map = BlockMap::new(8, levels).expect("map");
+        let (whole, alone) = (map.near_level_test(res, 1), map.near_level_test(res, 1));
+        let by_voxel = |v: UVec3| alone.keeps(v);
+        let refused = (0..mesh.triangles.len())
+            .filter(|&t| {
+                let c = mesh.corners(t).map(|p| grid.cell_of(p));
+                !whole.may_keep(c[0].min(c[1]).min(c[2]), c[0].max(c[1]).max(c[2]))
+            })
+            .count();
+        assert!(refused > 0 && refused < mesh.triangles.len(), "{refused} refused");
+        let lists = ActiveVoxels::find_where(&mesh, grid, by_voxel);
+        assert!(!lists.is_empty());
+        let skipped = ActiveVoxels::find_where(&mesh, grid, map.near_level_test(res, 1));
+        assert_eq!(
+            (&skipped.keys, &skipped.offsets, &skipped.tris),
+            (&lists.keys, &lists.offsets, &lists.tris)
+        );
+        let a = ActiveHits::find_where(&mesh, &tris, grid, whole);
+        let b = ActiveHits::find_where(&mesh, &tris, grid, by_voxel);
+        assert_eq!(a.keys, b.keys);
+        for (x, y) in a.hits.iter().zip(&b.hits) {
+            assert_eq!((x.point, x.triangle, x.feature), (y.point, y.triangle, y.feature));
+        }
+    }
+
     #[test]
     fn the_block_wise_near_level_test_agrees_with_near_level() {
         // 4³ blocks: blocks far from, beside and of level 1, on grids of 1 and 4 voxels per

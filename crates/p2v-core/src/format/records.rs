@@ -208,8 +208,9 @@ pub struct BudgetRecord {
     pub tokens: u64,
     /// The Lagrange multiplier found, error (normalized units × area) per token.
     pub lambda: f64,
-    /// The tokens of the chosen allocation, by the estimates the allocation saw (the finest
-    /// level's are estimated from the next coarser one before it is computed).
+    /// The tokens of the chosen allocation, by the counts the allocation saw (the finest
+    /// level's are its active voxels per block, scaled by the share of them that the level
+    /// below kept, before its pivots are computed).
     pub estimated_tokens: u64,
     /// The estimated error of the chosen allocation, normalized units × area.
     pub estimated_error: f64,

@@ -225,12 +225,10 @@ fn triangles_by_slab(
     keep: &impl VoxelFilter,
 ) -> SlabBuckets {
     let slabs = res.div_ceil(thickness) as usize;
-    let r = f64::from(res);
-    let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
     let spans: Vec<std::ops::Range<u32>> = (0..mesh.triangles.len())
         .into_par_iter()
         .map(|t| {
-            let (first, last) = candidate_box(mesh.corners(t).map(to_grid), res);
+            let (first, last) = candidate_box(grid_corners(mesh, t, res), res);
             if keep.may_keep(first, last) {
                 first.x / thickness..last.x / thickness + 1
             } else {
@@ -260,13 +258,14 @@ type SlabBuckets = (Vec<u32>, Vec<u32>, Vec<std::ops::Range<u32>>);
 /// bit per voxel of a slab `block` voxels thick, so memory is `block · res² / 8` bytes a
 /// thread. Cost: the overlap tests of the active-voxel stage alone (igea at 512: 0.16 s on one
 /// thread, 0.08 s on two).
+///
+/// # Panics
+/// When `block` is 0 or does not divide the grid's resolution.
 pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
     let res = grid.res();
     assert!(block > 0 && res.is_multiple_of(block), "blocks of {block} voxels do not tile {res}");
     let n = (res / block) as usize;
-    let r = f64::from(res);
-    let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
-    let (starts, bucketed, _) = triangles_by_slab(mesh, res, block, &|_| true);
+    let (starts, bucketed, spans) = triangles_by_slab(mesh, res, block, &|_| true);
     let per_slab: Vec<Vec<u32>> = (0..n)
         .into_par_iter()
         .map(|s| {
@@ -275,7 +274,7 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
             let (plane, row) = (res as usize * res as usize, res as usize);
             let mut bits = vec![0u64; (block as usize * plane).div_ceil(64)];
             for &t in bucket {
-                let tri = mesh.corners(t as usize).map(to_grid);
+                let tri = grid_corners(mesh, t as usize, res);
                 overlapping_voxels(
                     tri,
                     res,
@@ -301,6 +300,8 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
             counts
         })
         .collect();
+    // Freed after the slabs, as in `slab_lists`.
+    drop(spans);
     per_slab.concat()
 }
 
@@ -353,8 +354,6 @@ impl SlabLists {
     ) -> SlabLists {
         let res = grid.res();
         let x1 = (x0 + SLAB_VOXELS).min(res);
-        let r = f64::from(res);
-        let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
         // Pairs are counted into the slab's rows `(x - x0) res + y`, then each row's
         // `z << 32 | triangle` entries are sorted: cells in key order, each cell's triangles
         // ascending, without a sort of the whole slab.
@@ -362,7 +361,7 @@ impl SlabLists {
         let row_of = |idx: UVec3| (idx.x - x0) as usize * res as usize + idx.y as usize;
         let mut pairs: Vec<(u32, u64)> = Vec::with_capacity(bucket.len() * 4);
         for &t in bucket {
-            let tri = mesh.corners(t as usize).map(to_grid);
+            let tri = grid_corners(mesh, t as usize, res);
             overlapping_voxels(
                 tri,
                 res,
@@ -493,6 +492,13 @@ fn closest_near<'a>(
         }
     }
     best
+}
+
+/// The corners of triangle `t` of `mesh` (normalized frame) in the units of the grid of
+/// resolution `res`, where voxel `i` spans `[i, i + 1]`.
+fn grid_corners(mesh: &TriMesh, t: usize, res: u32) -> [DVec3; 3] {
+    let r = f64::from(res);
+    mesh.corners(t).map(|p| (p.as_dvec3() + 0.5) * r)
 }
 
 /// The voxels that [`overlapping_voxels`] tests for the triangle `tri` (grid units): the
@@ -749,11 +755,9 @@ mod tests {
 
     /// The reference of the slab passes: every `(voxel, triangle)` pair of the grid sorted at once.
     fn sorted_pairs(mesh: &TriMesh, grid: Grid, keep: impl Fn(UVec3) -> bool) -> ActiveVoxels {
-        let r = f64::from(grid.res());
-        let to_grid = |p: Vec3| (p.as_dvec3() + 0.5) * r;
         let mut pairs: Vec<(u64, u32)> = Vec::new();
         for t in 0..mesh.triangles.len() {
-            let tri = mesh.corners(t).map(to_grid);
+            let tri = grid_corners(mesh, t, grid.res());
             overlapping_voxels(tri, grid.res(), 0..grid.res(), &keep, |idx| {
                 pairs.push((pack(idx), t as u32));
             });
