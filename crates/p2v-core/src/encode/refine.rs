@@ -264,16 +264,19 @@ fn row_at(
             }
         }
     }
-    // Read once here rather than per corner: the planes lie far apart in memory.
-    let moved: [bool; 8] =
-        std::array::from_fn(|s| tokens[s] != u32::MAX && planes[tokens[s] as usize].moved);
+    // The slots as bit sets: those with a token, and those with an unmoved one (read once
+    // here rather than per corner: the planes lie far apart in memory).
+    let present = (0..8).filter(|&s| tokens[s] != u32::MAX).fold(0u8, |b, s| b | 1 << s);
+    let unmoved = (0..8)
+        .filter(|&s| present & 1 << s != 0 && !planes[tokens[s] as usize].moved)
+        .fold(0u8, |b, s| b | 1 << s);
     // Per voxel slot: the total weight `α` of its plane in the field at `x` and the
     // weighted sum `β` of the corner positions it is read at (from the first corner).
     let mut alpha = [0.0f64; 8];
     let mut beta = [DVec3::ZERO; 8];
     let origin = fine.vertex_pos(f);
     let axes = (0..3).fold(0usize, |b, a| b | usize::from(lo[a] != hi[a]) << (2 - a));
-    let complete = (0..8).filter(|s| s & !axes == 0).all(|s| tokens[s] != u32::MAX && !moved[s]);
+    let complete = SLOTS_WITHIN[axes] & !unmoved == 0;
     if complete {
         // Every voxel of the block carries an unmoved plane: each corner's mean is over all
         // the voxels it touches, and `α`, `β` factor per axis into (weight, weighted offset)
@@ -300,9 +303,6 @@ fn row_at(
                 );
         }
     }
-    // The slots as bit sets: those with a token, and those with an unmoved one.
-    let present = (0..8).filter(|&s| tokens[s] != u32::MAX).fold(0u8, |b, s| b | 1 << s);
-    let unmoved = present & !(0..8).filter(|&s| moved[s]).fold(0u8, |b, s| b | 1 << s);
     for o in (0..8u32).filter(|_| !complete) {
         let off = UVec3::new(o & 1, (o >> 1) & 1, o >> 2);
         let w: f64 = (0..3).map(|a| if off[a] == 1 { q[a] } else { 1.0 - q[a] }).product();

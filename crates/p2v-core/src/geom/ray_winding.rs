@@ -296,6 +296,7 @@ mod tests {
         }
         assert!(inside > 200 && on_surface < 400, "{inside} inside, {on_surface} on the surface");
     }
+
     /// Arbitrary closed meshes: icospheres with random radii per vertex, their vertices
     /// snapped to a lattice of 1/16 and queried on a lattice of 1/32, so that rays run through
     /// vertices and along edges all the time; each with a shifted copy, so that parts overlap

@@ -22,7 +22,6 @@ use obvhs::BvhBuildParams;
 use obvhs::aabb::Aabb;
 use obvhs::bvh2::builder::build_bvh2;
 use obvhs::triangle::Triangle;
-use rayon::prelude::*;
 
 use crate::geom::mesh::TriMesh;
 
@@ -96,11 +95,6 @@ impl WindingTree {
             fill(&mut nodes, &corners, &boxes, 0);
         }
         WindingTree { corners, nodes }
-    }
-
-    /// Winding numbers of many points, in parallel, in query order.
-    pub fn winding_numbers(&self, queries: &[Vec3]) -> Vec<f64> {
-        queries.par_iter().map(|&q| self.winding_number(q)).collect()
     }
 }
 
