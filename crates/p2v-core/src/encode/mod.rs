@@ -616,3 +616,66 @@ fn finest_estimate(
         .unzip();
     LevelCosts { errors, tokens }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::closest::test_meshes::{icosphere, rng};
+    use rand::Rng;
+
+    /// On arbitrary closed meshes (icospheres with a random radius per vertex) a budgeted
+    /// pyramid spends at most its share of the tokens of `pivot-r_max` itself, and decodes
+    /// closed. With an overlapping copy, whose inner walls every level drops, the finest
+    /// level's drops are estimated from the level below's, and the share is not exact
+    /// (measured 0.1483–0.2034 of the tokens for budgets of 0.15 and 0.2 at levels 16/32/64);
+    /// those decode closed too.
+    #[test]
+    fn a_budget_share_holds_against_pivot_r_max_on_random_closed_meshes() {
+        let mut checked = 0;
+        for seed in 0..6 {
+            let mut r = rng(seed);
+            let sphere = icosphere(3, 0.4);
+            // Every third one a thin rod: there `4 N₃₂` is 1.005 of pivot-64's tokens, on the
+            // spheres 0.94–0.97 (an estimate of 4× the level below would hold by luck there).
+            let stretch =
+                if seed % 3 == 2 { glam::Vec3::new(0.12, 0.12, 1.2) } else { glam::Vec3::ONE };
+            let positions: Vec<glam::Vec3> = sphere
+                .positions
+                .iter()
+                .map(|&p| p * r.random_range(0.7..1.0f32) * stretch)
+                .collect();
+            let mut mesh = TriMesh::new(positions, sphere.triangles.clone()).expect("mesh");
+            if seed % 2 == 1 {
+                let k = mesh.positions.len() as u32;
+                let shifted: Vec<glam::Vec3> =
+                    mesh.positions.iter().map(|&p| p + glam::Vec3::new(0.3, 0.1, 0.0)).collect();
+                mesh.positions.extend(shifted);
+                mesh.triangles.extend(sphere.triangles.iter().map(|t| t.map(|i| i + k)));
+            }
+            let encode = |preset| {
+                let opts = EncodeOptions { preset, ..EncodeOptions::default() };
+                encode_with(&mesh, &opts, None, &mut Stages::default()).expect("encode").tokens
+            };
+            let pivot = encode(Preset::Pivot { res: 64 }).len();
+            for share in [0.15, 0.2, 0.3] {
+                let budget = Budget::Share(share);
+                let tokens = encode(Preset::Budgeted { levels: vec![16, 32, 64], budget });
+                let one_part = seed % 2 == 0;
+                assert!(
+                    !one_part || tokens.len() as f64 <= share * pivot as f64,
+                    "seed {seed}, share {share}: {} tokens, pivot-64 {pivot}",
+                    tokens.len()
+                );
+                let decoded = crate::decode::decode_with(
+                    &tokens,
+                    &crate::DecodeOptions::default(),
+                    &mut Stages::default(),
+                )
+                .expect("decode");
+                assert!(decoded.mesh.topology().is_watertight(), "seed {seed}, share {share}");
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 18);
+    }
+}

@@ -143,7 +143,9 @@ pub enum Budget {
     Tokens(u64),
     /// At most this share, in `(0, 1]`, of the tokens of `pivot-r_max` (the finest level on
     /// every block), counted before the finest level is computed: its active voxels per block,
-    /// less the share of them that the level below drops there (inner walls).
+    /// less the share of them that the level below drops there (inner walls). Exact where
+    /// nothing is dropped; where overlapping parts' inner walls are, the finest level's drops
+    /// are estimated so (rabbit.obj: 0.1991 of pivot-512's tokens for a share of 0.2).
     Share(f64),
 }
 
