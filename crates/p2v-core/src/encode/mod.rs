@@ -627,8 +627,8 @@ mod tests {
     /// pyramid spends at most its share of the tokens of `pivot-r_max` itself, and decodes
     /// closed. With an overlapping copy, whose inner walls every level drops, the finest
     /// level's drops are estimated from the level below's, and the share is not exact
-    /// (measured 0.1483–0.2034 of the tokens for budgets of 0.15 and 0.2 at levels 16/32/64);
-    /// those decode closed too.
+    /// (measured at levels 16/32/64: 0.1386–0.1523 of the tokens for a budget of 0.15,
+    /// 0.1986–0.2030 for 0.2); those decode closed too.
     #[test]
     fn a_budget_share_holds_against_pivot_r_max_on_random_closed_meshes() {
         let mut checked = 0;
