@@ -463,6 +463,10 @@ pub(crate) fn patch_plane(
     let (core_lo, core_hi) = (lo + 0.25 * h, lo + 0.75 * h);
     let mut whole = Moments::default();
     let mut core = Moments::default();
+    // Two buffer pairs, for the clip to the inset box and the clip of its piece to the core,
+    // made once per voxel: a polygon returned by value would be copied whole (400 bytes).
+    let mut inset_bufs = Default::default();
+    let mut core_bufs = Default::default();
     for &t in tris {
         let n = face_normals[t as usize];
         if n == DVec3::ZERO {
@@ -471,12 +475,10 @@ pub(crate) fn patch_plane(
         let corners = mesh.corners(t as usize).map(Vec3::as_dvec3);
         // Most triangles of a fine mesh lie wholly inside a coarse voxel: no clipping then.
         let (box_lo, box_hi) = (lo + inset, lo + (h - inset));
-        let clipped;
         let poly: &[DVec3] = if within(&corners, box_lo, box_hi) {
             &corners
         } else {
-            clipped = clip_to_box(&corners, box_lo, box_hi);
-            &clipped
+            clip_to_box(&corners, box_lo, box_hi, &mut inset_bufs)
         };
         let Some(first) = poly.first() else {
             continue;
@@ -486,7 +488,7 @@ pub(crate) fn patch_plane(
         if min.cmpge(core_lo).all() && max.cmple(core_hi).all() {
             core.add(poly, n);
         } else if min.cmple(core_hi).all() && max.cmpge(core_lo).all() {
-            core.add(&clip_to_box(poly, core_lo, core_hi), n);
+            core.add(clip_to_box(poly, core_lo, core_hi, &mut core_bufs), n);
         }
     }
     let w = PATCH_RIM_WEIGHT;
@@ -538,16 +540,21 @@ type Polygon = SmallVec<[DVec3; 16]>;
 
 /// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
 /// half-space at a time; a half-space holding every vertex is skipped, which changes nothing,
-/// and one holding none ends it: nothing is left).
-fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
-    // Two buffers taken in turn: a step writes the other one, no polygon is moved, and the
-    // input is read in place until a half-space cuts it.
-    let mut bufs: [Polygon; 2] = [Polygon::new(), Polygon::new()];
+/// and one holding none ends it: nothing is left). The result is `poly` itself where no
+/// half-space cuts it, else one of the buffers `bufs`.
+fn clip_to_box<'a>(
+    poly: &'a [DVec3],
+    lo: DVec3,
+    hi: DVec3,
+    bufs: &'a mut [Polygon; 2],
+) -> &'a [DVec3] {
+    // The two buffers taken in turn: a step writes the other one, no polygon is moved, and
+    // the input is read in place until a half-space cuts it.
     let mut at = None;
     for axis in 0..3 {
         for (bound, keep_below) in [(lo[axis], false), (hi[axis], true)] {
             let inside = |p: DVec3| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
-            let [first, second] = &mut bufs;
+            let [first, second] = &mut *bufs;
             let (cur, next): (&[DVec3], &mut Polygon) = match at {
                 None => (poly, first),
                 Some(0) => (first, second),
@@ -558,7 +565,7 @@ fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
                 continue;
             }
             if kept == 0 {
-                return Polygon::new();
+                return &[];
             }
             next.clear();
             let mut ia = inside(cur[0]);
@@ -578,8 +585,8 @@ fn clip_to_box(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Polygon {
         }
     }
     match at {
-        None => poly.iter().copied().collect(),
-        Some(k) => std::mem::take(&mut bufs[k]),
+        None => poly,
+        Some(k) => &bufs[k],
     }
 }
 
@@ -607,18 +614,19 @@ fn repair_signs(
     let h = grid.h();
     let res = grid.res() as i32;
     let center = |v: usize| grid.cell_center(unpack(pivots.keys[v]));
-    let normal = |v: usize| {
-        let c = center(v);
-        f64::from(pivots.signs[v]) * (c - pivots.points[v].as_dvec3()).normalize_or_zero()
-    };
-    // Whether the plane of `v` (normal `n`) calls the centre of `w` wrongly.
-    let contradicts = |v: usize, n: DVec3, w: usize| {
-        let predicted = (center(w) - pivots.points[v].as_dvec3()).dot(n);
-        predicted * f64::from(pivots.signs[w]) < 0.0 && predicted.abs() > SIGN_DISAGREEMENT * h
+    // Whether the plane of `v` calls the centre of `w` wrongly: its value there,
+    // `s_v (c_w − p_v)·(c_v − p_v) / |c_v − p_v|`, is of the other sign than `w`'s and farther
+    // than the threshold from zero; compared times `|c_v − p_v|`, without a root or a division
+    // (an unmoved pivot on its centre has no plane, and contradicts nothing).
+    let limit_sq = (SIGN_DISAGREEMENT * h).powi(2);
+    let contradicts = |v: usize, w: usize| {
+        let p = pivots.points[v].as_dvec3();
+        let axis = center(v) - p;
+        let value = f64::from(pivots.signs[v]) * (center(w) - p).dot(axis);
+        value * f64::from(pivots.signs[w]) < 0.0 && value * value > limit_sq * axis.length_squared()
     };
     // Each face-neighbouring pair is looked up once, from its lower voxel, and checked both
-    // ways; the +z neighbour, when active, is the next key. Each plane normal is made once per
-    // voxel and once per pair it is the upper voxel of, not once per check.
+    // ways; the +z neighbour, when active, is the next key.
     let mut suspects: Vec<u32> = (0..active.len())
         .into_par_iter()
         .flat_map_iter(|v| {
@@ -629,11 +637,10 @@ fn repair_signs(
                 let m = idx + a;
                 (m.max_element() < res as u32).then(|| active.find_cell(m)).flatten()
             };
-            let nv = normal(v);
             [next_z, up(glam::UVec3::Y), up(glam::UVec3::X)]
                 .into_iter()
                 .flatten()
-                .filter(move |&w| contradicts(v, nv, w) || contradicts(w, normal(w), v))
+                .filter(move |&w| contradicts(v, w) || contradicts(w, v))
                 .map(move |w| [v as u32, w as u32])
         })
         .flatten()
@@ -828,7 +835,7 @@ mod tests {
                 let cell = [b / 9, b / 3 % 3, b % 3];
                 let lo = DVec3::from_array(cell.map(|i| WALLS[i]));
                 let hi = DVec3::from_array(cell.map(|i| WALLS[i + 1]));
-                let piece = clip_to_box(&tri, lo, hi);
+                let piece = clip_to_box(&tri, lo, hi, &mut Default::default()).to_vec();
                 let eps = 1e-12;
                 assert!(piece.iter().all(|p| p.cmpge(lo - eps).all() && p.cmple(hi + eps).all()));
                 sum += area(&piece);
