@@ -182,6 +182,11 @@ pub fn allocate_budget(
         }
         for _ in 0..BISECTIONS {
             let mid = 0.5 * (lo + hi);
+            // Past the last midpoint that `f64` holds, every step would leave the bracket as
+            // it is (`fits(hi)` holds, `fits(lo)` does not).
+            if mid <= lo || mid >= hi {
+                break;
+            }
             if fits(mid) { hi = mid } else { lo = mid }
         }
     }

@@ -141,11 +141,15 @@ pub fn even_points_from(mesh: &TriMesh, n: usize, skip: usize) -> Vec<Vec3> {
 /// where the triangles' order reads them all over.
 pub fn in_row_order(points: &[Vec3], grid: Grid) -> Vec<Vec3> {
     let res = grid.res() as usize;
-    let row = |p: &Vec3| {
-        let c = grid.cell_of(*p);
-        c.x as usize * res + c.y as usize
-    };
-    group_by_bucket(res * res, points.iter().map(|p| (row(p), *p))).1
+    // The rows found once, in parallel: the counting sort walks the points twice.
+    let rows: Vec<u32> = points
+        .par_iter()
+        .map(|&p| {
+            let c = grid.cell_of(p);
+            c.x * grid.res() + c.y
+        })
+        .collect();
+    group_by_bucket(res * res, rows.iter().zip(points).map(|(&r, &p)| (r as usize, p))).1
 }
 
 /// A token's plane as the decoder reads it, with the frame of its unknowns.
