@@ -656,15 +656,22 @@ fn column_touching(
             return;
         }
         let mut set = cells.map(|c| if c == COVERED { u32::MAX } else { c });
-        set.sort_unstable();
-        let mut n = 0;
-        for k in 0..8 {
-            if set[k] != u32::MAX && (n == 0 || set[n - 1] != set[k]) {
-                set[n] = set[k];
-                n += 1;
+        // Most vertices of a shell of cells touch one region only: its set needs no sort.
+        let lowest = set.iter().copied().min().unwrap_or(u32::MAX);
+        if set.iter().all(|&r| r == lowest || r == u32::MAX) {
+            set = [u32::MAX; 8];
+            set[0] = lowest;
+        } else {
+            set.sort_unstable();
+            let mut n = 0;
+            for k in 0..8 {
+                if set[k] != u32::MAX && (n == 0 || set[n - 1] != set[k]) {
+                    set[n] = set[k];
+                    n += 1;
+                }
             }
+            set[n..].fill(u32::MAX);
         }
-        set[n..].fill(u32::MAX);
         if sets.last() != Some(&set) {
             sets.push(set);
         }
