@@ -19,6 +19,7 @@
 use std::path::Path;
 
 use glam::Vec3;
+use rayon::prelude::*;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -238,8 +239,14 @@ impl TokenSet {
     /// The file's bytes.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         self.validate()?;
-        let pivots: Vec<u8> =
-            self.pivots.iter().flat_map(|p| p.to_array()).flat_map(f32::to_le_bytes).collect();
+        // Written in place, in parallel: collected from iterators byte by byte, igea's pivots
+        // at 1024 (41 MB) took twice as long (this function: 83 → 66 ms).
+        let mut pivots = vec![0u8; 12 * self.pivots.len()];
+        pivots.par_chunks_mut(12).zip(&self.pivots).for_each(|(out, p)| {
+            for (bytes, x) in out.chunks_exact_mut(4).zip(p.to_array()) {
+                bytes.copy_from_slice(&x.to_le_bytes());
+            }
+        });
         let signs: Vec<u8> = self.signs.iter().map(|&s| s as u8).collect();
         let n = self.len();
         let view = |dtype, shape, data| {
