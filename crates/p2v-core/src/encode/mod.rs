@@ -444,6 +444,16 @@ fn encode_pyramid(
 /// ([`even_points_from`]): past the points of any refinement, so that none is a fitted point.
 const CHECK_POINTS_SKIP: usize = 1 << 20;
 
+/// Check points of [`encode_budgeted`] per active block (at least [`REFINE_POINTS`] in all):
+/// a block's error is a sum over the points in it, whose noise depends on their number in
+/// the block, not in the mesh, and the allocation reads the differences between levels,
+/// measured at the same points. Measured at a budget of 0.2, p2s as a share of pivot-256's
+/// decoded at 512, against 175,000 points in all (13 a block on igea): quadknot 1.033 → 0.988,
+/// torus 1.111 → 1.095, sphere.ply 1.003 → 0.963, ico4 0.995 → 0.954, ADIS16480 0.840 →
+/// 0.769, spot 0.981 → 0.972, igea 0.872 → 0.856, fandisk 0.770 → 0.776 (350,000 in all:
+/// quadknot 1.004, torus 1.096); igea's encode 1.11 → 1.29 s.
+const CHECK_POINTS_PER_BLOCK: usize = 52;
+
 /// The budgeted pyramid stages of [`encode_with`] ([`rd`]): every level below the finest on the
 /// whole grid, its planes refined for the decoder's lifting ([`refine_planes`]) and its decoded
 /// error measured per block at evenly spread points; the finest level's tokens counted per
@@ -471,11 +481,9 @@ fn encode_budgeted(
     let coarse_grid = Grid::new(levels[0])?;
     let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
     let queries = MeshQueries::new(unit);
-    let check_points = stages.run("refine points", || {
-        in_row_order(&even_points_from(unit, REFINE_POINTS, CHECK_POINTS_SKIP), coarse_grid)
-    });
-    // Each check point stands for the same area.
-    let per_point = unit.area() / check_points.len().max(1) as f64;
+    // Made once the coarsest level's active blocks are known; in the rows of the finest grid,
+    // where points one after another read the same tokens.
+    let mut check_points = Vec::new();
     let mut below = Vec::with_capacity(top);
     let mut blocks_active = Vec::new();
     // Per level below the finest, per active block.
@@ -492,6 +500,11 @@ fn encode_budgeted(
         });
         if blocks_active.is_empty() {
             blocks_active = active_blocks(&pivots.keys, r, blocks);
+            let n = (CHECK_POINTS_PER_BLOCK * blocks_active.len()).max(REFINE_POINTS);
+            let finest = Grid::new(r_max)?;
+            check_points = stages.run("refine points", || {
+                in_row_order(&even_points_from(unit, n, CHECK_POINTS_SKIP), finest)
+            });
         }
         let points =
             stages.run("refine points", || in_row_order(&even_points(unit, level_points(r)), grid));
@@ -506,6 +519,8 @@ fn encode_budgeted(
         let sums = stages.run("block scores", || {
             residual_scores(check, &field, coarse_grid, blocks, &blocks_active)
         });
+        // Each check point stands for the same area.
+        let per_point = unit.area() / check_points.len().max(1) as f64;
         errors.push(sums.into_iter().map(|e| e * per_point).collect());
         tokens.push(block_token_counts(&pivots.keys, r, blocks, &blocks_active));
         if r == levels[top - 1] {

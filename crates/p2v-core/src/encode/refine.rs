@@ -239,8 +239,9 @@ fn colour(v: UVec3) -> usize {
 }
 
 /// The field at `x` that the tokens `planes` (keys `keys`, found through `index`, of grid
-/// `grid`) make when lifted onto `fine`: its [`Row`] of the unknowns and its value.
-fn row_at(
+/// `grid`) make when lifted onto `fine`: its [`Row`] of the unknowns (left empty unless `ROW`:
+/// the check of a fit reads values only) and its value.
+fn row_at<const ROW: bool>(
     x: Vec3,
     planes: &[Plane],
     keys: &[u64],
@@ -341,6 +342,9 @@ fn row_at(
         // Σ share (v − c) over the corners that read this plane.
         let r = beta[s] + alpha[s] * (origin - plane.c);
         value += plane.n.dot(r) + alpha[s] * plane.d;
+        if !ROW {
+            continue;
+        }
         // The voxel is one step from `voxel` along the axes of the set bits of `s`, either way:
         // the same parity.
         let k = colour(voxel + UVec3::new(s as u32 >> 2, (s as u32 >> 1) & 1, s as u32 & 1));
@@ -361,7 +365,7 @@ pub fn lifted_field(pivots: &Pivots, points: &[Vec3], r_max: u32, opts: &PivotOp
         (0..pivots.len()).into_par_iter().map(|t| Plane::of(pivots, t, opts)).collect();
     points
         .par_iter()
-        .map(|&x| row_at(x, &planes, &pivots.keys, &index, pivots.grid, fine).1)
+        .map(|&x| row_at::<false>(x, &planes, &pivots.keys, &index, pivots.grid, fine).1)
         .collect()
 }
 
@@ -390,8 +394,10 @@ pub fn refine_planes(
     let n = coarse.len();
     let index = CellIndex::new(grid.res(), &coarse.keys);
     let planes: Vec<Plane> = (0..n).into_par_iter().map(|t| Plane::of(coarse, t, opts)).collect();
-    let (rows, residual): (Vec<Row>, Vec<f64>) =
-        points.par_iter().map(|&x| row_at(x, &planes, &coarse.keys, &index, grid, fine)).unzip();
+    let (rows, residual): (Vec<Row>, Vec<f64>) = points
+        .par_iter()
+        .map(|&x| row_at::<true>(x, &planes, &coarse.keys, &index, grid, fine))
+        .unzip();
     let (start, entries) = points_by_token(&rows, n);
     let initial: Vec<[f64; 3]> = planes.iter().map(|p| [p.d, 0.0, 0.0]).collect();
     let mut u = initial.clone();
