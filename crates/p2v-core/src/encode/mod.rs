@@ -451,7 +451,9 @@ const CHECK_POINTS_SKIP: usize = 1 << 20;
 /// decoded at 512, against 175,000 points in all (13 a block on igea): quadknot 1.033 → 0.988,
 /// torus 1.111 → 1.095, sphere.ply 1.003 → 0.963, ico4 0.995 → 0.954, ADIS16480 0.840 →
 /// 0.769, spot 0.981 → 0.972, igea 0.872 → 0.856, fandisk 0.770 → 0.776 (350,000 in all:
-/// quadknot 1.004, torus 1.096); igea's encode 1.11 → 1.29 s.
+/// quadknot 1.004, torus 1.096); igea's encode 1.11 → 1.29 s. 52 is 700,000 points over
+/// igea's 13,387 active blocks: four times the points of before, where quadknot first fell
+/// below pivot-256; not fitted further.
 const CHECK_POINTS_PER_BLOCK: usize = 52;
 
 /// The budgeted pyramid stages of [`encode_with`] ([`rd`]): every level below the finest on the

@@ -617,7 +617,7 @@ fn repair_signs(
     // Whether the plane of `v` calls the centre of `w` wrongly: its value there,
     // `s_v (c_w − p_v)·(c_v − p_v) / |c_v − p_v|`, is of the other sign than `w`'s and farther
     // than the threshold from zero; compared times `|c_v − p_v|`, without a root or a division
-    // (an unmoved pivot on its centre has no plane, and contradicts nothing).
+    // (a pivot on its centre has no plane, and contradicts nothing).
     let limit_sq = (SIGN_DISAGREEMENT * h).powi(2);
     let contradicts = |v: usize, w: usize| {
         let p = pivots.points[v].as_dvec3();
