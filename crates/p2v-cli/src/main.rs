@@ -108,7 +108,10 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            let line = e.chain().fold(String::new(), |line, cause| {
+                p2v_core::error::join_messages(&line, &cause.to_string())
+            });
+            eprintln!("error: {line}");
             ExitCode::FAILURE
         }
     }

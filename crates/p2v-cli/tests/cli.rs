@@ -21,7 +21,8 @@ fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
 
-/// A failure: non-zero exit, one `error:` line on stderr, no panic, and no output file.
+/// A failure: non-zero exit, one `error:` line on stderr that says no part twice (as
+/// `: `-separated parts, or the output file's path), no panic, and no output file.
 fn assert_clean_failure(out: &Output, output_file: &Path, what: &str) {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{what}: succeeded");
@@ -29,6 +30,11 @@ fn assert_clean_failure(out: &Output, output_file: &Path, what: &str) {
     let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
     assert_eq!(lines.len(), 1, "{what}: expected one error line, got {stderr:?}");
     assert!(lines[0].starts_with("error: "), "{what}: {stderr:?}");
+    let parts: Vec<&str> = lines[0].split(": ").collect();
+    for (i, part) in parts.iter().enumerate() {
+        assert!(!parts[i + 1..].contains(part), "{what}: says {part:?} twice: {stderr:?}");
+    }
+    assert!(lines[0].matches(s(output_file)).count() <= 1, "{what}: {stderr:?}");
     assert!(!output_file.exists(), "{what}: left {}", output_file.display());
 }
 
@@ -51,6 +57,8 @@ fn truncated_and_garbage_meshes_fail_cleanly() {
             std::fs::write(&input, data).expect("write input");
             let res = p2v(&["encode", s(&input), "-o", s(&out), "--res", "32", "--quiet"]);
             assert_clean_failure(&res, &out, &format!("{kind} {name}"));
+            let stderr = String::from_utf8_lossy(&res.stderr);
+            assert_eq!(stderr.matches(s(&input)).count(), 1, "{kind} {name}: {stderr}");
         }
     }
 }

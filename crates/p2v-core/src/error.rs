@@ -74,9 +74,10 @@ impl Error {
         Error { kind, message: message.into(), source: Some(Box::new(source)) }
     }
 
-    /// The same error, kind and source, with `what` before its message (`what: message`).
+    /// The same error, kind and source, with `what` before its message, as
+    /// [`join_messages`] joins them (`what: message`, the file they both name said once).
     pub fn context(self, what: impl std::fmt::Display) -> Self {
-        Error { message: format!("{what}: {}", self.message), ..self }
+        Error { message: join_messages(&what.to_string(), &self.message), ..self }
     }
 
     /// What kind of failure this is.
@@ -107,5 +108,67 @@ impl Error {
     /// An [`ErrorKind::Io`] error about `path`.
     pub fn io(path: &std::path::Path, source: std::io::Error) -> Self {
         Error::with_source(ErrorKind::Io, format!("{}: {source}", path.display()), source)
+    }
+}
+
+/// `outer: inner`, saying nothing twice: `inner` alone where `outer` is empty, `outer` alone
+/// where it already holds `inner` (this library's messages end with their source's text, and
+/// an error chain printed link by link would repeat it), and `cannot read P: why` for `cannot
+/// read P` and `P: why` (messages about a file begin with its path, which a caller's context
+/// names too). Joining a chain's links with it gives one line for people.
+pub fn join_messages(outer: &str, inner: &str) -> String {
+    if outer.is_empty() {
+        return inner.to_owned();
+    }
+    if outer.contains(inner) {
+        return outer.to_owned();
+    }
+    // The longest end of `outer`, from the start of a word, that `inner` begins with and
+    // follows with `: `.
+    let overlap = inner
+        .char_indices()
+        .map(|(k, _)| k)
+        .chain([inner.len()])
+        .rev()
+        .filter(|&k| k > 0 && inner[k..].starts_with(": "))
+        .find(|&k| {
+            outer.ends_with(&inner[..k]) && {
+                let before = &outer[..outer.len() - k];
+                before.is_empty() || before.ends_with(' ')
+            }
+        });
+    match overlap {
+        Some(k) => format!("{outer}{}", &inner[k..]),
+        None => format!("{outer}: {inner}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn joined_messages_say_a_path_and_a_cause_once() {
+        assert_eq!(
+            join_messages("cannot read /a b/x.obj", "/a b/x.obj: no faces"),
+            "cannot read /a b/x.obj: no faces"
+        );
+        assert_eq!(
+            join_messages("x.p2v: gone (os error 2)", "gone (os error 2)"),
+            "x.p2v: gone (os error 2)"
+        );
+        assert_eq!(
+            join_messages("cannot write a.p2v", "disk full"),
+            "cannot write a.p2v: disk full"
+        );
+        // Only a whole word overlaps: `ba.obj` is not `a.obj`.
+        assert_eq!(
+            join_messages("cannot read ba.obj", "a.obj: bad"),
+            "cannot read ba.obj: a.obj: bad"
+        );
+        assert_eq!(join_messages("", "bad"), "bad");
+        let e = Error::mesh("/m/x.obj: no faces").context("cannot read /m/x.obj");
+        assert_eq!(e.to_string(), "cannot read /m/x.obj: no faces");
+        assert_eq!(e.kind(), ErrorKind::InvalidMesh);
     }
 }

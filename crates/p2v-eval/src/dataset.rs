@@ -205,8 +205,7 @@ fn one_line(e: &Error) -> String {
     let mut s = e.to_string();
     let mut source = std::error::Error::source(e);
     while let Some(inner) = source {
-        s.push_str(": ");
-        s.push_str(&inner.to_string());
+        s = p2v_core::error::join_messages(&s, &inner.to_string());
         source = inner.source();
     }
     s.replace('\n', " ")
