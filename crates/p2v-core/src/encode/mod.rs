@@ -44,7 +44,8 @@ use crate::stages::Stages;
 use pivot::{MeshQueries, PivotOptions, PivotStats, Pivots, compute_pivots_with};
 use pyramid::{
     BLOCK_VOXELS, BlockMap, PyramidOptions, Score, active_blocks, allocate, block_token_counts,
-    error_scores, keep_in_blocks, paper_scores, pivots_in_blocks, residual_scores, score_samples,
+    error_scores, keep_in_blocks, paper_scores, pivots_in_blocks, point_blocks, residual_scores,
+    score_samples,
 };
 use rd::{Budget, LevelCosts, allocate_budget};
 use refine::{
@@ -406,7 +407,8 @@ fn encode_pyramid(
     let scores = if ranked {
         match (opts.pyramid.score, &refined) {
             (Score::Error, Some((points, residual))) => stages.run("block scores", || {
-                residual_scores(points, residual, coarse_grid, blocks, &active_blocks)
+                let owner = point_blocks(points, coarse_grid, blocks, &active_blocks);
+                residual_scores(&owner, residual, active_blocks.len())
             }),
             (score, _) => {
                 let samples = stages.run("score samples", || score_samples(unit, &opts.pyramid))?;
@@ -486,6 +488,7 @@ fn encode_budgeted(
     // Made once the coarsest level's active blocks are known; in the rows of the finest grid,
     // where points one after another read the same tokens.
     let mut check_points = Vec::new();
+    let mut check_blocks = Vec::new();
     let mut below = Vec::with_capacity(top);
     let mut blocks_active = Vec::new();
     // Per level below the finest, per active block.
@@ -507,6 +510,9 @@ fn encode_budgeted(
             check_points = stages.run("refine points", || {
                 in_row_order(&even_points_from(unit, n, CHECK_POINTS_SKIP), finest)
             });
+            check_blocks = stages.run("block scores", || {
+                point_blocks(&check_points, coarse_grid, blocks, &blocks_active)
+            });
         }
         let points =
             stages.run("refine points", || in_row_order(&even_points(unit, level_points(r)), grid));
@@ -518,9 +524,8 @@ fn encode_budgeted(
         let check = &check_points;
         let field =
             stages.run("block scores", || lifted_field(&pivots, check, r_max, &coarse_opts));
-        let sums = stages.run("block scores", || {
-            residual_scores(check, &field, coarse_grid, blocks, &blocks_active)
-        });
+        let sums = stages
+            .run("block scores", || residual_scores(&check_blocks, &field, blocks_active.len()));
         // Each check point stands for the same area.
         let per_point = unit.area() / check_points.len().max(1) as f64;
         errors.push(sums.into_iter().map(|e| e * per_point).collect());

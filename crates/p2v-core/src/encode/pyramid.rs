@@ -150,8 +150,9 @@ pub fn active_blocks(keys: &[u64], res: u32, blocks: u32) -> Vec<u32> {
     out
 }
 
-/// Per point: the position of its block in `active` (ascending flat block indices), if any.
-fn point_blocks(
+/// Per point: the position of its block in `active` (ascending flat block indices of a
+/// `blocks³` grid; `grid` the coarsest level's), if any.
+pub fn point_blocks(
     points: &[glam::Vec3],
     grid: Grid,
     blocks: u32,
@@ -278,18 +279,11 @@ pub fn error_scores(
     scores
 }
 
-/// The decoded-error score of each active block (`active`, ascending flat indices of a
-/// `blocks³` grid; `grid` the coarsest level's): the sum of `|residual|` over the `points` that
-/// lie in the block, each point standing for the same area.
-pub fn residual_scores(
-    points: &[glam::Vec3],
-    residual: &[f64],
-    grid: Grid,
-    blocks: u32,
-    active: &[u32],
-) -> Vec<f64> {
-    let owner = point_blocks(points, grid, blocks, active);
-    let mut scores = vec![0.0f64; active.len()];
+/// The decoded-error score of each of `n` active blocks: the sum of `|residual|` over the
+/// points that lie in the block (`owner`, per point, from [`point_blocks`]), each point
+/// standing for the same area.
+pub fn residual_scores(owner: &[Option<usize>], residual: &[f64], n: usize) -> Vec<f64> {
+    let mut scores = vec![0.0f64; n];
     for (b, r) in owner.iter().zip(residual) {
         if let Some(b) = *b {
             scores[b] += r.abs();
