@@ -108,10 +108,7 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            let line = e.chain().fold(String::new(), |line, cause| {
-                p2v_core::error::join_messages(&line, &cause.to_string())
-            });
-            eprintln!("error: {line}");
+            eprintln!("error: {}", p2v_core::error::chain_line(e.as_ref()));
             ExitCode::FAILURE
         }
     }

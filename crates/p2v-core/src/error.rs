@@ -112,35 +112,40 @@ impl Error {
 }
 
 /// `outer: inner`, saying nothing twice: `inner` alone where `outer` is empty, `outer` alone
-/// where it already holds `inner` (this library's messages end with their source's text, and
-/// an error chain printed link by link would repeat it), and `cannot read P: why` for `cannot
-/// read P` and `P: why` (messages about a file begin with its path, which a caller's context
-/// names too). Joining a chain's links with it gives one line for people.
+/// where it already ends with `inner` (this library's messages end with their source's text,
+/// and an error chain printed link by link would repeat it), and `cannot read P: why` for
+/// `cannot read P` and `P: why` (messages about a file begin with its path, which a caller's
+/// context names too).
 pub fn join_messages(outer: &str, inner: &str) -> String {
     if outer.is_empty() {
         return inner.to_owned();
     }
-    if outer.contains(inner) {
+    if outer.ends_with(inner) {
         return outer.to_owned();
     }
     // The longest end of `outer`, from the start of a word, that `inner` begins with and
     // follows with `: `.
-    let overlap = inner
-        .char_indices()
-        .map(|(k, _)| k)
-        .chain([inner.len()])
-        .rev()
-        .filter(|&k| k > 0 && inner[k..].starts_with(": "))
-        .find(|&k| {
-            outer.ends_with(&inner[..k]) && {
-                let before = &outer[..outer.len() - k];
-                before.is_empty() || before.ends_with(' ')
-            }
-        });
+    let overlap = inner.rmatch_indices(": ").map(|(k, _)| k).find(|&k| {
+        k > 0 && outer.ends_with(&inner[..k]) && {
+            let before = &outer[..outer.len() - k];
+            before.is_empty() || before.ends_with(' ')
+        }
+    });
     match overlap {
         Some(k) => format!("{outer}{}", &inner[k..]),
         None => format!("{outer}: {inner}"),
     }
+}
+
+/// `error` and its chain of sources on one line for people, joined by [`join_messages`].
+pub fn chain_line(error: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = error.to_string();
+    let mut source = error.source();
+    while let Some(inner) = source {
+        line = join_messages(&line, &inner.to_string());
+        source = inner.source();
+    }
+    line
 }
 
 #[cfg(test)]
@@ -167,8 +172,13 @@ mod tests {
             "cannot read ba.obj: a.obj: bad"
         );
         assert_eq!(join_messages("", "bad"), "bad");
+        // A cause is dropped only where the line ends with it.
+        assert_eq!(join_messages("cannot read bad.obj", "bad"), "cannot read bad.obj: bad");
         let e = Error::mesh("/m/x.obj: no faces").context("cannot read /m/x.obj");
         assert_eq!(e.to_string(), "cannot read /m/x.obj: no faces");
         assert_eq!(e.kind(), ErrorKind::InvalidMesh);
+        let io = std::io::Error::other("gone");
+        let e = Error::io(std::path::Path::new("/m/x.p2v"), io).context("cannot write /m/x.p2v");
+        assert_eq!(chain_line(&e), "cannot write /m/x.p2v: gone");
     }
 }

@@ -202,13 +202,7 @@ fn file_name(path: &Path) -> String {
 
 /// An error and its sources on one line.
 fn one_line(e: &Error) -> String {
-    let mut s = e.to_string();
-    let mut source = std::error::Error::source(e);
-    while let Some(inner) = source {
-        s = p2v_core::error::join_messages(&s, &inner.to_string());
-        source = inner.source();
-    }
-    s.replace('\n', " ")
+    p2v_core::error::chain_line(e).replace('\n', " ")
 }
 
 /// Loads and cleans `path`, or says why it cannot be evaluated.
