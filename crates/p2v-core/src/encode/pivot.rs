@@ -480,11 +480,10 @@ pub(crate) fn patch_plane(
         } else {
             clip_to_box(&corners, box_lo, box_hi, &mut inset_bufs)
         };
-        let Some(first) = poly.first() else {
+        let Some((min, max)) = bounds(poly) else {
             continue;
         };
         whole.add(poly, n);
-        let (min, max) = poly.iter().fold((*first, *first), |(a, b), &p| (a.min(p), b.max(p)));
         if min.cmpge(core_lo).all() && max.cmple(core_hi).all() {
             core.add(poly, n);
         } else if min.cmple(core_hi).all() && max.cmpge(core_lo).all() {
@@ -542,45 +541,62 @@ type Polygon = SmallVec<[DVec3; 16]>;
 /// half-space at a time; a half-space holding every vertex is skipped, which changes nothing,
 /// and one holding none ends it: nothing is left). The result is `poly` itself where no
 /// half-space cuts it, else one of the buffers `bufs`.
+///
+/// Whether a half-space holds all or none of the vertices is read from the polygon's bounds,
+/// kept up to date after each cut: most half-spaces cut nothing, and most pieces need no
+/// vertex-by-vertex test at all.
 fn clip_to_box<'a>(
     poly: &'a [DVec3],
     lo: DVec3,
     hi: DVec3,
     bufs: &'a mut [Polygon; 2],
 ) -> &'a [DVec3] {
+    let coord = |p: &DVec3, axis: usize| AsRef::<[f64; 3]>::as_ref(p)[axis];
+    let Some((mut min, mut max)) = bounds(poly) else {
+        return poly;
+    };
     // The two buffers taken in turn: a step writes the other one, no polygon is moved, and
     // the input is read in place until a half-space cuts it.
     let mut at = None;
     for axis in 0..3 {
         for (bound, keep_below) in [(lo[axis], false), (hi[axis], true)] {
-            let inside = |p: DVec3| if keep_below { p[axis] <= bound } else { p[axis] >= bound };
+            let (least, most) = (coord(&min, axis), coord(&max, axis));
+            let (all, none) = if keep_below {
+                (most <= bound, least > bound)
+            } else {
+                (least >= bound, most < bound)
+            };
+            if all {
+                continue;
+            }
+            if none {
+                return &[];
+            }
+            let inside = |p: &DVec3| {
+                let x = coord(p, axis);
+                if keep_below { x <= bound } else { x >= bound }
+            };
             let [first, second] = &mut *bufs;
             let (cur, next): (&[DVec3], &mut Polygon) = match at {
                 None => (poly, first),
                 Some(0) => (first, second),
                 Some(_) => (second, first),
             };
-            let kept = cur.iter().filter(|&&p| inside(p)).count();
-            if kept == cur.len() {
-                continue;
-            }
-            if kept == 0 {
-                return &[];
-            }
             next.clear();
-            let mut ia = inside(cur[0]);
-            for (i, &a) in cur.iter().enumerate() {
-                let b = if i + 1 == cur.len() { cur[0] } else { cur[i + 1] };
+            let mut ia = inside(&cur[0]);
+            for (i, a) in cur.iter().enumerate() {
+                let b = if i + 1 == cur.len() { &cur[0] } else { &cur[i + 1] };
                 let ib = inside(b);
                 if ia {
-                    next.push(a);
+                    next.push(*a);
                 }
                 if ia != ib {
-                    let t = (bound - a[axis]) / (b[axis] - a[axis]);
-                    next.push(a + t * (b - a));
+                    let t = (bound - coord(a, axis)) / (coord(b, axis) - coord(a, axis));
+                    next.push(*a + t * (*b - *a));
                 }
                 ia = ib;
             }
+            (min, max) = bounds(next).unwrap_or((min, max));
             at = Some(usize::from(at == Some(0)));
         }
     }
@@ -588,6 +604,12 @@ fn clip_to_box<'a>(
         None => poly,
         Some(k) => &bufs[k],
     }
+}
+
+/// The corners of the box that holds `points`, `None` for no points.
+fn bounds(points: &[DVec3]) -> Option<(DVec3, DVec3)> {
+    let first = *points.first()?;
+    Some(points[1..].iter().fold((first, first), |(a, b), &p| (a.min(p), b.max(p))))
 }
 
 /// A neighbour's plane must predict a voxel centre's sign wrongly by more than this (fraction
@@ -842,6 +864,75 @@ mod tests {
             }
             assert!((sum - area(&tri)).abs() < 1e-12 * area(&tri), "{sum} vs {}", area(&tri));
         }
+    }
+
+    /// [`clip_to_box`] reads whether a half-space keeps all or none of a polygon from its
+    /// bounds; the plain Sutherland–Hodgman loop that tests every vertex of every half-space
+    /// gives the same polygons, bit for bit, on triangles whose corners lie on the walls, on
+    /// both sides of them or on one side.
+    #[test]
+    fn clipping_by_bounds_equals_clipping_vertex_by_vertex() {
+        use crate::geom::closest::test_meshes::rng;
+        use rand::Rng;
+
+        fn by_vertices(poly: &[DVec3], lo: DVec3, hi: DVec3) -> Vec<DVec3> {
+            let mut cur = poly.to_vec();
+            for axis in 0..3 {
+                for (bound, below) in [(lo[axis], false), (hi[axis], true)] {
+                    let inside = |p: DVec3| if below { p[axis] <= bound } else { p[axis] >= bound };
+                    let kept = cur.iter().filter(|&&p| inside(p)).count();
+                    if kept == cur.len() {
+                        continue;
+                    }
+                    if kept == 0 {
+                        return Vec::new();
+                    }
+                    let mut next = Vec::new();
+                    for (i, &a) in cur.iter().enumerate() {
+                        let b = cur[(i + 1) % cur.len()];
+                        if inside(a) {
+                            next.push(a);
+                        }
+                        if inside(a) != inside(b) {
+                            let t = (bound - a[axis]) / (b[axis] - a[axis]);
+                            next.push(a + t * (b - a));
+                        }
+                    }
+                    cur = next;
+                }
+            }
+            cur
+        }
+
+        let mut r = rng(11);
+        let (lo, hi) = (DVec3::splat(1.0), DVec3::splat(2.0));
+        // Coordinates from a few values on and beside the walls, and from anywhere around.
+        let grid = [0.5, 1.0, 1.25, 1.5, 2.0, 2.5];
+        let mut cut = 0;
+        for k in 0..20_000 {
+            let tri: [DVec3; 3] = std::array::from_fn(|_| {
+                DVec3::from_array(std::array::from_fn(|_| {
+                    if k % 2 == 0 {
+                        grid[r.random_range(0..grid.len())]
+                    } else {
+                        r.random_range(0.4..2.6)
+                    }
+                }))
+            });
+            let mut bufs = Default::default();
+            let fast = clip_to_box(&tri, lo, hi, &mut bufs).to_vec();
+            let plain = by_vertices(&tri, lo, hi);
+            assert_eq!(fast, plain, "triangle {tri:?}");
+            cut += usize::from(!plain.is_empty() && plain.len() != 3);
+            // The second clip of `patch_plane`: a piece clipped again to an inner box.
+            let (core_lo, core_hi) = (DVec3::splat(1.25), DVec3::splat(1.75));
+            let mut inner = Default::default();
+            assert_eq!(
+                clip_to_box(&fast, core_lo, core_hi, &mut inner).to_vec(),
+                by_vertices(&plain, core_lo, core_hi)
+            );
+        }
+        assert!(cut > 5_000, "only {cut} triangles were cut");
     }
 
     /// Triangles of one plane give that plane back, whatever the box cuts off.
