@@ -26,6 +26,32 @@ const INVOCATIONS_NEEDED: u32 = 256;
 /// Most workgroups per dispatch dimension that WebGPU guarantees.
 const MAX_GROUPS_PER_DIMENSION: u32 = 65_535;
 
+/// Whether a hardware GPU may be there: on Linux, whether `/dev` has a node that a hardware
+/// Vulkan driver opens ([`gpu_device_nodes`]); elsewhere always.
+///
+/// Why: enumerating Vulkan adapters loads every installed driver, and on a machine with
+/// Mesa's drivers but no GPU (servers, CI) that finds lavapipe alone, which
+/// [`AdapterKinds::Hardware`] refuses, after loading LLVM for it: measured on igea's pivot-512
+/// decode, 20–30 ms and 52 MB of the peak memory (248 against 196 MB), and two
+/// `XDG_RUNTIME_DIR` complaints of the drivers on stderr where that variable is not set.
+fn may_have_hardware_gpu() -> bool {
+    cfg!(not(target_os = "linux")) || gpu_device_nodes(std::path::Path::new("/dev"))
+}
+
+/// Whether the device directory `dev` holds a DRM render node (`dri/renderD*`: every Mesa
+/// hardware driver, AMD's and Intel's, and NVIDIA's with `nvidia-drm`), NVIDIA's own nodes
+/// (`nvidia*`) or WSL's GPU (`dxg`).
+fn gpu_device_nodes(dev: &std::path::Path) -> bool {
+    let any_named = |dir: std::path::PathBuf, prefix: &str| {
+        std::fs::read_dir(dir).is_ok_and(|entries| {
+            entries.flatten().any(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        })
+    };
+    any_named(dev.join("dri"), "renderD")
+        || any_named(dev.to_path_buf(), "nvidia")
+        || dev.join("dxg").exists()
+}
+
 /// Which kinds of adapter a caller accepts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AdapterKinds {
@@ -84,6 +110,9 @@ impl Gpu {
     /// `Ok(None)` when there is no such adapter; an error when one exists but cannot be used.
     pub fn open(kinds: AdapterKinds) -> Result<Option<Gpu>> {
         let named = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.trim().is_empty());
+        if kinds == AdapterKinds::Hardware && named.is_none() && !may_have_hardware_gpu() {
+            return Ok(None);
+        }
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
             backends: wgpu::Backends::VULKAN,
             ..wgpu::InstanceDescriptor::new_without_display_handle()
@@ -520,6 +549,30 @@ fn compile(device: &wgpu::Device, stage: Stage) -> Result<Compiled> {
 
 #[cfg(test)]
 mod tests {
+    /// Render nodes, NVIDIA's nodes and WSL's GPU count; a card node without a render node,
+    /// other devices and a missing directory do not.
+    #[test]
+    fn gpu_device_nodes_are_told_by_name() {
+        let dev = tempfile::tempdir().expect("temp dir");
+        let touch = |path: &str| {
+            let path = dev.path().join(path);
+            std::fs::create_dir_all(path.parent().expect("parent")).expect("dir");
+            std::fs::write(path, b"").expect("node");
+        };
+        assert!(!super::gpu_device_nodes(&dev.path().join("missing")));
+        touch("null");
+        touch("dri/card0");
+        touch("nvme0");
+        assert!(!super::gpu_device_nodes(dev.path()));
+        for (node, tree) in [("dri/renderD128", "a"), ("nvidia0", "b"), ("dxg", "c")] {
+            let dev = dev.path().join(tree);
+            let path = dev.join(node);
+            std::fs::create_dir_all(path.parent().expect("parent")).expect("dir");
+            std::fs::write(&path, b"").expect("node");
+            assert!(super::gpu_device_nodes(&dev), "{node}");
+        }
+    }
+
     #[test]
     fn exclusive_scan_matches_its_cpu_twin() {
         let Some(gpu) = crate::test_gpu().expect("GPU required") else {
