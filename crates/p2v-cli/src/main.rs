@@ -104,8 +104,17 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    keep_freed_memory();
     let cli = Cli::parse();
+    // One piece of work per process: what it frees goes back to the system at exit anyway.
+    // Commands that run many (batch, report, rd, eval) keep the allocator's default, so that
+    // the memory one mesh needed at its peak is returned before the next one's check of the
+    // memory available.
+    if matches!(
+        cli.command,
+        Command::Encode(_) | Command::Decode(_) | Command::Roundtrip(_) | Command::Watertight(_)
+    ) {
+        keep_freed_memory();
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -125,8 +134,8 @@ fn main() -> ExitCode {
 #[allow(unsafe_code)]
 fn keep_freed_memory() {
     const LIMIT: libc::c_int = 1 << 30;
-    // SAFETY: `mallopt` only sets two of the allocator's parameters; it is called first
-    // thing in `main`, before any other thread exists or any allocation is made by us.
+    // SAFETY: `mallopt` only sets two of the allocator's parameters; it is called in `main`
+    // before any other thread exists (the thread pool starts with the command).
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, LIMIT);
         libc::mallopt(libc::M_TRIM_THRESHOLD, LIMIT);
