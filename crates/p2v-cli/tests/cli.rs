@@ -121,6 +121,41 @@ fn bad_token_files_and_options_fail_cleanly() {
     assert_clean_failure(&out, &dir.path().join("x.xyz"), "unknown output extension");
 }
 
+/// An output with no folder to go in, or that is a folder, is refused before the work: the
+/// error names the output and why, although the input cannot even be read.
+#[test]
+fn outputs_that_cannot_be_made_are_refused_before_the_work() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let missing_input = dir.path().join("missing.obj");
+    let missing_tokens = dir.path().join("missing.p2v");
+    let file = dir.path().join("file");
+    std::fs::write(&file, b"").expect("write");
+    // Folders named like outputs.
+    for name in ["folder.p2v", "folder.ply"] {
+        std::fs::create_dir(dir.path().join(name)).expect("folder");
+    }
+    for (out, says) in [
+        (dir.path().join("no/such/folder/x.p2v"), "does not exist"),
+        (dir.path().join("folder.p2v"), "it is a folder"),
+        (file.join("x.p2v"), "is not a folder"),
+    ] {
+        let mesh_out = out.with_extension("ply");
+        for (args, output) in [
+            (vec!["encode", s(&missing_input), "-o", s(&out)], &out),
+            (vec!["decode", s(&missing_tokens), "-o", s(&mesh_out)], &mesh_out),
+            (vec!["vae", "encode", s(&missing_tokens), "-o", s(&out)], &out),
+        ] {
+            let res = p2v(&args);
+            let what = format!("{args:?}");
+            let stderr = String::from_utf8_lossy(&res.stderr);
+            assert!(!res.status.success(), "{what}: succeeded");
+            assert!(stderr.contains(&format!("cannot write {}", s(output))), "{what}: {stderr}");
+            assert!(stderr.contains(says), "{what}: {stderr}");
+            assert!(!stderr.contains(" at path "), "{what}: names a temporary file: {stderr}");
+        }
+    }
+}
+
 #[test]
 fn encoding_is_byte_identical_across_runs_and_thread_counts() {
     let dir = tempfile::tempdir().expect("tempdir");

@@ -8,7 +8,7 @@ use p2v_core::encode::pyramid::level_map_mesh;
 use p2v_core::format::SourceInfo;
 use p2v_core::io;
 
-use super::{EncodeArgs, load_mesh};
+use super::{EncodeArgs, check_output, load_mesh};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -37,6 +37,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         anyhow::bail!("--map-out needs a pyramid preset (e.g. --preset pyramid-512)");
     }
     opts.memory_limit = global.memory_limit();
+    for path in std::iter::once(&args.output).chain(&args.map_out) {
+        check_output(path)?;
+    }
     let progress = Progress::new(global, "encode");
     let mut stages = progress.stages();
     let (mesh, clean) = load_mesh(&args.input, global, &mut stages)?;

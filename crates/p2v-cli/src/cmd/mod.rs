@@ -373,16 +373,24 @@ pub fn print_warnings(path: &Path, read: &io::ReadReport) {
     }
 }
 
-/// Fails unless `path` has an extension the mesh writer supports, before any work is done.
+/// Fails unless `path` has an extension the mesh writer supports and a folder to go in
+/// ([`check_output`]), before any work is done.
 pub fn check_mesh_output(path: &Path) -> anyhow::Result<()> {
     let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     match ext.as_deref() {
-        Some("obj" | "ply" | "glb") => Ok(()),
+        Some("obj" | "ply" | "glb") => check_output(path),
         _ => anyhow::bail!(
             "cannot write {}: the output extension must be .obj, .ply or .glb",
             path.display()
         ),
     }
+}
+
+/// Fails unless a file can be made at `path` as far as its name tells
+/// ([`io::check_output`]), before any work is done: a missing folder is found in a
+/// millisecond rather than after the encode.
+pub fn check_output(path: &Path) -> anyhow::Result<()> {
+    io::check_output(path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// Adds a mesh's size and topology to `report` under `key`.

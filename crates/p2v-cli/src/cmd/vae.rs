@@ -14,7 +14,7 @@ use p2v_vae::latents::Latents;
 use p2v_vae::model::VaeModel;
 use serde_json::json;
 
-use super::{DecodeArgs, EncodeArgs, check_mesh_output, load_mesh, report_mesh};
+use super::{DecodeArgs, EncodeArgs, check_mesh_output, check_output, load_mesh, report_mesh};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -140,6 +140,7 @@ fn stage_report(runs: &[StageRun]) -> serde_json::Value {
 }
 
 fn run_encode(a: EncodeCmd, global: &Global) -> anyhow::Result<()> {
+    check_output(&a.output)?;
     let progress = Progress::new(global, "vae encode");
     let mut stages = progress.stages();
     let tokens = stages
@@ -169,6 +170,7 @@ fn run_encode(a: EncodeCmd, global: &Global) -> anyhow::Result<()> {
 }
 
 fn run_decode(a: DecodeCmd, global: &Global) -> anyhow::Result<()> {
+    check_output(&a.output)?;
     let progress = Progress::new(global, "vae decode");
     let mut stages = progress.stages();
     let latents = stages

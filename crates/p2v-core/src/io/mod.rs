@@ -259,6 +259,7 @@ pub fn write_colored_glb(mesh: &TriMesh, colors: &[[u8; 4]], path: &Path) -> Res
 /// On Unix the new file gets the usual permissions (`0o666` less the umask), not the private
 /// mode of temporary files.
 pub fn write_atomic(path: &Path, f: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
+    check_output(path)?;
     let dir = parent_dir(path);
     let mut builder = tempfile::Builder::new();
     let prefix = temp_prefix(path);
@@ -268,13 +269,37 @@ pub fn write_atomic(path: &Path, f: impl FnOnce(&mut dyn Write) -> Result<()>) -
         use std::os::unix::fs::PermissionsExt;
         builder.permissions(std::fs::Permissions::from_mode(0o666));
     }
-    let tmp = builder.tempfile_in(dir).map_err(|e| Error::io(path, e))?;
+    // The temporary file's error names the temporary file, which the user never asked for.
+    let tmp = builder.tempfile_in(dir).map_err(|e| {
+        let text = e.to_string();
+        let why = text.split(" at path ").next().unwrap_or(&text).to_owned();
+        Error::io(path, std::io::Error::new(e.kind(), why))
+    })?;
     let mut out = BufWriter::new(tmp);
     f(&mut out)?;
     let tmp = out.into_inner().map_err(|e| Error::io(path, e.into_error()))?;
     tmp.as_file().sync_all().map_err(|e| Error::io(path, e))?;
     tmp.persist(path).map_err(|e| Error::io(path, e.error))?;
     Ok(())
+}
+
+/// Fails unless a file can be made at `path` as far as its name tells: its folder exists and
+/// is a folder, and `path` is not a folder itself. Cheap, so that a command can check its
+/// outputs before its work rather than after; [`write_atomic`] checks again.
+pub fn check_output(path: &Path) -> Result<()> {
+    let dir = parent_dir(path);
+    let fail = |why: String| Err(Error::new(ErrorKind::Io, format!("{}: {why}", path.display())));
+    if path.is_dir() {
+        return fail("it is a folder".into());
+    }
+    match std::fs::metadata(dir) {
+        Ok(meta) if meta.is_dir() => Ok(()),
+        Ok(_) => fail(format!("{} is not a folder", dir.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            fail(format!("the folder {} does not exist", dir.display()))
+        }
+        Err(e) => fail(format!("{}: {e}", dir.display())),
+    }
 }
 
 /// Random characters in the name of a temporary file of [`write_atomic`].
@@ -660,6 +685,29 @@ pub(crate) mod tests {
             .expect("write new");
         assert_eq!(std::fs::read(&path).expect("read new"), b"new");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+    }
+
+    /// Outputs that cannot be made fail with the output and why, before `f` runs, whether or
+    /// not the caller checked them first.
+    #[test]
+    fn unwritable_outputs_are_refused_with_the_reason() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let file = dir.path().join("file");
+        std::fs::write(&file, b"").expect("write");
+        for (path, says) in [
+            (dir.path().join("missing/out.p2v"), "does not exist"),
+            (dir.path().to_path_buf(), "it is a folder"),
+            (file.join("out.p2v"), "is not a folder"),
+        ] {
+            assert!(check_output(&path).is_err());
+            let err = write_atomic(&path, |_| panic!("written")).expect_err("refused");
+            assert_eq!(err.kind(), ErrorKind::Io);
+            let text = err.to_string();
+            assert!(text.starts_with(&path.display().to_string()) && text.contains(says), "{text}");
+        }
+        check_output(&dir.path().join("new.p2v")).expect("a new file in a folder");
+        check_output(&file).expect("a file to replace");
+        check_output(Path::new("bare.p2v")).expect("a bare name is in the current folder");
     }
 
     #[test]
