@@ -119,6 +119,9 @@ fn bad_token_files_and_options_fail_cleanly() {
     }
     let out = p2v(&["decode", s(&tokens), "-o", s(&dir.path().join("x.xyz"))]);
     assert_clean_failure(&out, &dir.path().join("x.xyz"), "unknown output extension");
+    let out = p2v(&["encode", s(dir.path()), "-o", s(&p2v_out)]);
+    assert_clean_failure(&out, &p2v_out, "a folder as the input mesh");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is a folder, not a mesh file"));
 }
 
 /// An output with no folder to go in, or that is a folder, is refused before the work: the

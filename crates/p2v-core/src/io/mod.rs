@@ -116,6 +116,13 @@ pub fn read_mesh(path: &Path) -> Result<TriMesh> {
 /// [`read_mesh`], with what the reader tolerated (skipped header lines, missing material
 /// files, faces with non-finite corners, ...).
 pub fn read_mesh_with_report(path: &Path) -> Result<(TriMesh, ReadReport)> {
+    // Checked before the extension, which a folder rarely has.
+    if path.is_dir() {
+        return Err(Error::new(
+            ErrorKind::Io,
+            format!("{}: is a folder, not a mesh file", path.display()),
+        ));
+    }
     let format = MeshFormat::from_path(path)?;
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let label = path.display().to_string();
