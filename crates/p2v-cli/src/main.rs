@@ -105,15 +105,13 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    // One piece of work per process: what it frees goes back to the system at exit anyway.
-    // Commands that run many (batch, report, rd, eval) keep the allocator's default, so that
-    // the memory one mesh needed at its peak is returned before the next one's check of the
-    // memory available.
-    if matches!(
-        cli.command,
-        Command::Encode(_) | Command::Decode(_) | Command::Roundtrip(_) | Command::Watertight(_)
-    ) {
-        keep_freed_memory();
+    // One piece of work per process: what it keeps goes back to the system at exit. Commands
+    // that run many (batch, report, rd, eval) keep the allocator's default, so that one mesh's
+    // peak is returned before the next one's check of the memory available.
+    match cli.command {
+        Command::Encode(_) => large_buffers_from_the_heap(true),
+        Command::Decode(_) => large_buffers_from_the_heap(false),
+        _ => {}
     }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
@@ -124,27 +122,35 @@ fn main() -> ExitCode {
     }
 }
 
-/// Has glibc's allocator keep the memory it gets for reuse within the process instead of
-/// mapping every large buffer afresh and unmapping it when freed, which makes the kernel zero
-/// its pages again on first touch: page faults were a tenth of igea's pivot-512 encode.
-/// Measured on igea (best of 5, 2 threads): pivot-512 encode 0.37 → 0.34 s (130 → 139 MiB
-/// peak), pyramid-512 0.78 → 0.74 s (242 MiB either way), decode at 1024 1.09 → 0.95 s
-/// (624 → 702 MiB). The peak stays the peak: freed memory is reused before more is asked for.
+/// Has glibc's allocator serve large buffers from its heap instead of mapping each one afresh
+/// (`M_MMAP_THRESHOLD`), so that a freed buffer's pages serve the next one rather than being
+/// unmapped and zeroed again by the kernel on first touch (page faults were a tenth of igea's
+/// pivot-512 encode); with `keep_top`, the freed top of the heap is kept for reuse too
+/// (`M_TRIM_THRESHOLD`). Measured on igea, 2 threads, best of 8 runs interleaved:
+/// - decode, heap only: pivot-512 0.27–0.28 s either way, peak 189 → 147–158 MiB; at 1024
+///   1.22 → 1.13 s (576–624 → 602–647 MiB). Keeping the top too made it 189–198 MiB.
+/// - encode, both: pivot-512 0.40 → 0.37 s (131 → 139 MiB), pyramid-512 0.88 → 0.85 s,
+///   pivot-1024 1.01 → 0.92 s (324 → 375 MiB). The heap alone was as fast as the default.
+///
+/// `roundtrip` and `watertight` keep the default: either setting made them faster with more
+/// memory or the reverse (spot's watertight conversion at 512: 199 → 215 and 247 MiB).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[allow(unsafe_code)]
-fn keep_freed_memory() {
+fn large_buffers_from_the_heap(keep_top: bool) {
     const LIMIT: libc::c_int = 1 << 30;
-    // SAFETY: `mallopt` only sets two of the allocator's parameters; it is called in `main`
-    // before any other thread exists (the thread pool starts with the command).
+    // SAFETY: `mallopt` only sets allocator parameters; it is called in `main` before any
+    // other thread exists (the thread pool starts with the command).
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, LIMIT);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, LIMIT);
+        if keep_top {
+            libc::mallopt(libc::M_TRIM_THRESHOLD, LIMIT);
+        }
     }
 }
 
 /// Other allocators keep their own policy.
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn keep_freed_memory() {}
+fn large_buffers_from_the_heap(_keep_top: bool) {}
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     if let Some(n) = cli.global.threads {
