@@ -157,6 +157,21 @@ fn outputs_that_cannot_be_made_are_refused_before_the_work() {
             assert!(!stderr.contains(" at path "), "{what}: names a temporary file: {stderr}");
         }
     }
+    // Commands that write a folder make it first: a file in its way is found before the work.
+    let inputs = dir.path().join("inputs");
+    std::fs::create_dir(&inputs).expect("folder");
+    std::fs::copy(meshes().join("spot.obj"), inputs.join("spot.obj")).expect("copy");
+    for args in [
+        vec!["batch", s(&inputs), "-o", s(&file)],
+        vec!["report", s(&dir.path().join("no-meshes")), "-o", s(&file)],
+        vec!["rd", s(&missing_input), "-o", s(&file)],
+    ] {
+        let res = p2v(&args);
+        let stderr = String::from_utf8_lossy(&res.stderr);
+        assert!(!res.status.success(), "{args:?}: succeeded");
+        let says = format!("cannot write into {}: it is a file, not a folder", s(&file));
+        assert!(stderr.contains(&says), "{args:?}: {stderr}");
+    }
 }
 
 #[test]

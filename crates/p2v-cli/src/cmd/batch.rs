@@ -28,7 +28,7 @@ use anyhow::Context;
 use p2v_core::batch::{self, BatchOptions, Outcome, Shard};
 use p2v_core::{Error, io};
 
-use super::EncodeArgs;
+use super::{EncodeArgs, create_output_folder};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -71,8 +71,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         Some(shard) => shard.select(all),
         None => all,
     };
-    std::fs::create_dir_all(&args.output)
-        .with_context(|| format!("cannot create {}", args.output.display()))?;
+    create_output_folder(&args.output)?;
 
     // Each job may use its share of the limit (of the memory available when the batch starts).
     let memory_limit = global.memory_limit().share(args.jobs);

@@ -393,6 +393,16 @@ pub fn check_output(path: &Path) -> anyhow::Result<()> {
     io::check_output(path).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// Makes the output folder `path` (and its parents) before any work is done, so that a run of
+/// minutes does not end on a file in its way.
+pub fn create_output_folder(path: &Path) -> anyhow::Result<()> {
+    if path.exists() && !path.is_dir() {
+        anyhow::bail!("cannot write into {}: it is a file, not a folder", path.display());
+    }
+    std::fs::create_dir_all(path)
+        .with_context(|| format!("cannot create the folder {}", path.display()))
+}
+
 /// Adds a mesh's size and topology to `report` under `key`.
 pub fn report_mesh(report: &mut Report, key: &str, mesh: &TriMesh) {
     report.set(key, mesh_summary(mesh));

@@ -6,7 +6,7 @@ use anyhow::Context;
 use p2v_core::encode::rd::Budget;
 use p2v_eval::{RdOptions, rd_curves, write_rd};
 
-use super::{MetricArgs, load_mesh};
+use super::{MetricArgs, create_output_folder, load_mesh};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -70,6 +70,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         metrics: args.metrics.options()?,
     };
     opts.validate()?;
+    create_output_folder(&args.output)?;
     let progress = Progress::counter(global, "rd", args.meshes.len());
     let mut curves = Vec::new();
     for path in &args.meshes {

@@ -7,7 +7,7 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use p2v_eval::{EvalPreset, Event, ReportOptions, evaluate_files, list_files, write_report};
 
-use super::MetricArgs;
+use super::{MetricArgs, create_output_folder};
 use crate::Global;
 use crate::report::Report;
 
@@ -48,6 +48,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         ..ReportOptions::default()
     };
     opts.validate()?;
+    create_output_folder(&args.output)?;
     let files =
         list_files(&args.dir).with_context(|| format!("cannot list {}", args.dir.display()))?;
     let steps = opts.steps_per_mesh();
