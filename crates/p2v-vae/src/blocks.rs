@@ -1,12 +1,12 @@
 //! Tokens → macro-block tensors (SPEC §4, §7), and block predictions → tokens.
 //!
-//! Input: a [`TokenSet`] (normalized frame `[-0.5, 0.5]³`). The macro-block grid has `B` blocks
-//! per axis (default `r_max / 32`); a block at level `r` holds `R = r / B` voxels per axis, `R` in
-//! {4, 8, 16, 32}, and the tokens of level `r` whose voxel `v = floor((p + 0.5) r)` has
-//! `v / R` equal to the block index. Its tensor is `[4, R, R, R]` f32, indexed
-//! `[channel, i, j, k]` with `(i, j, k) = v % R` along (x, y, z): channels 0–2 the pivot's offset
-//! inside its voxel from the voxel's min corner in voxel units (`[0, 1)`), channel 3 the sign;
-//! voxels without a token are zero (sign 0).
+//! Input: a [`TokenSet`](p2v_core::TokenSet) (normalized frame `[-0.5, 0.5]³`). The
+//! macro-block grid has `B` blocks per axis (default `r_max / 32`); a block at level `r` holds
+//! `R = r / B` voxels per axis, `R` in {4, 8, 16, 32}, and the tokens of level `r` whose voxel
+//! `v = floor((p + 0.5) r)` has `v / R` equal to the block index. Its tensor is `[4, R, R, R]`
+//! f32, indexed `[channel, i, j, k]` with `(i, j, k) = v % R` along (x, y, z): channels 0–2 the
+//! pivot's offset inside its voxel from the voxel's min corner in voxel units (`[0, 1)`),
+//! channel 3 the sign; voxels without a token are zero (sign 0).
 //!
 //! The twin of `python/p2v_vae/blocks.py`, which must be kept in sync: the offset is computed in
 //! f64 as `t = (p as f64 + 0.5) · r`, `offset = (t − floor t) as f32`, so both give the same bits;

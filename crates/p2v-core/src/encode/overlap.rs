@@ -22,8 +22,8 @@
 //! where the mesh crosses itself. On one side of such a wall the pseudonormal calls inside
 //! centres outside, and the sign repair flips them by the winding number; [`InnerWalls`]
 //! floods the walls from the triangles of those voxels' closest points, and the tokens on
-//! them are tested like those of overlapping parts ([`inside_on_both_sides`], then
-//! [`corners_inside`]). A mesh whose signs all stood is untouched. A wall that no flipped sign
+//! them are tested like those of overlapping parts (`inside_on_both_sides`, then
+//! `corners_inside`). A mesh whose signs all stood is untouched. A wall that no flipped sign
 //! borders stays: a singular self-contact (a spindle torus, whose sheets all meet at two
 //! points) calls no pair of planes into question.
 //!

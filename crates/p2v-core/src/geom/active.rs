@@ -108,7 +108,7 @@ impl ActiveVoxels {
     }
 
     /// The exact closest point of the mesh (its triangles `tris`) to the centre of active voxel `v`
-    /// ([`closest_near`]).
+    /// (`closest_near`).
     pub fn closest_hit(&self, tris: &PreparedTriangles, v: usize) -> Hit {
         let idx = unpack(self.keys[v]);
         closest_near(self.grid, tris, idx, self.triangles_of(v), |n| {

@@ -7,7 +7,7 @@
 //! - [`sample_surface`]: area-uniform, seeded samples (100,000 per mesh by default).
 //! - [`NnDistances`]: exact nearest-neighbour distances both ways, from which [`Chamfer`] and
 //!   every [`FScore`] come without querying twice.
-//! - [`emd`]: mean matched distance of an ε-optimal assignment (auction algorithm) between
+//! - [`emd()`]: mean matched distance of an ε-optimal assignment (auction algorithm) between
 //!   2,048-point subsets.
 //! - [`P2s`]: exact point-to-surface distances, which, unlike the point-sampled metrics, have no
 //!   sampling floor. The distances come from a closest-point query on the other mesh.
