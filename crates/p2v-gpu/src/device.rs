@@ -564,12 +564,10 @@ mod tests {
         touch("dri/card0");
         touch("nvme0");
         assert!(!super::gpu_device_nodes(dev.path()));
+        // Each in a device directory of its own.
         for (node, tree) in [("dri/renderD128", "a"), ("nvidia0", "b"), ("dxg", "c")] {
-            let dev = dev.path().join(tree);
-            let path = dev.join(node);
-            std::fs::create_dir_all(path.parent().expect("parent")).expect("dir");
-            std::fs::write(&path, b"").expect("node");
-            assert!(super::gpu_device_nodes(&dev), "{node}");
+            touch(&format!("{tree}/{node}"));
+            assert!(super::gpu_device_nodes(&dev.path().join(tree)), "{node}");
         }
     }
 
