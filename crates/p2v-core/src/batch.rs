@@ -249,7 +249,7 @@ fn try_encode_item(item: &Item, opts: &BatchOptions) -> std::result::Result<Outc
         }
     }
     if let Some(dir) = item.output.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        crate::io::create_folder(dir)?;
     }
     encoded.tokens.write(&item.output)?;
     Ok(Outcome::Encoded { tokens: encoded.tokens.len(), winding_chosen, warnings: read.warnings })

@@ -396,11 +396,7 @@ pub fn check_output(path: &Path) -> anyhow::Result<()> {
 /// Makes the output folder `path` (and its parents) before any work is done, so that a run of
 /// minutes does not end on a file in its way.
 pub fn create_output_folder(path: &Path) -> anyhow::Result<()> {
-    if path.exists() && !path.is_dir() {
-        anyhow::bail!("cannot write into {}: it is a file, not a folder", path.display());
-    }
-    std::fs::create_dir_all(path)
-        .with_context(|| format!("cannot create the folder {}", path.display()))
+    io::create_folder(path).with_context(|| format!("cannot write into {}", path.display()))
 }
 
 /// Adds a mesh's size and topology to `report` under `key`.

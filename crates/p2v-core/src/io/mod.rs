@@ -309,6 +309,18 @@ pub fn check_output(path: &Path) -> Result<()> {
     }
 }
 
+/// Makes the folder `path` and its parents where missing; a file in its way is named as one
+/// rather than by the system's `File exists`.
+pub fn create_folder(path: &Path) -> Result<()> {
+    if path.exists() && !path.is_dir() {
+        return Err(Error::new(
+            ErrorKind::Io,
+            format!("{}: it is a file, not a folder", path.display()),
+        ));
+    }
+    std::fs::create_dir_all(path).map_err(|e| Error::io(path, e))
+}
+
 /// Random characters in the name of a temporary file of [`write_atomic`].
 const TEMP_RANDOM_CHARS: usize = 6;
 /// Extension of the temporary files of [`write_atomic`].
@@ -715,6 +727,10 @@ pub(crate) mod tests {
         check_output(&dir.path().join("new.p2v")).expect("a new file in a folder");
         check_output(&file).expect("a file to replace");
         check_output(Path::new("bare.p2v")).expect("a bare name is in the current folder");
+        let err = create_folder(&file).expect_err("a file in the way");
+        assert!(err.to_string().ends_with("it is a file, not a folder"), "{err}");
+        create_folder(&dir.path().join("a/b")).expect("nested folders");
+        create_folder(&dir.path().join("a/b")).expect("an existing folder");
     }
 
     #[test]

@@ -14,7 +14,7 @@ pub use rd::{RD_FILES, write_rd};
 
 use std::path::{Path, PathBuf};
 
-use p2v_core::io::write_atomic;
+use p2v_core::io::{create_folder, write_atomic};
 use p2v_core::{Error, Result};
 
 use crate::dataset::DatasetReport;
@@ -37,7 +37,7 @@ pub fn write_report(report: &DatasetReport, dir: &Path) -> Result<Vec<PathBuf>> 
         plots::tradeoff(report)?.into_bytes(),
         plots::artifacts(report)?.into_bytes(),
     ];
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    create_folder(dir)?;
     let mut written = Vec::new();
     for (name, bytes) in REPORT_FILES.iter().zip(&contents) {
         let path = dir.join(name);

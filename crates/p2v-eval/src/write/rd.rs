@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 
-use p2v_core::io::write_atomic;
+use p2v_core::io::{create_folder, write_atomic};
 use p2v_core::{Error, ErrorKind, Result};
 
 use crate::rd::{Method, RdCurves};
@@ -184,7 +184,7 @@ fn svg(curves: &[RdCurves]) -> Result<String> {
 /// Writes [`RD_FILES`] into `dir` (created if missing) and returns their paths.
 pub fn write_rd(curves: &[RdCurves], dir: &Path) -> Result<Vec<PathBuf>> {
     let contents = [points_csv(curves)?, gaps_csv(curves)?, svg(curves)?.into_bytes()];
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    create_folder(dir)?;
     let mut written = Vec::new();
     for (name, bytes) in RD_FILES.iter().zip(&contents) {
         let path = dir.join(name);
