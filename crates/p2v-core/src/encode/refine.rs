@@ -40,7 +40,7 @@
 //! (on igea's pyramid-512, one thread: 85 ms plus 9 ms for the points, of a 1.2 s encode; the
 //! error score reads the same points, which saves the 45 ms of the score samples).
 
-use glam::{DVec3, IVec3, UVec3, Vec3};
+use glam::{DVec3, UVec3, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
@@ -48,7 +48,7 @@ use crate::decode::lift::is_moved;
 use crate::encode::pivot::{PivotOptions, Pivots};
 use crate::geom::active::group_by_bucket;
 use crate::geom::grid::CellIndex;
-use crate::geom::grid::{Grid, unpack};
+use crate::geom::grid::{Grid, pack, unpack};
 use crate::geom::mesh::TriMesh;
 
 /// Points [`even_points`] spreads over the surface for [`refine_planes`], about 4–9 per
@@ -259,22 +259,27 @@ fn row_at<const ROW: bool>(
     let hi: [i32; 3] = std::array::from_fn(|a| i32::from(local[a] == m - 1 && voxel[a] + 1 < res));
     let slot = |d: [i32; 3]| (d[0].abs() * 4 + d[1].abs() * 2 + d[2].abs()) as usize;
     let mut tokens = [u32::MAX; 8];
+    // The slots as bit sets: those with a token, and those with an unmoved one (read here,
+    // as each token is found: the planes lie far apart in memory).
+    let (mut present, mut unmoved) = (0u8, 0u8);
+    // A row's voxels lie in `z` order, so one search per row finds both of its voxels.
+    let z = (voxel.z as i32 + lo[2]) as u32;
     for dx in lo[0]..=hi[0] {
         for dy in lo[1]..=hi[1] {
+            let (i, j) = ((voxel.x as i32 + dx) as u32, (voxel.y as i32 + dy) as u32);
+            let mut run = index.row_from(keys, i, j, z);
             for dz in lo[2]..=hi[2] {
-                let v = (voxel.as_ivec3() + IVec3::new(dx, dy, dz)).as_uvec3();
-                if let Some(t) = index.find(keys, v) {
-                    tokens[slot([dx, dy, dz])] = t as u32;
+                let v = UVec3::new(i, j, (voxel.z as i32 + dz) as u32);
+                if run.start < run.end && keys[run.start] == pack(v) {
+                    let s = slot([dx, dy, dz]);
+                    tokens[s] = run.start as u32;
+                    present |= 1 << s;
+                    unmoved |= u8::from(!planes[run.start].moved) << s;
+                    run.start += 1;
                 }
             }
         }
     }
-    // The slots as bit sets: those with a token, and those with an unmoved one (read once
-    // here rather than per corner: the planes lie far apart in memory).
-    let present = (0..8).filter(|&s| tokens[s] != u32::MAX).fold(0u8, |b, s| b | 1 << s);
-    let unmoved = (0..8)
-        .filter(|&s| present & 1 << s != 0 && !planes[tokens[s] as usize].moved)
-        .fold(0u8, |b, s| b | 1 << s);
     // Per voxel slot: the total weight `α` of its plane in the field at `x` and the
     // weighted sum `β` of the corner positions it is read at (from the first corner).
     let mut alpha = [0.0f64; 8];
@@ -308,33 +313,40 @@ fn row_at<const ROW: bool>(
                 );
         }
     }
-    for o in (0..8u32).filter(|_| !complete) {
-        let off = UVec3::new(o & 1, (o >> 1) & 1, o >> 2);
-        let w: f64 = (0..3).map(|a| if off[a] == 1 { q[a] } else { 1.0 - q[a] }).product();
-        // A corner at local vertex index 0 (m) also touches the voxel before (after) it: the
-        // slots it reads are those offset along such axes alone.
-        let vertex = local + off;
-        let touches = |a: usize| match vertex[a] {
-            0 => lo[a] < 0,
-            v if v == m => hi[a] > 0,
-            _ => false,
-        };
-        let along = (0..3).fold(0usize, |b, a| b | usize::from(touches(a)) << (2 - a));
-        let within = SLOTS_WITHIN[along];
-        let read = if unmoved & within != 0 { unmoved & within } else { present & within };
-        if read == 0 {
-            continue;
-        }
-        let share = w / f64::from(read.count_ones());
-        let corner = off.as_dvec3() * fine.h();
-        for s in (0..8).filter(|&s| read & 1 << s != 0) {
-            alpha[s] += share;
-            beta[s] += share * corner;
+    // The slots that `alpha` and `beta` hold, in both cases below.
+    let mut used = SLOTS_WITHIN[axes];
+    if !complete {
+        // A corner at local vertex index 0 (m) also touches the voxel before (after) it along
+        // that axis, where there is one: then `lo < 0` (`hi > 0`). The slots it reads are
+        // those offset along such axes alone.
+        let before = (0..3).fold(0u8, |b, a| b | u8::from(lo[a] < 0) << (2 - a));
+        let after = (0..3).fold(0u8, |b, a| b | u8::from(hi[a] > 0) << (2 - a));
+        used = 0;
+        for o in 0..8u32 {
+            let off = UVec3::new(o & 1, (o >> 1) & 1, o >> 2);
+            let w: f64 = (0..3).map(|a| if off[a] == 1 { q[a] } else { 1.0 - q[a] }).product();
+            // The corner's offset as slot bits (x 4, y 2, z 1).
+            let high = ((o & 1) << 2 | (o & 2) | o >> 2) as u8;
+            let within = SLOTS_WITHIN[usize::from(after & high | before & !high & 7)];
+            let read = if unmoved & within != 0 { unmoved & within } else { present & within };
+            used |= read;
+            let share = w / f64::from(read.count_ones().max(1));
+            let corner = off.as_dvec3() * fine.h();
+            // Set bits in rising order: one branch per slot read, not per slot.
+            let mut rest = read;
+            while rest != 0 {
+                let s = rest.trailing_zeros() as usize;
+                rest &= rest - 1;
+                alpha[s] += share;
+                beta[s] += share * corner;
+            }
         }
     }
     let mut row = Row { tokens: [NONE; MAX_TERMS], coefs: [[0.0; 3]; MAX_TERMS] };
     let mut value = 0.0;
-    for s in 0..8 {
+    while used != 0 {
+        let s = used.trailing_zeros() as usize;
+        used &= used - 1;
         if alpha[s] == 0.0 {
             continue;
         }
@@ -541,6 +553,70 @@ fn points_by_token(rows: &[Row], n: usize) -> (Vec<usize>, Vec<(u32, [f32; 3])>)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geom::closest::test_meshes::{icosphere, rng};
+    use rand::Rng;
+
+    /// The field [`row_at`] models is the decoder's: the tokens of a coarse grid lifted onto
+    /// the fine one ([`crate::decode::lift::lift`]), averaged per vertex
+    /// ([`crate::decode::field::average_field`]) and interpolated trilinearly, at any point of
+    /// a covered cell. On a lumpy sphere's tokens: moved and unmoved ones, and voxels with
+    /// some of their neighbours missing, at 2 and 4 fine cells per voxel.
+    #[test]
+    fn the_modelled_field_is_the_decoders_field() {
+        use crate::decode::field::{FieldOptions, average_field};
+        use crate::encode::{EncodeOptions, Preset, encode_with};
+        let mut r = rng(11);
+        let sphere = icosphere(3, 0.4);
+        let positions = sphere.positions.iter().map(|&p| p * r.random_range(0.6..1.0f32));
+        let mesh = TriMesh::new(positions.collect(), sphere.triangles).expect("mesh");
+        let opts = EncodeOptions { preset: Preset::Pivot { res: 16 }, ..EncodeOptions::default() };
+        let stages = &mut crate::Stages::default();
+        let tokens = encode_with(&mesh, &opts, None, stages).expect("encode").tokens;
+        let grid = Grid::new(16).expect("grid");
+        let mut order: Vec<usize> = (0..tokens.len()).collect();
+        order.sort_by_key(|&t| pack(grid.cell_of(tokens.pivots[t])));
+        let pivots = Pivots {
+            grid,
+            keys: order.iter().map(|&t| pack(grid.cell_of(tokens.pivots[t]))).collect(),
+            points: order.iter().map(|&t| tokens.pivots[t]).collect(),
+            signs: order.iter().map(|&t| tokens.signs[t]).collect(),
+            stats: Default::default(),
+        };
+        let index = CellIndex::new(16, &pivots.keys);
+        let planes: Vec<Plane> =
+            (0..pivots.len()).map(|t| Plane::of(&pivots, t, &opts.pivot)).collect();
+        assert!(planes.iter().any(|p| p.moved) && planes.iter().any(|p| !p.moved));
+        for r_max in [32, 64] {
+            let fine = Grid::new(r_max).expect("grid");
+            let lifted = crate::decode::lift::lift(&tokens, fine).expect("lift");
+            let field = average_field(&lifted, fine, &FieldOptions::default());
+            let mut worst = 0.0f64;
+            for _ in 0..4000 {
+                let cell = unpack(lifted.keys[r.random_range(0..lifted.len())]);
+                let q = DVec3::new(r.random(), r.random(), r.random());
+                let x = (fine.vertex_pos(cell) + q * fine.h()).as_vec3();
+                // The point as the model reads it: `q` again, from `x` in `f32`.
+                let f = fine.cell_of(x);
+                let q = (x.as_dvec3() + 0.5) * f64::from(r_max) - f.as_dvec3();
+                let decoded: f64 = (0..8u32)
+                    .map(|o| {
+                        let off = UVec3::new(o & 1, (o >> 1) & 1, o >> 2);
+                        let v = field.vertex(f + off).expect("a corner of a covered cell");
+                        let w: f64 =
+                            (0..3).map(|a| if off[a] == 1 { q[a] } else { 1.0 - q[a] }).product();
+                        w * f64::from(field.values[v])
+                    })
+                    .sum();
+                let (_, value) = row_at::<false>(x, &planes, &pivots.keys, &index, grid, fine);
+                let (row, with_row) = row_at::<true>(x, &planes, &pivots.keys, &index, grid, fine);
+                assert_eq!(value, with_row);
+                assert!(row.tokens.iter().any(|&t| t != NONE));
+                worst = worst.max((value - decoded).abs() / fine.h());
+            }
+            // The decoder's values are `f32` and snapped to zero below `1e-4 h`.
+            assert!(worst < 2e-4, "r_max {r_max}: off by {worst} h");
+        }
+    }
 
     #[test]
     fn even_points_cover_each_triangle_in_proportion_to_its_area() {

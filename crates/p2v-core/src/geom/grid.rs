@@ -126,6 +126,21 @@ impl CellIndex {
         }
     }
 
+    /// The keys of row `(i, j)` from cell `(i, j, z)` on, as a range into `keys`: where the
+    /// row holds `(i, j, z)`, its position is the range's start, and `(i, j, z + 1)` is next.
+    #[inline]
+    pub fn row_from(&self, keys: &[u64], i: u32, j: u32, z: u32) -> std::ops::Range<usize> {
+        let all = self.row(i, j);
+        let first = pack(UVec3::new(i, j, z));
+        let slice = &keys[all.clone()];
+        let skip = if slice.len() <= 16 {
+            slice.iter().position(|&k| k >= first).unwrap_or(slice.len())
+        } else {
+            slice.partition_point(|&k| k < first)
+        };
+        all.start + skip..all.end
+    }
+
     /// The keys of row `(i, j)`, as a range into `keys`.
     #[inline]
     pub fn row(&self, i: u32, j: u32) -> std::ops::Range<usize> {
@@ -168,5 +183,28 @@ mod tests {
         }
         assert_eq!(index.find(&keys, UVec3::new(0, 0, 4)), None);
         assert_eq!(index.find(&keys, UVec3::new(9, 0, 0)), None);
+    }
+
+    /// `row_from` starts at the first key of the row at or after the cell, on rows short
+    /// enough to scan and on rows long enough to bisect.
+    #[test]
+    fn a_row_from_a_cell_starts_at_its_first_key_at_or_after_it() {
+        let res = 40;
+        let mut cells = vec![[0, 0, 3], [0, 0, 5], [2, 1, 0], [3, 3, 39]];
+        cells.extend((0..res).filter(|z| z % 3 != 1).map(|z| [1, 1, z]));
+        let mut keys: Vec<u64> = cells.iter().map(|&[i, j, k]| pack(UVec3::new(i, j, k))).collect();
+        keys.sort_unstable();
+        let index = CellIndex::new(res, &keys);
+        for (i, j) in [(0, 0), (1, 1), (2, 1), (3, 3), (4, 4)] {
+            let row = index.row(i, j);
+            for z in 0..res {
+                let run = index.row_from(&keys, i, j, z);
+                let first = pack(UVec3::new(i, j, z));
+                let expected = row.start + keys[row.clone()].iter().filter(|&&k| k < first).count();
+                assert_eq!(run, expected..row.end, "row ({i}, {j}) from {z}");
+                let found = index.find(&keys, UVec3::new(i, j, z));
+                assert_eq!(found, (run.start < run.end && keys[run.start] == first).then_some(run.start));
+            }
+        }
     }
 }
