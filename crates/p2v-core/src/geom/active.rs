@@ -25,7 +25,7 @@ use rayon::prelude::*;
 use smallvec::SmallVec;
 
 use crate::geom::closest::{Feature, Hit, PreparedTriangles};
-use crate::geom::grid::{CellIndex, Grid, pack, unpack};
+use crate::geom::grid::{CellIndex, Grid, below_index, floor_index, pack, unpack};
 use crate::geom::mesh::TriMesh;
 
 /// Which voxels an active-voxel pass considers ([`ActiveVoxels::find_where`]): any
@@ -506,9 +506,8 @@ fn grid_corners(mesh: &TriMesh, t: usize, res: u32) -> [DVec3; 3] {
 fn candidate_box(tri: [DVec3; 3], res: u32) -> (UVec3, UVec3) {
     let lo = tri[0].min(tri[1]).min(tri[2]);
     let hi = tri[0].max(tri[1]).max(tri[2]);
-    let top = f64::from(res - 1);
-    let first = (lo.ceil() - 1.0).clamp(DVec3::ZERO, DVec3::splat(top)).as_uvec3();
-    let last = hi.floor().clamp(DVec3::ZERO, DVec3::splat(top)).as_uvec3();
+    let first = UVec3::from_array(lo.to_array().map(|x| below_index(x, res - 1)));
+    let last = UVec3::from_array(hi.to_array().map(|x| floor_index(x, res - 1)));
     (first, last)
 }
 

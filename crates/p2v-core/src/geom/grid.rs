@@ -62,9 +62,23 @@ impl Grid {
     pub fn cell_of(&self, p: Vec3) -> UVec3 {
         let r = f64::from(self.res);
         let q = (p.as_dvec3() + 0.5) * r;
-        let c = |x: f64| (x.floor().max(0.0) as u32).min(self.res - 1);
+        let c = |x: f64| floor_index(x, self.res - 1);
         UVec3::new(c(q.x), c(q.y), c(q.z))
     }
+}
+
+/// `⌊x⌋` clamped into `0..=top`, 0 for NaN. A cast truncates, which is the floor from 0 up:
+/// on baseline x86-64 `f64::floor` is a library call, and this runs per point and triangle.
+#[inline]
+pub(crate) fn floor_index(x: f64, top: u32) -> u32 {
+    (x.max(0.0) as u32).min(top)
+}
+
+/// The largest integer below `x`, `⌈x⌉ − 1`, clamped into `0..=top` ([`floor_index`]'s twin).
+#[inline]
+pub(crate) fn below_index(x: f64, top: u32) -> u32 {
+    let t = x.max(0.0) as u32;
+    (t - u32::from(t > 0 && f64::from(t) == x)).min(top)
 }
 
 /// Packs `(i, j, k)` into a key (each below `2^21`).
@@ -162,6 +176,19 @@ mod tests {
     }
 
     #[test]
+    fn index_bounds_equal_floor_and_ceil_clamped() {
+        let top = 7;
+        let clamp = |x: f64| if x.is_nan() { 0 } else { x.clamp(0.0, f64::from(top)) as u32 };
+        let mut xs = vec![f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -0.0, 1e300, -1e300];
+        xs.extend((-40..=120).map(|k| f64::from(k) / 8.0));
+        xs.extend((0..=9).flat_map(|k| [f64::from(k).next_down(), f64::from(k).next_up()]));
+        for x in xs {
+            assert_eq!(floor_index(x, top), clamp(x.floor()), "floor of {x}");
+            assert_eq!(below_index(x, top), clamp(x.ceil() - 1.0), "below {x}");
+        }
+    }
+
+    #[test]
     fn cell_of_inverts_cell_center() {
         let g = Grid::new(512).expect("grid");
         for idx in [UVec3::ZERO, UVec3::new(17, 300, 511)] {
@@ -203,7 +230,10 @@ mod tests {
                 let expected = row.start + keys[row.clone()].iter().filter(|&&k| k < first).count();
                 assert_eq!(run, expected..row.end, "row ({i}, {j}) from {z}");
                 let found = index.find(&keys, UVec3::new(i, j, z));
-                assert_eq!(found, (run.start < run.end && keys[run.start] == first).then_some(run.start));
+                assert_eq!(
+                    found,
+                    (run.start < run.end && keys[run.start] == first).then_some(run.start)
+                );
             }
         }
     }

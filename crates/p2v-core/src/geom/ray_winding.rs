@@ -28,6 +28,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 use robust::{Coord, Coord3D};
 
+use crate::geom::grid::floor_index;
 use crate::geom::mesh::TriMesh;
 use crate::geom::winding::WindingNumber;
 
@@ -77,7 +78,7 @@ impl<'a> RayWinding<'a> {
     /// The cell of coordinate `x` along axis `a`: monotone in `x`, so a point in a triangle's
     /// box lies in a cell of the box's span.
     fn cell(&self, x: f64, a: usize) -> usize {
-        (((x - self.lo[a]) * self.scale[a]).floor().max(0.0) as usize).min(self.cells - 1)
+        floor_index((x - self.lo[a]) * self.scale[a], self.cells as u32 - 1) as usize
     }
 
     /// The cells `[x0, x1] × [y0, y1]` that the box of triangle `t` overlaps.
