@@ -572,10 +572,11 @@ fn clip_to_box<'a>(
             if none {
                 return &[];
             }
-            let inside = |p: &DVec3| {
-                let x = coord(p, axis);
-                if keep_below { x <= bound } else { x >= bound }
-            };
+            // `x ≥ bound` is `−x ≤ −bound`, exactly: one test for both sides, and no branch
+            // on the side per vertex.
+            let side = if keep_below { 1.0 } else { -1.0 };
+            let limit = side * bound;
+            let inside = |p: &DVec3| side * coord(p, axis) <= limit;
             let [first, second] = &mut *bufs;
             let (cur, next): (&[DVec3], &mut Polygon) = match at {
                 None => (poly, first),
