@@ -6,6 +6,7 @@
 use glam::UVec3;
 
 use crate::geom::active::VoxelFilter;
+use crate::geom::grid::floor_index;
 
 use crate::error::{Error, Result};
 
@@ -80,7 +81,7 @@ impl BlockMap {
     #[inline]
     pub fn block_at(&self, p: glam::Vec3) -> UVec3 {
         let b = f64::from(self.blocks);
-        let axis = |x: f32| ((f64::from(x) + 0.5) * b).floor().clamp(0.0, b - 1.0) as u32;
+        let axis = |x: f32| floor_index((f64::from(x) + 0.5) * b, self.blocks - 1);
         UVec3::new(axis(p.x), axis(p.y), axis(p.z))
     }
 
