@@ -118,7 +118,7 @@ fn pyramid(c: &mut Criterion) {
             b.iter(|| {
                 let mut m = map.clone();
                 pivots_in_blocks(
-                    &MeshQueries::new(&unit),
+                    &MeshQueries::new(&unit, &normals),
                     &normals,
                     grid,
                     &mut m,

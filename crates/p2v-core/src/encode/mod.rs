@@ -305,7 +305,7 @@ pub fn encode_with(
         Preset::Pivot { res } => {
             let grid = Grid::new(*res)?;
             let plane = opts.pivot.plane;
-            let mut queries = MeshQueries::new(&unit);
+            let mut queries = MeshQueries::new(&unit, &normals);
             let (active, lists) =
                 stages.run("active voxels", || queries.active_voxels(grid, plane, |_| true));
             queries.release_triangles();
@@ -387,7 +387,7 @@ fn encode_pyramid(
     let blocks = r_max / BLOCK_VOXELS;
     let coarse_grid = Grid::new(levels[0])?;
     let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
-    let queries = MeshQueries::new(unit);
+    let queries = MeshQueries::new(unit, normals);
     let (active, lists) = stages
         .run("active voxels", || queries.active_voxels(coarse_grid, coarse_opts.plane, |_| true));
     let mut coarse = stages.run("pivots", || {
@@ -484,7 +484,7 @@ fn encode_budgeted(
     let blocks = r_max / BUDGET_BLOCK_VOXELS;
     let coarse_grid = Grid::new(levels[0])?;
     let coarse_opts = PivotOptions { plane: opts.pyramid.coarse_planes, ..opts.pivot };
-    let queries = MeshQueries::new(unit);
+    let queries = MeshQueries::new(unit, normals);
     // Made once the coarsest level's active blocks are known; in the rows of the finest grid,
     // where points one after another read the same tokens.
     let mut check_points = Vec::new();

@@ -182,7 +182,7 @@ pub fn compute_pivots(
     normals: &Pseudonormals,
     opts: &PivotOptions,
 ) -> Pivots {
-    let queries = MeshQueries::new(mesh);
+    let queries = MeshQueries::new(mesh, normals);
     let hits = ActiveHits::from_active(active, queries.triangles());
     compute_pivots_with(&queries, &hits, Some(active), normals, opts)
 }
@@ -193,6 +193,8 @@ pub fn compute_pivots(
 /// first use.
 pub struct MeshQueries<'a> {
     mesh: &'a TriMesh,
+    /// [`Pseudonormals::closed_and_oriented`], which picks the kind of winding numbers.
+    closed_and_oriented: bool,
     tris: std::sync::OnceLock<PreparedTriangles>,
     face_normals: std::sync::OnceLock<Vec<DVec3>>,
     winding: std::sync::OnceLock<Box<dyn WindingNumber + 'a>>,
@@ -200,10 +202,12 @@ pub struct MeshQueries<'a> {
 }
 
 impl<'a> MeshQueries<'a> {
-    /// The queries of `mesh` (normalized frame); each waits for its first use.
-    pub fn new(mesh: &'a TriMesh) -> Self {
+    /// The queries of `mesh` (normalized frame), whose pseudonormals are `normals`; each
+    /// waits for its first use.
+    pub fn new(mesh: &'a TriMesh, normals: &Pseudonormals) -> Self {
         MeshQueries {
             mesh,
+            closed_and_oriented: normals.closed_and_oriented(),
             tris: std::sync::OnceLock::new(),
             face_normals: std::sync::OnceLock::new(),
             winding: std::sync::OnceLock::new(),
@@ -259,14 +263,13 @@ impl<'a> MeshQueries<'a> {
     }
 
     /// The mesh's winding numbers: counted along rays where the mesh is closed and
-    /// consistently oriented ([`RayWinding`]: exact; on igea its build and the topology check
-    /// take 25–30 ms, the tree's build 80–110 ms), else the generalized ones of the
+    /// consistently oriented ([`RayWinding`]: exact; on igea its build takes 14–18 ms, the
+    /// tree's 80–110 ms), else the generalized ones of the
     /// [`WindingTree`].
     fn winding(&self) -> &dyn WindingNumber {
         self.winding
             .get_or_init(|| {
-                let topology = self.mesh.topology();
-                if topology.is_watertight() && topology.misoriented_edges == 0 {
+                if self.closed_and_oriented {
                     Box::new(RayWinding::new(self.mesh))
                 } else {
                     Box::new(WindingTree::build(self.mesh))

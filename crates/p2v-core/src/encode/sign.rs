@@ -41,6 +41,7 @@ struct TriangleNormals {
 #[derive(Debug, Clone)]
 pub struct Pseudonormals {
     tris: Vec<TriangleNormals>,
+    closed_and_oriented: bool,
 }
 
 impl Pseudonormals {
@@ -93,14 +94,25 @@ impl Pseudonormals {
             })
             .collect();
         // Each edge's faces in triangle order, so the sums do not depend on anything else.
+        let mut closed_and_oriented = !mesh.triangles.is_empty();
         mesh.for_each_edge(|edge| {
+            closed_and_oriented &=
+                edge.len() == 2 && edge[0].runs_up(mesh) != edge[1].runs_up(mesh);
             let sum: DVec3 = edge.iter().map(|h| faces[h.triangle as usize]).sum();
             let n = sum.normalize_or_zero().as_vec3();
             for h in edge {
                 tris[h.triangle as usize].edges[usize::from(h.slot)] = n;
             }
         });
-        Pseudonormals { tris }
+        Pseudonormals { tris, closed_and_oriented }
+    }
+
+    /// Whether the mesh is closed and consistently oriented: every edge has two triangles,
+    /// which run it in opposite directions. The theorem's hypothesis on the topology, the same
+    /// as a [`crate::geom::mesh::Topology`] that is watertight without misoriented edges, found
+    /// by the edge pass the pseudonormals make anyway.
+    pub fn closed_and_oriented(&self) -> bool {
+        self.closed_and_oriented
     }
 
     /// The pseudonormal of the feature `hit` landed on: unit length, or zero where the incident
@@ -327,6 +339,35 @@ mod tests {
     #[test]
     fn fandisk_signs_match_winding_number() {
         check_real_mesh("fandisk.obj", 800, 15);
+    }
+
+    #[test]
+    fn closed_and_oriented_is_the_topologys_verdict() {
+        let cube = rotated_cube(0.5);
+        let mut open = cube.clone();
+        open.triangles.pop();
+        let mut flipped = cube.clone();
+        flipped.triangles[3].swap(1, 2);
+        // A third triangle on one edge of the cube, towards a new vertex.
+        let mut fin = cube.clone();
+        let [a, b, _] = fin.triangles[0];
+        fin.positions.push(Vec3::splat(2.0));
+        fin.triangles.push([a, b, fin.positions.len() as u32 - 1]);
+        let empty = TriMesh { positions: vec![], triangles: vec![] };
+        let cases = [
+            ("cube", cube, true),
+            ("open", open, false),
+            ("flipped", flipped, false),
+            ("fin", fin, false),
+            ("empty", empty, false),
+            ("spot", shared_obj("spot.obj"), true),
+        ];
+        for (name, mesh, expected) in cases {
+            let topo = mesh.topology();
+            let verdict = topo.is_watertight() && topo.misoriented_edges == 0;
+            assert_eq!(Pseudonormals::new(&mesh).closed_and_oriented(), verdict, "{name}");
+            assert_eq!(verdict, expected, "{name}: {topo:?}");
+        }
     }
 
     #[test]

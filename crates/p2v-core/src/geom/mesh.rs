@@ -30,6 +30,15 @@ pub struct HalfEdge {
     pub slot: u8,
 }
 
+impl HalfEdge {
+    /// Whether the triangle runs this edge from its lower vertex to its upper one: two
+    /// half-edges of an edge run it in opposite directions where their triangles agree on
+    /// their orientation.
+    pub fn runs_up(&self, mesh: &TriMesh) -> bool {
+        mesh.triangles[self.triangle as usize][usize::from(self.slot)] != self.upper
+    }
+}
+
 /// How [`TriMesh::clean_with`] cleans.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CleanOptions {
@@ -341,14 +350,11 @@ impl TriMesh {
     pub fn topology(&self) -> Topology {
         let mut topo = Topology { triangles: self.triangles.len(), ..Topology::default() };
         let mut uf = UnionFind::new(self.triangles.len());
-        // A half-edge runs from its lower vertex to its upper one, or back.
-        let forward =
-            |h: &HalfEdge| self.triangles[h.triangle as usize][usize::from(h.slot)] != h.upper;
         self.for_each_edge(|edge| {
             topo.edges += 1;
             match edge.len() {
                 1 => topo.boundary_edges += 1,
-                2 if forward(&edge[0]) == forward(&edge[1]) => topo.misoriented_edges += 1,
+                2 if edge[0].runs_up(self) == edge[1].runs_up(self) => topo.misoriented_edges += 1,
                 2 => {}
                 _ => topo.non_manifold_edges += 1,
             }
