@@ -639,17 +639,22 @@ fn repair_signs(
     let grid = active.grid;
     let h = grid.h();
     let res = grid.res() as i32;
-    let center = |v: usize| grid.cell_center(unpack(pivots.keys[v]));
+    // A voxel's plane as the test reads it: its centre, its pivot, the axis from the pivot to
+    // the centre and its sign; made once per voxel, not once per pair and direction.
+    type Plane = (DVec3, DVec3, DVec3, f64);
+    let plane = |v: usize| -> Plane {
+        let c = grid.cell_center(unpack(pivots.keys[v]));
+        let p = pivots.points[v].as_dvec3();
+        (c, p, c - p, f64::from(pivots.signs[v]))
+    };
     // Whether the plane of `v` calls the centre of `w` wrongly: its value there,
     // `s_v (c_w − p_v)·(c_v − p_v) / |c_v − p_v|`, is of the other sign than `w`'s and farther
     // than the threshold from zero; compared times `|c_v − p_v|`, without a root or a division
     // (a pivot on its centre has no plane, and contradicts nothing).
     let limit_sq = (SIGN_DISAGREEMENT * h).powi(2);
-    let contradicts = |v: usize, w: usize| {
-        let p = pivots.points[v].as_dvec3();
-        let axis = center(v) - p;
-        let value = f64::from(pivots.signs[v]) * (center(w) - p).dot(axis);
-        value * f64::from(pivots.signs[w]) < 0.0 && value * value > limit_sq * axis.length_squared()
+    let contradicts = |(_, p, axis, s): Plane, (c_w, .., s_w): Plane| {
+        let value = s * (c_w - p).dot(axis);
+        value * s_w < 0.0 && value * value > limit_sq * axis.length_squared()
     };
     // Each face-neighbouring pair is looked up once, from its lower voxel, and checked both
     // ways; the +z neighbour, when active, is the next key.
@@ -663,10 +668,14 @@ fn repair_signs(
                 let m = idx + a;
                 (m.max_element() < res as u32).then(|| active.find_cell(m)).flatten()
             };
+            let pv = plane(v);
             [next_z, up(glam::UVec3::Y), up(glam::UVec3::X)]
                 .into_iter()
                 .flatten()
-                .filter(move |&w| contradicts(v, w) || contradicts(w, v))
+                .filter(move |&w| {
+                    let pw = plane(w);
+                    contradicts(pv, pw) || contradicts(pw, pv)
+                })
                 .map(move |w| [v as u32, w as u32])
         })
         .flatten()
