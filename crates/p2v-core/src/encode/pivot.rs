@@ -32,7 +32,7 @@ use crate::geom::active::{ActiveHits, ActiveVoxels, VoxelFilter};
 use crate::geom::closest::PreparedTriangles;
 use crate::geom::grid::{Grid, unpack};
 use crate::geom::mesh::TriMesh;
-use crate::geom::ray_winding::RayWinding;
+use crate::geom::ray_winding::{RayWinding, winding_numbers_at};
 use crate::geom::winding::{WindingNumber, WindingTree};
 
 /// How pivots are made feasible and signed. Stored in token files so that decoders know.
@@ -276,6 +276,25 @@ impl<'a> MeshQueries<'a> {
                 }
             })
             .as_ref()
+    }
+
+    /// Whether each of `points` is inside, as [`MeshQueries::winding`] says. Before the
+    /// winding numbers are built, on a closed and consistently oriented mesh, the rays of
+    /// these points alone are counted ([`winding_numbers_at`]): for the voxels whose signs
+    /// are in doubt, without the whole build. Up to one point a triangle, where its cells are
+    /// no finer than the build's.
+    fn inside_at(&self, points: &[Vec3]) -> Vec<bool> {
+        let few = points.len() <= self.mesh.triangles.len();
+        match self.winding.get() {
+            None if self.closed_and_oriented && few => winding_numbers_at(self.mesh, points)
+                .into_iter()
+                .map(|w| w >= 0.5)
+                .collect(),
+            _ => {
+                let winding = self.winding();
+                points.par_iter().map(|&q| winding.is_inside(q)).collect()
+            }
+        }
     }
 
     fn overlaps(&self) -> Option<&Overlaps> {
@@ -684,19 +703,28 @@ fn repair_signs(
     if suspects.is_empty() {
         return flipped;
     }
-    let tree = queries.winding();
     let mut checked = vec![false; active.len()];
+    let centre = |v: u32| grid.cell_center(unpack(active.keys[v as usize])).as_vec3();
+    let mut first = true;
     while !suspects.is_empty() {
         suspects.sort_unstable();
         suspects.dedup();
         suspects.retain(|&v| !std::mem::replace(&mut checked[v as usize], true));
         pivots.stats.signs_checked += suspects.len();
+        // Later rounds follow flips, after which the inner walls need the whole winding
+        // numbers anyway; counting rays for each round's few points could repeat without end.
+        let inside: Vec<bool> = if std::mem::take(&mut first) {
+            queries.inside_at(&suspects.iter().map(|&v| centre(v)).collect::<Vec<_>>())
+        } else {
+            let winding = queries.winding();
+            suspects.par_iter().map(|&v| winding.is_inside(centre(v))).collect()
+        };
         let flips: Vec<(u32, (Vec3, i8, u8))> = suspects
             .par_iter()
-            .filter_map(|&v| {
+            .zip(&inside)
+            .filter_map(|(&v, &inside)| {
                 let v = v as usize;
-                let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
-                let s: f32 = if tree.is_inside(c) { -1.0 } else { 1.0 };
+                let s: f32 = if inside { -1.0 } else { 1.0 };
                 if s as i8 == pivots.signs[v] {
                     return None;
                 }

@@ -38,12 +38,8 @@ pub const ENTRY_BUDGET: u64 = 8;
 /// A closed, consistently oriented mesh prepared for ray-crossing winding numbers.
 pub struct RayWinding<'a> {
     mesh: &'a TriMesh,
-    /// The mesh's `x, y` bounds, and cells per unit length, per axis.
-    lo: [f64; 2],
-    hi: [f64; 2],
-    scale: [f64; 2],
-    /// Cells per axis.
-    cells: usize,
+    /// The cells, over the mesh's `x, y` bounds.
+    columns: Columns,
     /// The triangles of cell `(i, j)`: `list[start[c]..start[c + 1]]`, `c = i · cells + j`.
     start: Vec<u32>,
     list: Vec<u32>,
@@ -59,32 +55,55 @@ impl<'a> RayWinding<'a> {
         // About two cells per triangle on a mesh of even triangles.
         let mut cells = ((n as f64 / 2.0).sqrt().ceil() as usize).clamp(1, 1024);
         loop {
-            let scale = std::array::from_fn(|a| {
-                let extent = hi[a] - lo[a];
-                if extent > 0.0 { cells as f64 / extent } else { 0.0 }
-            });
-            let grid = RayWinding { mesh, lo, hi, scale, cells, start: vec![], list: vec![] };
-            let spans: Vec<[usize; 4]> = (0..n).into_par_iter().map(|t| grid.span(t)).collect();
+            let columns = Columns::new(lo, hi, cells);
+            let spans: Vec<[usize; 4]> = (0..n)
+                .into_par_iter()
+                .map(|t| {
+                    let (lo, hi) = corner_box(mesh.corners(t));
+                    columns.span(lo, hi)
+                })
+                .collect();
             let total: u64 =
                 spans.iter().map(|s| ((s[1] - s[0] + 1) * (s[3] - s[2] + 1)) as u64).sum();
             if cells > 1 && total > ENTRY_BUDGET * n as u64 + (cells * cells) as u64 {
                 cells /= 2;
                 continue;
             }
-            return grid.filled(&spans);
+            let (start, list) = columns.buckets(spans.iter().copied().enumerate());
+            return RayWinding { mesh, columns, start, list };
         }
     }
+}
 
-    /// The cell of coordinate `x` along axis `a`: monotone in `x`, so a point in a triangle's
-    /// box lies in a cell of the box's span.
+/// A uniform grid over a rectangle of the `x, y` plane: the bases of the columns along `z`
+/// that the rays run up.
+#[derive(Debug, Clone, Copy)]
+struct Columns {
+    /// The rectangle, and cells per unit length, per axis.
+    lo: [f64; 2],
+    hi: [f64; 2],
+    scale: [f64; 2],
+    /// Cells per axis.
+    cells: usize,
+}
+
+impl Columns {
+    fn new(lo: [f64; 2], hi: [f64; 2], cells: usize) -> Columns {
+        let scale = std::array::from_fn(|a| {
+            let extent = hi[a] - lo[a];
+            if extent > 0.0 { cells as f64 / extent } else { 0.0 }
+        });
+        Columns { lo, hi, scale, cells }
+    }
+
+    /// The cell of coordinate `x` along axis `a`, clamped into the grid: monotone in `x`, so
+    /// a point in a box lies in a cell of the box's span.
     fn cell(&self, x: f64, a: usize) -> usize {
         floor_index((x - self.lo[a]) * self.scale[a], self.cells as u32 - 1) as usize
     }
 
-    /// The cells `[x0, x1] × [y0, y1]` that the box of triangle `t` overlaps.
-    fn span(&self, t: usize) -> [usize; 4] {
-        let p = self.mesh.corners(t);
-        let (lo, hi) = (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]));
+    /// The cells `[x0, x1] × [y0, y1]` that the box `lo..=hi` overlaps.
+    fn span(&self, lo: Vec3, hi: Vec3) -> [usize; 4] {
         [
             self.cell(f64::from(lo.x), 0),
             self.cell(f64::from(hi.x), 0),
@@ -93,11 +112,22 @@ impl<'a> RayWinding<'a> {
         ]
     }
 
-    /// The grid with its cells' triangle lists, in triangle order (a counting sort).
-    fn filled(mut self, spans: &[[usize; 4]]) -> Self {
+    /// The cell of `q`'s column; `None` outside the rectangle, and for NaN.
+    fn column_of(&self, q: Vec3) -> Option<usize> {
+        let (x, y) = (f64::from(q.x), f64::from(q.y));
+        (x >= self.lo[0] && x <= self.hi[0] && y >= self.lo[1] && y <= self.hi[1])
+            .then(|| self.cell(x, 0) * self.cells + self.cell(y, 1))
+    }
+
+    /// The items of every cell, in the order of `items` (a counting sort), from each item's
+    /// span: `list[start[c]..start[c + 1]]` for cell `c = i · cells + j`.
+    fn buckets(
+        &self,
+        items: impl Iterator<Item = (usize, [usize; 4])> + Clone,
+    ) -> (Vec<u32>, Vec<u32>) {
         let cells = self.cells;
         let mut start = vec![0u32; cells * cells + 1];
-        for s in spans {
+        for (_, s) in items.clone() {
             for i in s[0]..=s[1] {
                 for j in s[2]..=s[3] {
                     start[i * cells + j + 1] += 1;
@@ -109,42 +139,118 @@ impl<'a> RayWinding<'a> {
         }
         let mut next = start.clone();
         let mut list = vec![0u32; start[cells * cells] as usize];
-        for (t, s) in spans.iter().enumerate() {
+        for (item, s) in items {
             for i in s[0]..=s[1] {
                 for j in s[2]..=s[3] {
                     let at = &mut next[i * cells + j];
-                    list[*at as usize] = t as u32;
+                    list[*at as usize] = item as u32;
                     *at += 1;
                 }
             }
         }
-        self.start = start;
-        self.list = list;
-        self
+        (start, list)
     }
+}
+
+/// The box of a triangle's corners.
+fn corner_box(p: [Vec3; 3]) -> (Vec3, Vec3) {
+    (p[0].min(p[1]).min(p[2]), p[0].max(p[1]).max(p[2]))
 }
 
 impl WindingNumber for RayWinding<'_> {
     /// An integer, 0 outside the mesh's `x, y` bounds; 1/2 on the surface.
     fn winding_number(&self, q: Vec3) -> f64 {
-        let (x, y) = (f64::from(q.x), f64::from(q.y));
-        // Also false for NaN. On the upper bound the moved point is past every triangle.
-        if !(x >= self.lo[0] && x <= self.hi[0] && y >= self.lo[1] && y <= self.hi[1]) {
+        // On the upper bound the moved point is past every triangle.
+        let Some(c) = self.columns.column_of(q) else {
             return 0.0;
-        }
-        let c = self.cell(x, 0) * self.cells + self.cell(y, 1);
+        };
         let tris = &self.list[self.start[c] as usize..self.start[c + 1] as usize];
         let mut w = 0i64;
         for &t in tris {
-            let corners = self.mesh.corners(t as usize);
             // The cell holds every triangle whose box holds `q`'s `x, y`.
-            if on_triangle(corners, q) {
-                return 0.5;
+            match count(self.mesh.corners(t as usize), q) {
+                Some(c) => w += c,
+                None => return 0.5,
             }
-            w += crossing(corners, q);
         }
         w as f64
     }
+}
+
+/// The winding numbers of `mesh` (closed and consistently oriented, as for
+/// [`RayWinding::new`]) at `points`, the same as [`RayWinding`]'s, without its triangle
+/// lists: the points are bucketed into cells instead (about one a cell), each triangle reads
+/// the cells its box overlaps and counts at the points the box holds. The counts are
+/// integers (or mark a point on the surface), so their order changes nothing. Cost: a pass
+/// over the triangles' boxes and a test per point in the cells read, `O(T · P)` at worst
+/// (boxes across every cell). For the few voxels whose signs are in doubt it is a fraction of
+/// the lists' build: 224 points of igea take 2.6–5 ms on the 2-core machine, the build 8–12.
+pub fn winding_numbers_at(mesh: &TriMesh, points: &[Vec3]) -> Vec<f64> {
+    // A point that is not finite lies in no box, as it lies outside the cells' bounds.
+    let finite: Vec<u32> = (0..points.len() as u32)
+        .filter(|&i| points[i as usize].truncate().is_finite())
+        .collect();
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for &i in &finite {
+        let q = points[i as usize];
+        for (a, x) in [q.x, q.y].into_iter().enumerate() {
+            lo[a] = lo[a].min(f64::from(x));
+            hi[a] = hi[a].max(f64::from(x));
+        }
+    }
+    if finite.is_empty() {
+        return vec![0.0; points.len()];
+    }
+    // About one point a cell where they spread evenly.
+    let cells = ((finite.len() as f64).sqrt().ceil() as usize).clamp(1, 1024);
+    let columns = Columns::new(lo, hi, cells);
+    let (start, list) = columns.buckets(finite.iter().map(|&i| {
+        let q = points[i as usize];
+        let (c0, c1) = (columns.cell(f64::from(q.x), 0), columns.cell(f64::from(q.y), 1));
+        (i as usize, [c0, c0, c1, c1])
+    }));
+    // Each triangle's counts at the points its box holds, gathered per job: their order
+    // changes no sum.
+    let counts: Vec<Vec<(u32, Option<i64>)>> = (0..mesh.triangles.len())
+        .into_par_iter()
+        .fold(Vec::new, |mut counts, t| {
+            let corners = mesh.corners(t);
+            let (blo, bhi) = corner_box(corners);
+            // A box clear of the points' rectangle holds none of them.
+            if f64::from(bhi.x) < lo[0]
+                || f64::from(blo.x) > hi[0]
+                || f64::from(bhi.y) < lo[1]
+                || f64::from(blo.y) > hi[1]
+            {
+                return counts;
+            }
+            let [i0, i1, j0, j1] = columns.span(blo, bhi);
+            for i in i0..=i1 {
+                for j in j0..=j1 {
+                    let c = i * columns.cells + j;
+                    for &p in &list[start[c] as usize..start[c + 1] as usize] {
+                        let q = points[p as usize];
+                        if q.x >= blo.x && q.x <= bhi.x && q.y >= blo.y && q.y <= bhi.y {
+                            counts.push((p, count(corners, q)));
+                        }
+                    }
+                }
+            }
+            counts
+        })
+        .collect();
+    let mut sums = vec![Some(0i64); points.len()];
+    for (i, c) in counts.into_iter().flatten() {
+        let sum = &mut sums[i as usize];
+        *sum = sum.zip(c).map(|(a, b)| a + b);
+    }
+    sums.into_iter().map(|s| s.map_or(0.5, |w| w as f64)).collect()
+}
+
+/// What triangle `t` adds to the winding number at `q`: its [`crossing`], or `None` where `q`
+/// lies on it.
+fn count(t: [Vec3; 3], q: Vec3) -> Option<i64> {
+    (!on_triangle(t, q)).then(|| crossing(t, q))
 }
 
 /// What the ray from `q` towards `+z` counts for triangle `t`: ±1 (the sign of its normal's
@@ -214,6 +320,19 @@ mod tests {
     use super::*;
     use crate::geom::winding::WindingTree;
 
+    /// [`winding_numbers_at`] against `rays` at all of `qs`, at a few of them (most cells
+    /// empty), and with points that are not finite among them.
+    fn same_at_points(mesh: &TriMesh, rays: &RayWinding<'_>, qs: &[Vec3]) {
+        let few: Vec<Vec3> = qs.iter().step_by(qs.len() / 7 + 1).copied().collect();
+        let odd = [Vec3::NAN, Vec3::new(f32::INFINITY, 0.0, 0.0), Vec3::new(0.0, f32::NAN, 1.0)];
+        let mixed: Vec<Vec3> = few.iter().chain(&odd).copied().collect();
+        for points in [qs, &few, &mixed] {
+            let expected: Vec<f64> = points.iter().map(|&q| rays.winding_number(q)).collect();
+            assert_eq!(winding_numbers_at(mesh, points), expected);
+        }
+        assert!(winding_numbers_at(mesh, &[]).is_empty());
+    }
+
     /// Points whose rays run through the cube's face diagonals, edges and vertices: every tie
     /// the moved ray has to settle; 1/2 on the walls.
     #[test]
@@ -237,6 +356,10 @@ mod tests {
         for q in [Vec3::new(2.0, 0.5, 0.5), Vec3::new(0.5, -1.0, 0.5), Vec3::splat(f32::NAN)] {
             assert_eq!(rays.winding_number(q), 0.0, "{q}");
         }
+        let lattice: Vec<Vec3> = (0..5 * 5 * 4)
+            .map(|n| Vec3::new((n % 5) as f32, (n / 5 % 5) as f32, (n / 25) as f32 - 1.0) / 4.0)
+            .collect();
+        same_at_points(&cube, &rays, &lattice);
         // On the surface: faces (the top one, horizontal, too), edges, a vertex.
         for q in
             [[0.0, 0.5, 0.5], [0.5, 0.5, 1.0], [0.5, 0.5, 0.0], [1.0, 1.0, 0.5], [0.0, 0.0, 0.0]]
@@ -278,6 +401,7 @@ mod tests {
         let (lo, hi) = mesh.bounds();
         let mut rng = Pcg64::seed_from_u64(7);
         let (mut inside, mut on_surface) = (0, 0);
+        let mut qs = Vec::new();
         for n in 0..4000 {
             let q = if n % 2 == 0 {
                 lo + (hi - lo) * Vec3::new(rng.random(), rng.random(), rng.random())
@@ -285,6 +409,7 @@ mod tests {
                 let v = mesh.positions[rng.random_range(0..mesh.positions.len())];
                 Vec3::new(v.x, v.y, lo.z + (hi.z - lo.z) * rng.random::<f32>())
             };
+            qs.push(q);
             let w = tree.winding_number(q + 1e-5 * (hi - lo).length() * Vec3::new(1.0, 1e-3, 0.0));
             let r = rays.winding_number(q);
             if r == 0.5 {
@@ -296,6 +421,7 @@ mod tests {
             }
         }
         assert!(inside > 200 && on_surface < 400, "{inside} inside, {on_surface} on the surface");
+        same_at_points(&mesh, &rays, &qs);
     }
 
     /// Arbitrary closed meshes: icospheres with random radii per vertex, their vertices
@@ -327,12 +453,14 @@ mod tests {
                 continue; // snapping folded a triangle onto another
             }
             let (rays, tree) = (RayWinding::new(&mesh), WindingTree::build(&mesh));
+            let mut qs = Vec::new();
             for n in 0..3000 {
                 let q = Vec3::new(
                     rng.random_range(-40..56) as f32,
                     rng.random_range(-40..48) as f32,
                     rng.random_range(-40..40) as f32,
                 ) / 32.0;
+                qs.push(q);
                 let w = tree.winding_number(q + Vec3::new(1e-5, 1e-8, 0.0));
                 let r = rays.winding_number(q);
                 if r != 0.5 && (w - w.round()).abs() < 0.05 {
@@ -341,6 +469,7 @@ mod tests {
                     twice += usize::from(r == 2.0);
                 }
             }
+            same_at_points(&mesh, &rays, &qs);
         }
         assert!(checked > 6000 && twice > 100, "{checked} points checked, {twice} at 2");
     }
