@@ -269,18 +269,23 @@ impl TriMesh {
         Ok((mesh, report))
     }
 
-    /// The axis-aligned bounds `(min, max)` of the vertices used by triangles.
+    /// The axis-aligned bounds `(min, max)` of the vertices used by triangles (finite, as
+    /// [`TriMesh::validate`] requires). A zero bound is `+0`, so that the result is the same
+    /// in any order of the corners. Cost `O(T)`, in parallel: a triangle's box at a time, not
+    /// one chain of comparisons through every corner.
     pub fn bounds(&self) -> (Vec3, Vec3) {
-        let mut lo = Vec3::splat(f32::INFINITY);
-        let mut hi = Vec3::splat(f32::NEG_INFINITY);
-        for t in &self.triangles {
-            for &i in t {
-                let p = self.positions[i as usize];
-                lo = lo.min(p);
-                hi = hi.max(p);
-            }
-        }
-        (lo, hi)
+        let (lo, hi) = self
+            .triangles
+            .par_iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| self.positions[i as usize]);
+                (a.min(b).min(c), a.max(b).max(c))
+            })
+            .reduce(
+                || (Vec3::INFINITY, Vec3::NEG_INFINITY),
+                |(lo, hi), (l, h)| (lo.min(l), hi.max(h)),
+            );
+        (lo + 0.0, hi + 0.0)
     }
 
     /// The corners of triangle `t`.
@@ -624,6 +629,47 @@ mod tests {
     /// The grid weld against the rule it implements, checked pair by pair: in index order, a
     /// vertex joins the first earlier vertex within the tolerance that joined no other; and
     /// the result is the same on one thread as on four.
+    /// The bounds are the extremes of the used corners, whatever the thread count, with
+    /// `+0` for a zero bound however the zeros are signed.
+    #[test]
+    fn bounds_are_the_used_corners_extremes_in_any_order() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let mut positions: Vec<Vec3> = (0..5000)
+            .map(|_| Vec3::new(0.0, 0.0, 0.0).map(|_| rng.random_range(-8..=8) as f32 * 0.25))
+            .collect();
+        // Zeros of both signs on the lower bound of x, the upper of y; z reaches past them.
+        for (k, p) in positions.iter_mut().enumerate() {
+            let zero = if k % 2 == 0 { 0.0 } else { -0.0 };
+            p.x = p.x.abs().max(0.25) * f32::from(k % 3 != 0);
+            if p.x == 0.0 {
+                p.x = zero;
+            }
+            p.y = -p.y.abs();
+            if p.y == 0.0 {
+                p.y = -zero;
+            }
+        }
+        // An unused vertex far outside.
+        positions.push(Vec3::splat(100.0));
+        let used = positions.len() as u32 - 1;
+        let triangles: Vec<[u32; 3]> =
+            (0..20_000).map(|_| [0; 3].map(|_| rng.random_range(0..used))).collect();
+        let mesh = TriMesh { positions, triangles };
+        let corners = mesh.triangles.iter().flatten().map(|&i| mesh.positions[i as usize]);
+        let lo = corners.clone().fold(Vec3::INFINITY, |a, p| a.min(p));
+        let hi = corners.fold(Vec3::NEG_INFINITY, |a, p| a.max(p));
+        let want = (lo + 0.0, hi + 0.0);
+        assert_eq!((want.0.x.to_bits(), want.1.y.to_bits()), (0, 0));
+        assert!(want.1.x < 100.0 && want.0.z < 0.0 && want.1.z > 0.0);
+        for threads in [1, 2, 5] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+            let got = pool.install(|| mesh.bounds());
+            let bits = |v: Vec3| v.to_array().map(f32::to_bits);
+            assert_eq!((bits(got.0), bits(got.1)), (bits(want.0), bits(want.1)), "{threads}");
+        }
+    }
+
     #[test]
     fn tolerant_weld_matches_a_brute_force_greedy_and_ignores_threads() {
         use rand::{Rng, SeedableRng};
