@@ -222,22 +222,7 @@ impl TriMesh {
             })
             .collect();
         report.degenerate_triangles = kept.iter().filter(|t| t.is_none()).count();
-        let mut by_corners: Vec<([u32; 3], u32)> = kept
-            .par_iter()
-            .enumerate()
-            .filter_map(|(i, t)| {
-                let mut sorted = (*t)?;
-                sorted.sort_unstable();
-                Some((sorted, i as u32))
-            })
-            .collect();
-        by_corners.par_sort_unstable();
-        let mut duplicate = vec![false; kept.len()];
-        for group in by_corners.chunk_by(|a, b| a.0 == b.0) {
-            for &(_, i) in &group[1..] {
-                duplicate[i as usize] = true;
-            }
-        }
+        let duplicate = repeated_corners(&kept, self.positions.len());
         report.duplicate_triangles = duplicate.iter().filter(|&&d| d).count();
         let mut triangles: Vec<[u32; 3]> =
             kept.iter().zip(&duplicate).filter_map(|(t, &d)| t.filter(|_| !d)).collect();
@@ -387,6 +372,62 @@ impl TriMesh {
         }
     }
 }
+
+/// Which of `triangles` (`None`: dropped) have the corners of an earlier one, in any order.
+///
+/// Bucketed by their lowest vertex (a counting sort over the `vertices`), so that only
+/// triangles that share it are compared: each with the earlier ones of its bucket, or, in a
+/// bucket of more than [`SCAN_BUCKET`] (a fan), by sorting the bucket. `O(T + V)` where
+/// vertices meet few triangles, as a sort of every triangle's corners would be `O(T log T)`.
+fn repeated_corners(triangles: &[Option<[u32; 3]>], vertices: usize) -> Vec<bool> {
+    let sorted: Vec<Option<[u32; 3]>> = triangles
+        .par_iter()
+        .map(|t| {
+            t.map(|mut t| {
+                t.sort_unstable();
+                t
+            })
+        })
+        .collect();
+    let mut start = vec![0u32; vertices + 1];
+    for t in sorted.iter().flatten() {
+        start[t[0] as usize + 1] += 1;
+    }
+    for v in 1..start.len() {
+        start[v] += start[v - 1];
+    }
+    let mut next = start.clone();
+    let mut order = vec![0u32; start[vertices] as usize];
+    for (i, t) in sorted.iter().enumerate() {
+        if let Some(t) = t {
+            let at = &mut next[t[0] as usize];
+            order[*at as usize] = i as u32;
+            *at += 1;
+        }
+    }
+    let corners = |i: u32| sorted[i as usize].unwrap_or_default();
+    let mut repeated = vec![false; triangles.len()];
+    for w in start.windows(2) {
+        let bucket = &mut order[w[0] as usize..w[1] as usize];
+        if bucket.len() <= SCAN_BUCKET {
+            for a in 1..bucket.len() {
+                let i = bucket[a];
+                repeated[i as usize] = bucket[..a].iter().any(|&j| corners(j) == corners(i));
+            }
+        } else {
+            bucket.sort_unstable_by_key(|&i| (corners(i), i));
+            for group in bucket.chunk_by(|&i, &j| corners(i) == corners(j)) {
+                for &i in &group[1..] {
+                    repeated[i as usize] = true;
+                }
+            }
+        }
+    }
+    repeated
+}
+
+/// The most triangles of one lowest vertex that [`repeated_corners`] compares pairwise.
+const SCAN_BUCKET: usize = 16;
 
 /// For each vertex of `firsts` (one per distinct position), the vertex it is welded to: the
 /// first (lowest-index) vertex of `firsts` within `eps` of it that is not itself welded to an
@@ -668,6 +709,40 @@ mod tests {
             let bits = |v: Vec3| v.to_array().map(f32::to_bits);
             assert_eq!((bits(got.0), bits(got.1)), (bits(want.0), bits(want.1)), "{threads}");
         }
+    }
+
+    /// Duplicates are the triangles whose corners, in any order, an earlier triangle has:
+    /// against a scan of all earlier ones, on random triangles over few vertices (many
+    /// repeats, buckets both short and past the pairwise limit, a fan of 200) with gaps.
+    #[test]
+    fn repeated_corners_are_the_earlier_triangles_corners() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+        let vertices = 40;
+        let mut triangles: Vec<Option<[u32; 3]>> = (0..3000)
+            .map(|k| {
+                let hub = if k % 3 == 0 { 0 } else { rng.random_range(0..vertices) };
+                let t = [hub, rng.random_range(0..vertices), rng.random_range(0..vertices)];
+                (k % 11 != 0).then_some(t)
+            })
+            .collect();
+        triangles.push(None);
+        let key = |t: [u32; 3]| {
+            let mut t = t;
+            t.sort_unstable();
+            t
+        };
+        let want: Vec<bool> = (0..triangles.len())
+            .map(|i| {
+                triangles[i].is_some_and(|t| {
+                    triangles[..i].iter().flatten().any(|&u| key(u) == key(t))
+                })
+            })
+            .collect();
+        let buckets = |v: u32| triangles.iter().flatten().filter(|t| key(**t)[0] == v).count();
+        assert!(buckets(0) > 200 && (1..vertices).any(|v| buckets(v) <= SCAN_BUCKET));
+        assert!(want.iter().filter(|&&d| d).count() > 300);
+        assert_eq!(repeated_corners(&triangles, vertices as usize), want);
     }
 
     #[test]
