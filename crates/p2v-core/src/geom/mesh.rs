@@ -243,8 +243,10 @@ impl TriMesh {
         }
         report.unused_vertices = unique - positions.len();
         let mut mesh = TriMesh { positions, triangles };
-        let topo = mesh.topology();
-        if topo.is_watertight() && topo.misoriented_edges == 0 && mesh.signed_volume() < 0.0 {
+        // Both passes are serial; the volume is wanted only for a closed mesh, but costs no
+        // time beside the topology.
+        let (topo, volume) = rayon::join(|| mesh.topology(), || mesh.signed_volume());
+        if topo.is_watertight() && topo.misoriented_edges == 0 && volume < 0.0 {
             for t in &mut mesh.triangles {
                 t.swap(1, 2);
             }
