@@ -74,6 +74,15 @@ pub(crate) fn floor_index(x: f64, top: u32) -> u32 {
     (x.max(0.0) as u32).min(top)
 }
 
+/// `⌊x⌋ as i64` (saturating, 0 for NaN) without the library call of `f64::floor`: the cast
+/// truncates, one less below zero where that moved `x` up. Exact: a truncated value of more
+/// than 53 bits is `x` itself.
+#[inline]
+pub(crate) fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    t.saturating_sub(i64::from(x < t as f64))
+}
+
 /// The largest integer below `x`, `⌈x⌉ − 1`, clamped into `0..=top` ([`floor_index`]'s twin).
 #[inline]
 pub(crate) fn below_index(x: f64, top: u32) -> u32 {
@@ -182,9 +191,15 @@ mod tests {
         let mut xs = vec![f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -0.0, 1e300, -1e300];
         xs.extend((-40..=120).map(|k| f64::from(k) / 8.0));
         xs.extend((0..=9).flat_map(|k| [f64::from(k).next_down(), f64::from(k).next_up()]));
+        xs.extend([2f64.powi(53), 2f64.powi(63), -2f64.powi(63), 1e19, -1e19, -0.5, -1e-300]);
+        xs.extend((50..=64).flat_map(|e| {
+            let x = 2f64.powi(e);
+            [x.next_down(), -x.next_down(), x + 0.5, -x - 0.5, 0.5 - x]
+        }));
         for x in xs {
             assert_eq!(floor_index(x, top), clamp(x.floor()), "floor of {x}");
             assert_eq!(below_index(x, top), clamp(x.ceil() - 1.0), "below {x}");
+            assert_eq!(floor_i64(x), x.floor() as i64, "floor of {x}");
         }
     }
 

@@ -8,6 +8,7 @@ use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::geom::grid::floor_i64;
 
 /// An indexed triangle mesh: positions and counter-clockwise (outward) triangles.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -449,7 +450,7 @@ fn weld_near(positions: &[Vec3], firsts: Vec<u32>, lo: Vec3, eps: f64, diagonal:
     let side = eps * (spacing / eps).clamp(1.0, WELD_CELL_SIDE);
     // Cells count from the corner `lo`, so that a part far from the origin keeps small cell
     // numbers; unused vertices far outside saturate, and the distance test still decides.
-    let cell = |d: DVec3| (d / side).floor().to_array().map(|c| c as i64);
+    let cell = |d: DVec3| (d / side).to_array().map(floor_i64);
     let offset = |i: u32| positions[i as usize].as_dvec3() - lo.as_dvec3();
     let mut by_cell: Vec<([i64; 3], u32)> =
         firsts.par_iter().map(|&i| (cell(offset(i)), i)).collect();
