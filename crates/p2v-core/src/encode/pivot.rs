@@ -286,10 +286,9 @@ impl<'a> MeshQueries<'a> {
     fn inside_at(&self, points: &[Vec3]) -> Vec<bool> {
         let few = points.len() <= self.mesh.triangles.len();
         match self.winding.get() {
-            None if self.closed_and_oriented && few => winding_numbers_at(self.mesh, points)
-                .into_iter()
-                .map(|w| w >= 0.5)
-                .collect(),
+            None if self.closed_and_oriented && few => {
+                winding_numbers_at(self.mesh, points).into_iter().map(|w| w >= 0.5).collect()
+            }
             _ => {
                 let winding = self.winding();
                 points.par_iter().map(|&q| winding.is_inside(q)).collect()

@@ -737,9 +737,8 @@ mod tests {
         };
         let want: Vec<bool> = (0..triangles.len())
             .map(|i| {
-                triangles[i].is_some_and(|t| {
-                    triangles[..i].iter().flatten().any(|&u| key(u) == key(t))
-                })
+                triangles[i]
+                    .is_some_and(|t| triangles[..i].iter().flatten().any(|&u| key(u) == key(t)))
             })
             .collect();
         let buckets = |v: u32| triangles.iter().flatten().filter(|t| key(**t)[0] == v).count();

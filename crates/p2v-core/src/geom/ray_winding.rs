@@ -187,9 +187,8 @@ impl WindingNumber for RayWinding<'_> {
 /// the lists' build: 224 points of igea take 2.6–5 ms on the 2-core machine, the build 8–12.
 pub fn winding_numbers_at(mesh: &TriMesh, points: &[Vec3]) -> Vec<f64> {
     // A point that is not finite lies in no box, as it lies outside the cells' bounds.
-    let finite: Vec<u32> = (0..points.len() as u32)
-        .filter(|&i| points[i as usize].truncate().is_finite())
-        .collect();
+    let finite: Vec<u32> =
+        (0..points.len() as u32).filter(|&i| points[i as usize].truncate().is_finite()).collect();
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     for &i in &finite {
         let q = points[i as usize];
