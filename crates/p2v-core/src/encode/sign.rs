@@ -52,8 +52,7 @@ impl Pseudonormals {
     /// are `atan2(|u × v|, u · v)`, accurate for every angle. A zero-area triangle has a zero
     /// face normal and adds nothing to its edges and corners.
     ///
-    /// Cost `O(T + V)` ([`TriMesh::for_each_edge`]). The edge pass is serial; the corners'
-    /// work runs beside it, on the other threads.
+    /// Cost `O(T log T)` (the edges are sorted).
     ///
     /// # Panics
     /// When a triangle has a vertex index out of range (see [`TriMesh::validate`]).
@@ -66,16 +65,45 @@ impl Pseudonormals {
             })
             .collect();
 
-        let (corners, (edges, closed_and_oriented)) =
-            rayon::join(|| corner_normals(mesh, &faces), || edge_normals(mesh, &faces));
-        let tris = (0..mesh.triangles.len())
+        // Corner terms in parallel, summed per vertex in triangle order (deterministic sums).
+        let terms: Vec<[DVec3; 3]> = (0..mesh.triangles.len())
+            .into_par_iter()
+            .map(|t| {
+                let p = mesh.corners(t).map(Vec3::as_dvec3);
+                std::array::from_fn(|k| {
+                    let u = p[(k + 1) % 3] - p[k];
+                    let v = p[(k + 2) % 3] - p[k];
+                    u.cross(v).length().atan2(u.dot(v)) * faces[t]
+                })
+            })
+            .collect();
+        let mut at_vertex = vec![DVec3::ZERO; mesh.positions.len()];
+        for (tri, term) in mesh.triangles.iter().zip(&terms) {
+            for k in 0..3 {
+                at_vertex[tri[k] as usize] += term[k];
+            }
+        }
+
+        let mut tris: Vec<TriangleNormals> = (0..mesh.triangles.len())
             .into_par_iter()
             .map(|t| TriangleNormals {
                 face: faces[t].as_vec3(),
-                edges: edges[t],
-                corners: corners[t],
+                edges: [Vec3::ZERO; 3],
+                corners: mesh.triangles[t]
+                    .map(|v| at_vertex[v as usize].normalize_or_zero().as_vec3()),
             })
             .collect();
+        // Each edge's faces in triangle order, so the sums do not depend on anything else.
+        let mut closed_and_oriented = !mesh.triangles.is_empty();
+        mesh.for_each_edge(|edge| {
+            closed_and_oriented &=
+                edge.len() == 2 && edge[0].runs_up(mesh) != edge[1].runs_up(mesh);
+            let sum: DVec3 = edge.iter().map(|h| faces[h.triangle as usize]).sum();
+            let n = sum.normalize_or_zero().as_vec3();
+            for h in edge {
+                tris[h.triangle as usize].edges[usize::from(h.slot)] = n;
+            }
+        });
         Pseudonormals { tris, closed_and_oriented }
     }
 
@@ -121,49 +149,6 @@ impl Pseudonormals {
     pub fn sign(&self, q: Vec3, hit: &Hit) -> f32 {
         if (q - hit.point).dot(self.normal(hit)) < 0.0 { -1.0 } else { 1.0 }
     }
-}
-
-/// The pseudonormal of each triangle's corners: the corner terms in parallel, summed per
-/// vertex in triangle order (deterministic sums).
-fn corner_normals(mesh: &TriMesh, faces: &[DVec3]) -> Vec<[Vec3; 3]> {
-    let terms: Vec<[DVec3; 3]> = (0..mesh.triangles.len())
-        .into_par_iter()
-        .map(|t| {
-            let p = mesh.corners(t).map(Vec3::as_dvec3);
-            std::array::from_fn(|k| {
-                let u = p[(k + 1) % 3] - p[k];
-                let v = p[(k + 2) % 3] - p[k];
-                u.cross(v).length().atan2(u.dot(v)) * faces[t]
-            })
-        })
-        .collect();
-    let mut at_vertex = vec![DVec3::ZERO; mesh.positions.len()];
-    for (tri, term) in mesh.triangles.iter().zip(&terms) {
-        for k in 0..3 {
-            at_vertex[tri[k] as usize] += term[k];
-        }
-    }
-    mesh.triangles
-        .par_iter()
-        .map(|tri| tri.map(|v| at_vertex[v as usize].normalize_or_zero().as_vec3()))
-        .collect()
-}
-
-/// The pseudonormal of each triangle's edges, its faces summed in triangle order (so the
-/// sums do not depend on anything else), and whether every edge has two faces that run it
-/// in opposite directions.
-fn edge_normals(mesh: &TriMesh, faces: &[DVec3]) -> (Vec<[Vec3; 3]>, bool) {
-    let mut edges = vec![[Vec3::ZERO; 3]; mesh.triangles.len()];
-    let mut closed_and_oriented = !mesh.triangles.is_empty();
-    mesh.for_each_edge(|edge| {
-        closed_and_oriented &= edge.len() == 2 && edge[0].runs_up(mesh) != edge[1].runs_up(mesh);
-        let sum: DVec3 = edge.iter().map(|h| faces[h.triangle as usize]).sum();
-        let n = sum.normalize_or_zero().as_vec3();
-        for h in edge {
-            edges[h.triangle as usize][usize::from(h.slot)] = n;
-        }
-    });
-    (edges, closed_and_oriented)
 }
 
 #[cfg(test)]
