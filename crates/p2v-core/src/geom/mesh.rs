@@ -265,8 +265,9 @@ impl TriMesh {
         let (lo, hi) = self
             .triangles
             .par_iter()
-            .map(|t| {
-                let [a, b, c] = t.map(|i| self.positions[i as usize]);
+            .map(|&[i, j, k]| {
+                let p = |v: u32| self.positions[v as usize];
+                let (a, b, c) = (p(i), p(j), p(k));
                 (a.min(b).min(c), a.max(b).max(c))
             })
             .reduce(
