@@ -671,9 +671,6 @@ mod tests {
         );
     }
 
-    /// The grid weld against the rule it implements, checked pair by pair: in index order, a
-    /// vertex joins the first earlier vertex within the tolerance that joined no other; and
-    /// the result is the same on one thread as on four.
     /// The bounds are the extremes of the used corners, whatever the thread count, with
     /// `+0` for a zero bound however the zeros are signed.
     #[test]
@@ -748,6 +745,9 @@ mod tests {
         assert_eq!(repeated_corners(&triangles, vertices as usize), want);
     }
 
+    /// The grid weld against the rule it implements, checked pair by pair: in index order, a
+    /// vertex joins the first earlier vertex within the tolerance that joined no other; and
+    /// the result is the same on one thread as on four.
     #[test]
     fn tolerant_weld_matches_a_brute_force_greedy_and_ignores_threads() {
         use rand::{Rng, SeedableRng};
