@@ -8,6 +8,7 @@ use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::geom::active::group_by_bucket;
 use crate::geom::grid::floor_i64;
 
 /// An indexed triangle mesh: positions and counter-clockwise (outward) triangles.
@@ -393,22 +394,10 @@ fn repeated_corners(triangles: &[Option<[u32; 3]>], vertices: usize) -> Vec<bool
             })
         })
         .collect();
-    let mut start = vec![0u32; vertices + 1];
-    for t in sorted.iter().flatten() {
-        start[t[0] as usize + 1] += 1;
-    }
-    for v in 1..start.len() {
-        start[v] += start[v - 1];
-    }
-    let mut next = start.clone();
-    let mut order = vec![0u32; start[vertices] as usize];
-    for (i, t) in sorted.iter().enumerate() {
-        if let Some(t) = t {
-            let at = &mut next[t[0] as usize];
-            order[*at as usize] = i as u32;
-            *at += 1;
-        }
-    }
+    let (start, mut order) = group_by_bucket(
+        vertices,
+        sorted.iter().enumerate().filter_map(|(i, t)| t.map(|t| (t[0] as usize, i as u32))),
+    );
     let corners = |i: u32| sorted[i as usize].unwrap_or_default();
     let mut repeated = vec![false; triangles.len()];
     for w in start.windows(2) {
