@@ -263,7 +263,7 @@ impl<'a> MeshQueries<'a> {
     }
 
     /// The mesh's winding numbers: counted along rays where the mesh is closed and
-    /// consistently oriented ([`RayWinding`]: exact; on igea its build takes 14–18 ms, the
+    /// consistently oriented ([`RayWinding`]: exact; on igea its build takes 8–18 ms, the
     /// tree's 80–110 ms), else the generalized ones of the
     /// [`WindingTree`].
     fn winding(&self) -> &dyn WindingNumber {

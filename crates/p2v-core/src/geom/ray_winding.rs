@@ -21,7 +21,7 @@
 //! Cost: the triangles are bucketed by the cells of a uniform grid over the mesh's `x, y`
 //! bounds that their boxes overlap, `O(T)` to build, coarser where long triangles would put
 //! more than [`ENTRY_BUDGET`] entries a triangle; a query reads the triangles of one cell. On
-//! igea (268,686 triangles, 367² cells, 5.8 entries a triangle) the build takes 14–18 ms on
+//! igea (268,686 triangles, 367² cells, 5.8 entries a triangle) the build takes 8–18 ms on
 //! the 2-core machine, where the winding tree's takes 80–110 ms.
 
 use glam::Vec3;
@@ -184,7 +184,8 @@ impl WindingNumber for RayWinding<'_> {
 /// integers (or mark a point on the surface), so their order changes nothing. Cost: a pass
 /// over the triangles' boxes and a test per point in the cells read, `O(T · P)` at worst
 /// (boxes across every cell). For the few voxels whose signs are in doubt it is a fraction of
-/// the lists' build: 224 points of igea take 2.6–5 ms on the 2-core machine, the build 8–12.
+/// the lists' build: 224 points of igea take 2.6–5 ms on the 2-core machine, the build 8–12 ms
+/// the same day.
 pub fn winding_numbers_at(mesh: &TriMesh, points: &[Vec3]) -> Vec<f64> {
     // A point that is not finite lies in no box, as it lies outside the cells' bounds.
     let finite: Vec<u32> =
