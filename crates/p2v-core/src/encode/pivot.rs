@@ -278,15 +278,15 @@ impl<'a> MeshQueries<'a> {
             .as_ref()
     }
 
-    /// Whether each of `points` is inside, as [`MeshQueries::winding`] says. Before the
-    /// winding numbers are built, on a closed and consistently oriented mesh, the rays of
-    /// these points alone are counted ([`winding_numbers_at`]): for the voxels whose signs
-    /// are in doubt, without the whole build. Up to one point a triangle, where its cells are
-    /// no finer than the build's.
-    fn inside_at(&self, points: &[Vec3]) -> Vec<bool> {
+    /// Whether each of `points` is inside, as [`MeshQueries::winding`] says. Where `alone`
+    /// allows it, before the winding numbers are built, on a closed and consistently oriented
+    /// mesh, the rays of these points alone are counted ([`winding_numbers_at`]): for the
+    /// voxels whose signs are in doubt, without the whole build. Up to one point a triangle,
+    /// where its cells are no finer than the build's.
+    fn inside_at(&self, points: &[Vec3], alone: bool) -> Vec<bool> {
         let few = points.len() <= self.mesh.triangles.len();
         match self.winding.get() {
-            None if self.closed_and_oriented && few => {
+            None if alone && self.closed_and_oriented && few => {
                 winding_numbers_at(self.mesh, points).into_iter().map(|w| w >= 0.5).collect()
             }
             _ => {
@@ -712,12 +712,8 @@ fn repair_signs(
         pivots.stats.signs_checked += suspects.len();
         // Later rounds follow flips, after which the inner walls need the whole winding
         // numbers anyway; counting rays for each round's few points could repeat without end.
-        let inside: Vec<bool> = if std::mem::take(&mut first) {
-            queries.inside_at(&suspects.iter().map(|&v| centre(v)).collect::<Vec<_>>())
-        } else {
-            let winding = queries.winding();
-            suspects.par_iter().map(|&v| winding.is_inside(centre(v))).collect()
-        };
+        let centres: Vec<Vec3> = suspects.iter().map(|&v| centre(v)).collect();
+        let inside = queries.inside_at(&centres, std::mem::take(&mut first));
         let flips: Vec<(u32, (Vec3, i8, u8))> = suspects
             .par_iter()
             .zip(&inside)
