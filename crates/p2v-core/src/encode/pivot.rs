@@ -988,4 +988,39 @@ mod tests {
         assert!((q - q0).dot(n).abs() < 1e-6);
         assert!(q.cmpgt(DVec3::splat(0.3)).all() && q.cmplt(DVec3::splat(0.7)).all());
     }
+
+    /// The sign repair's suspects counted alone give the pivots that the whole winding
+    /// numbers give, on real closed meshes at resolutions where planes disagree.
+    #[test]
+    fn suspects_counted_alone_repair_as_the_whole_winding_numbers() {
+        use crate::geom::normalize::{DEFAULT_MARGIN, Normalization};
+        let mut checked = 0;
+        for (name, format) in
+            [("spot.obj", crate::io::MeshFormat::Obj), ("fandisk.obj", crate::io::MeshFormat::Obj)]
+        {
+            let bytes = crate::io::tests::mesh_bytes(name);
+            let (mesh, _) =
+                crate::io::read_mesh_bytes(&bytes, format).expect("mesh").clean().expect("clean");
+            let unit = Normalization::fit(&mesh, DEFAULT_MARGIN).expect("fit").apply(&mesh);
+            let normals = Pseudonormals::new(&unit);
+            assert!(normals.closed_and_oriented(), "{name}");
+            for res in [64, 128, 256] {
+                let grid = Grid::new(res).expect("grid");
+                let opts = PivotOptions::default();
+                let alone = MeshQueries::new(&unit, &normals);
+                let (active, lists) = alone.active_voxels(grid, opts.plane, |_| true);
+                let got = compute_pivots_with(&alone, &active, lists.as_ref(), &normals, &opts);
+                let whole = MeshQueries::new(&unit, &normals);
+                whole.winding();
+                let want = compute_pivots_with(&whole, &active, lists.as_ref(), &normals, &opts);
+                assert_eq!(got, want, "{name} at {res}");
+                // Without flips nothing but the suspects' rays was counted.
+                if got.stats.signs_flipped == 0 {
+                    assert!(alone.winding.get().is_none(), "{name} at {res}");
+                }
+                checked += got.stats.signs_checked;
+            }
+        }
+        assert!(checked > 0, "no suspects");
+    }
 }
