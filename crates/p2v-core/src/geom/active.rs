@@ -578,14 +578,12 @@ impl TriangleBox {
     fn row(&self, cx: f64, cy: f64) -> Option<RowTest<'_>> {
         let vx = self.tri.map(|p| p.x - cx);
         let vy = self.tri.map(|p| p.y - cy);
-        let min = |v: [f64; 3]| v[0].min(v[1]).min(v[2]);
-        let max = |v: [f64; 3]| v[0].max(v[1]).max(v[2]);
-        if min(vx) > 0.5 || min(vy) > 0.5 || max(vx) < -0.5 || max(vy) < -0.5 {
+        if apart(vx, 0.5) || apart(vy, 0.5) {
             return None;
         }
         for (e, r) in self.edges.iter().zip(&self.radii) {
             let p: [f64; 3] = std::array::from_fn(|n| e.y * vx[n] - e.x * vy[n]);
-            if min(p) > r[2] || max(p) < -r[2] {
+            if apart(p, r[2]) {
                 return None;
             }
         }
@@ -620,9 +618,7 @@ impl RowTest<'_> {
             return false;
         }
         let vz = t.tri.map(|p| p.z - cz);
-        let min = |v: [f64; 3]| v[0].min(v[1]).min(v[2]);
-        let max = |v: [f64; 3]| v[0].max(v[1]).max(v[2]);
-        if min(vz) > 0.5 || max(vz) < -0.5 {
+        if apart(vz, 0.5) {
             return false;
         }
         for ((e, r), (zy, zx)) in
@@ -630,12 +626,23 @@ impl RowTest<'_> {
         {
             let px: [f64; 3] = std::array::from_fn(|n| zy[n] - e.y * vz[n]);
             let py: [f64; 3] = std::array::from_fn(|n| e.x * vz[n] - zx[n]);
-            if min(px) > r[0] || max(px) < -r[0] || min(py) > r[1] || max(py) < -r[1] {
+            if apart(px, r[0]) || apart(py, r[1]) {
                 return false;
             }
         }
         true
     }
+}
+
+/// Whether the projections `p` of a triangle's corners on an axis all lie beyond the box's
+/// half width `r` on one side, strictly: `min(p) > r || max(p) < -r`, which is how the
+/// separating-axis test is written, compared corner by corner. The two agree on every
+/// non-NaN value (a comparison does not see the sign of a zero, which is all that `min` and
+/// `max` might choose differently), and a finite mesh in grid units gives no NaN; without
+/// `f64::min`'s NaN handling the test takes a third of the instructions.
+#[inline]
+fn apart(p: [f64; 3], r: f64) -> bool {
+    (p[0] > r) & (p[1] > r) & (p[2] > r) | (p[0] < -r) & (p[1] < -r) & (p[2] < -r)
 }
 
 #[cfg(test)]
