@@ -251,7 +251,11 @@ fn row_at<const ROW: bool>(
 ) -> (Row, f64) {
     let (res, m, h) = (grid.res(), fine.res() / grid.res(), grid.h());
     let f = fine.cell_of(x);
-    let (voxel, local) = (f / m, f % m);
+    // Levels a power of two apart (every named preset) take a shift and a mask instead of six
+    // integer divisions by a divisor the compiler does not know: igea pyramid-512, one thread,
+    // block scores 0.244 -> 0.232 s.
+    let (voxel, local) =
+        if m.is_power_of_two() { (f >> m.trailing_zeros(), f & (m - 1)) } else { (f / m, f % m) };
     let q = (x.as_dvec3() + 0.5) * f64::from(fine.res()) - f.as_dvec3();
     // The cell's corners touch the voxels at offsets lo..=hi per axis from its own: 0 and at
     // most one of ±1, so the bits |offset| number them.
