@@ -564,7 +564,8 @@ mod tests {
     /// the fine one ([`crate::decode::lift::lift`]), averaged per vertex
     /// ([`crate::decode::field::average_field`]) and interpolated trilinearly, at any point of
     /// a covered cell. On a lumpy sphere's tokens: moved and unmoved ones, and voxels with
-    /// some of their neighbours missing, at 2 and 4 fine cells per voxel.
+    /// some of their neighbours missing, at 2, 3 and 4 fine cells per voxel (3: the division
+    /// where the levels are not a power of two apart).
     #[test]
     fn the_modelled_field_is_the_decoders_field() {
         use crate::decode::field::{FieldOptions, average_field};
@@ -590,7 +591,7 @@ mod tests {
         let planes: Vec<Plane> =
             (0..pivots.len()).map(|t| Plane::of(&pivots, t, &opts.pivot)).collect();
         assert!(planes.iter().any(|p| p.moved) && planes.iter().any(|p| !p.moved));
-        for r_max in [32, 64] {
+        for r_max in [32, 48, 64] {
             let fine = Grid::new(r_max).expect("grid");
             let lifted = crate::decode::lift::lift(&tokens, fine).expect("lift");
             let field = average_field(&lifted, fine, &FieldOptions::default());
