@@ -266,6 +266,9 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
     assert!(block > 0 && res.is_multiple_of(block), "blocks of {block} voxels do not tile {res}");
     let n = (res / block) as usize;
     let (starts, bucketed, spans) = triangles_by_slab(mesh, res, block, &|_| true);
+    // Per coordinate, its block: read per active voxel, where divisions by a block size the
+    // compiler does not know cost more than the rest of the count.
+    let block_of: Vec<usize> = (0..res).map(|c| (c / block) as usize).collect();
     let per_slab: Vec<Vec<u32>> = (0..n)
         .into_par_iter()
         .map(|s| {
@@ -288,13 +291,19 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
                 );
             }
             let mut counts = vec![0u32; n * n];
+            // The bits come in rising order, so the row `(x, y)` of each is found by walking
+            // the rows along with them, `res` bits each.
+            let (mut row_start, mut y) = (0usize, 0usize);
             for (w, &word) in bits.iter().enumerate() {
                 let mut rest = word;
                 while rest != 0 {
                     let at = w * 64 + rest.trailing_zeros() as usize;
                     rest &= rest - 1;
-                    let (y, z) = ((at % plane) / row, at % row);
-                    counts[(y / block as usize) * n + z / block as usize] += 1;
+                    while at >= row_start + row {
+                        row_start += row;
+                        y = if y + 1 == row { 0 } else { y + 1 };
+                    }
+                    counts[block_of[y] * n + block_of[at - row_start]] += 1;
                 }
             }
             counts
@@ -839,14 +848,14 @@ mod tests {
     }
 
     /// The counts per block are the reference's active voxels counted per block, for blocks
-    /// of 1, 4 and 8 voxels (slabs as thick), on a real mesh and on the soup with faces on
-    /// grid planes, where touching counts on both sides.
+    /// of 1, 4, 5 and 8 voxels (slabs as thick; rows of 8 to 64 bits, 40 across words), on a
+    /// real mesh and on the soup with faces on grid planes, where touching counts on both sides.
     #[test]
     fn block_counts_equal_the_reference_voxels() {
         use crate::geom::closest::test_meshes::shared_obj;
         let soup = soup(11, 200, 0.08, 32.0, 2);
         for (name, mesh) in [("spot", shared_obj("spot.obj")), ("soup", soup)] {
-            for (res, block) in [(8u32, 1u32), (32, 4), (64, 8), (64, 4)] {
+            for (res, block) in [(8u32, 1u32), (32, 4), (64, 8), (64, 4), (40, 5)] {
                 let grid = Grid::new(res).expect("grid");
                 let n = res / block;
                 let mut expected = vec![0u32; (n as usize).pow(3)];
