@@ -158,14 +158,41 @@ pub fn point_blocks(
     blocks: u32,
     active: &[u32],
 ) -> Vec<Option<usize>> {
-    let per = grid.res() / blocks;
-    points
-        .par_iter()
-        .map(|&p| {
-            let b = grid.cell_of(p) / per;
-            active.binary_search(&((b.x * blocks + b.y) * blocks + b.z)).ok()
-        })
-        .collect()
+    let lookup = ActiveLookup::new(grid.res(), blocks, active);
+    points.par_iter().map(|&p| lookup.position(grid.cell_of(p))).collect()
+}
+
+/// Where the voxels of a grid lie among the active blocks of its `blocks³` block grid, in
+/// `O(1)` a voxel: the passes over every voxel or point searched the sorted active blocks
+/// and divided each coordinate by the block size, which the compiler does not know.
+/// Memory: one `u32` per block and per voxel of an edge.
+struct ActiveLookup {
+    blocks: u32,
+    /// Per voxel coordinate, its block coordinate.
+    block_of: Vec<u32>,
+    /// Per flat block index, its position in the active blocks, `u32::MAX` if inactive.
+    slot: Vec<u32>,
+}
+
+impl ActiveLookup {
+    /// The lookup of a grid of resolution `res` with `blocks` blocks per axis, `active` its
+    /// active blocks' flat indices, ascending.
+    fn new(res: u32, blocks: u32, active: &[u32]) -> ActiveLookup {
+        let per = res / blocks;
+        let mut slot = vec![u32::MAX; (blocks as usize).pow(3)];
+        for (i, &b) in active.iter().enumerate() {
+            slot[b as usize] = i as u32;
+        }
+        ActiveLookup { blocks, block_of: (0..res).map(|c| c / per).collect(), slot }
+    }
+
+    /// The position among the active blocks of the block of voxel `v`, if it is active.
+    #[inline]
+    fn position(&self, v: glam::UVec3) -> Option<usize> {
+        let [x, y, z] = v.to_array().map(|c| self.block_of[c as usize]);
+        let i = self.slot[((x * self.blocks + y) * self.blocks + z) as usize];
+        (i != u32::MAX).then_some(i as usize)
+    }
 }
 
 /// Area-uniform samples of `mesh` for scoring ([`PyramidOptions::samples`], seed).
@@ -376,11 +403,10 @@ pub fn keep_in_blocks(pivots: &mut Pivots, map: &mut BlockMap, level: u8) {
 /// Per active block (`active`, ascending flat indices of a `blocks³` grid): how many of the
 /// voxels `keys` (grid of resolution `res`) lie in it. Voxels of other blocks are not counted.
 pub fn block_token_counts(keys: &[u64], res: u32, blocks: u32, active: &[u32]) -> Vec<u64> {
-    let per = res / blocks;
+    let lookup = ActiveLookup::new(res, blocks, active);
     let mut counts = vec![0u64; active.len()];
     for &k in keys {
-        let b = unpack(k) / per;
-        if let Ok(i) = active.binary_search(&((b.x * blocks + b.y) * blocks + b.z)) {
+        if let Some(i) = lookup.position(unpack(k)) {
             counts[i] += 1;
         }
     }
