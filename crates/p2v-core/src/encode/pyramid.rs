@@ -188,7 +188,7 @@ impl ActiveLookup {
 
     /// The position among the active blocks of the block of voxel `v`, if it is active.
     #[inline]
-    fn position(&self, v: glam::UVec3) -> Option<usize> {
+    fn position(&self, v: UVec3) -> Option<usize> {
         let [x, y, z] = v.to_array().map(|c| self.block_of[c as usize]);
         let i = self.slot[((x * self.blocks + y) * self.blocks + z) as usize];
         (i != u32::MAX).then_some(i as usize)
@@ -458,6 +458,44 @@ pub fn level_map_mesh(
 mod tests {
     use super::*;
     use crate::geom::active::VoxelFilter;
+    use crate::geom::grid::pack;
+
+    /// Tokens and points are counted in the block that holds them, found by the definition:
+    /// the block whose `per³` voxels hold the voxel, searched among the active ones; at a
+    /// power of two voxels per block and not (12), inactive blocks counting nothing.
+    #[test]
+    fn counts_and_owners_are_by_the_block_that_holds_each_voxel() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        for (res, blocks) in [(48u32, 4u32), (64, 4), (16, 16)] {
+            let per = res / blocks;
+            let grid = Grid::new(res).expect("grid");
+            let voxels: Vec<UVec3> = (0..3000)
+                .map(|_| UVec3::from_array([0; 3].map(|_| rng.random_range(0..res))))
+                .collect();
+            let mut keys: Vec<u64> = voxels.iter().map(|&v| pack(v)).collect();
+            keys.sort_unstable();
+            let flat = |v: UVec3| {
+                let b = v / per;
+                (b.x * blocks + b.y) * blocks + b.z
+            };
+            // Every other block of those holding a voxel.
+            let active: Vec<u32> =
+                active_blocks(&keys, res, blocks).into_iter().step_by(2).collect();
+            let expected: Vec<u64> = active
+                .iter()
+                .map(|&b| keys.iter().filter(|&&k| flat(unpack(k)) == b).count() as u64)
+                .collect();
+            assert!(expected.iter().sum::<u64>() < keys.len() as u64);
+            assert_eq!(block_token_counts(&keys, res, blocks, &active), expected);
+            let points: Vec<glam::Vec3> =
+                voxels.iter().map(|&v| grid.cell_center(v).as_vec3()).collect();
+            let owners = point_blocks(&points, grid, blocks, &active);
+            for (v, owner) in voxels.iter().zip(owners) {
+                assert_eq!(owner, active.binary_search(&flat(*v)).ok(), "{res}/{blocks} {v}");
+            }
+        }
+    }
 
     #[test]
     fn quantile_counts_add_up_and_follow_the_ratios() {
