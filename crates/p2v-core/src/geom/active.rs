@@ -644,14 +644,17 @@ impl RowTest<'_> {
 }
 
 /// Whether the projections `p` of a triangle's corners on an axis all lie beyond the box's
-/// half width `r` on one side, strictly: `min(p) > r || max(p) < -r`, which is how the
-/// separating-axis test is written, compared corner by corner. The two agree on every
-/// non-NaN value (a comparison does not see the sign of a zero, which is all that `min` and
-/// `max` might choose differently), and a finite mesh in grid units gives no NaN; without
-/// `f64::min`'s NaN handling the test takes a third of the instructions.
+/// half width `r` on one side, strictly: `min(p) > r || max(p) < -r`, the separating-axis
+/// test as it is written, with `min` and `max` as plain comparisons (one instruction each)
+/// instead of `f64::min` and `f64::max`, whose NaN handling took most of the test's
+/// instructions. They agree on every non-NaN value but for the sign of a zero, which no
+/// comparison sees, and a finite mesh in grid units gives no NaN. igea pivot-512, one
+/// thread: 5.64 G instructions with `f64::min`, 5.36 G compared corner by corner, 5.10 G so.
 #[inline]
 fn apart(p: [f64; 3], r: f64) -> bool {
-    (p[0] > r) & (p[1] > r) & (p[2] > r) | (p[0] < -r) & (p[1] < -r) & (p[2] < -r)
+    let min = |a: f64, b: f64| if a < b { a } else { b };
+    let max = |a: f64, b: f64| if a > b { a } else { b };
+    (min(min(p[0], p[1]), p[2]) > r) | (max(max(p[0], p[1]), p[2]) < -r)
 }
 
 #[cfg(test)]
