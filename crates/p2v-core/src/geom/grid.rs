@@ -69,9 +69,10 @@ impl Grid {
 
 /// `⌊x⌋` clamped into `0..=top`, 0 for NaN. A cast truncates, which is the floor from 0 up:
 /// on baseline x86-64 `f64::floor` is a library call, and this runs per point and triangle.
+/// The cast also saturates, negatives and NaN to 0, so no `f64::max` is needed for them.
 #[inline]
 pub(crate) fn floor_index(x: f64, top: u32) -> u32 {
-    (x.max(0.0) as u32).min(top)
+    (x as u32).min(top)
 }
 
 /// `⌊x⌋ as i64` (saturating, 0 for NaN) without the library call of `f64::floor`: the cast
@@ -86,7 +87,7 @@ pub(crate) fn floor_i64(x: f64) -> i64 {
 /// The largest integer below `x`, `⌈x⌉ − 1`, clamped into `0..=top` ([`floor_index`]'s twin).
 #[inline]
 pub(crate) fn below_index(x: f64, top: u32) -> u32 {
-    let t = x.max(0.0) as u32;
+    let t = x as u32;
     (t - u32::from(t > 0 && f64::from(t) == x)).min(top)
 }
 
