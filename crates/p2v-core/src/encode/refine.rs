@@ -326,16 +326,20 @@ fn row_at<const ROW: bool>(
         let before = (0..3).fold(0u8, |b, a| b | u8::from(lo[a] < 0) << (2 - a));
         let after = (0..3).fold(0u8, |b, a| b | u8::from(hi[a] > 0) << (2 - a));
         used = 0;
-        for o in 0..8u32 {
-            let off = UVec3::new(o & 1, (o >> 1) & 1, o >> 2);
-            let w: f64 = (0..3).map(|a| if off[a] == 1 { q[a] } else { 1.0 - q[a] }).product();
+        // Per axis, the trilinear weight of the cell's lower and upper corners, and their
+        // offsets from its first corner.
+        let weights: [[f64; 2]; 3] = std::array::from_fn(|a| [1.0 - q[a], q[a]]);
+        let offsets = [0.0, fine.h()];
+        for o in 0..8usize {
+            let bit = [o & 1, (o >> 1) & 1, o >> 2];
+            let w = weights[0][bit[0]] * weights[1][bit[1]] * weights[2][bit[2]];
             // The corner's offset as slot bits (x 4, y 2, z 1).
-            let high = ((o & 1) << 2 | (o & 2) | o >> 2) as u8;
+            let high = (bit[0] << 2 | bit[1] << 1 | bit[2]) as u8;
             let within = SLOTS_WITHIN[usize::from(after & high | before & !high & 7)];
             let read = if unmoved & within != 0 { unmoved & within } else { present & within };
             used |= read;
             let share = w / f64::from(read.count_ones().max(1));
-            let corner = off.as_dvec3() * fine.h();
+            let corner = DVec3::new(offsets[bit[0]], offsets[bit[1]], offsets[bit[2]]);
             // Set bits in rising order: one branch per slot read, not per slot.
             let mut rest = read;
             while rest != 0 {
