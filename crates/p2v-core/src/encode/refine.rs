@@ -46,9 +46,8 @@ use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
 use crate::decode::lift::is_moved;
 use crate::encode::pivot::{PivotOptions, Pivots};
-use crate::geom::active::group_by_bucket;
 use crate::geom::grid::CellIndex;
-use crate::geom::grid::{Grid, pack, unpack};
+use crate::geom::grid::{Grid, group_by_bucket, pack, unpack};
 use crate::geom::mesh::TriMesh;
 
 /// Points [`even_points`] spreads over the surface for [`refine_planes`], about 4–9 per

@@ -25,7 +25,7 @@ use rayon::prelude::*;
 use smallvec::SmallVec;
 
 use crate::geom::closest::{Feature, Hit, PreparedTriangles};
-use crate::geom::grid::{CellIndex, Grid, below_index, floor_index, pack, unpack};
+use crate::geom::grid::{CellIndex, Grid, below_index, floor_index, group_by_bucket, pack, unpack};
 use crate::geom::mesh::TriMesh;
 
 /// Which voxels an active-voxel pass considers ([`ActiveVoxels::find_where`]): any
@@ -312,29 +312,6 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
     // Freed after the slabs, as in `slab_lists`.
     drop(spans);
     per_slab.concat()
-}
-
-/// A counting sort: the values of `items` grouped by their bucket (`< buckets`), in their order
-/// within each bucket, and where each bucket starts (`buckets + 1` offsets). `items` is walked
-/// twice, to count and to place.
-pub(crate) fn group_by_bucket<T: Copy + Default>(
-    buckets: usize,
-    items: impl Iterator<Item = (usize, T)> + Clone,
-) -> (Vec<u32>, Vec<T>) {
-    let mut starts = vec![0u32; buckets + 1];
-    for (b, _) in items.clone() {
-        starts[b + 1] += 1;
-    }
-    for b in 0..buckets {
-        starts[b + 1] += starts[b];
-    }
-    let mut fill = starts.clone();
-    let mut out = vec![T::default(); starts[buckets] as usize];
-    for (b, value) in items {
-        out[fill[b] as usize] = value;
-        fill[b] += 1;
-    }
-    (starts, out)
 }
 
 /// The active voxels of one slab `[x0, x0 + SLAB_VOXELS)` with their triangle lists, and a

@@ -3,7 +3,8 @@
 //! Voxel size `h = 1/r`; voxel `(i, j, k)` spans `[-0.5 + i h, -0.5 + (i + 1) h]` per axis;
 //! grid vertices are `(i, j, k) ∈ {0..=r}^3`. A cell or vertex index packs into one `u64` key
 //! `i << 42 | j << 21 | k`, so that sorting keys sorts cells in `(i, j, k)` order and a key
-//! shifted right by 21 identifies its row `(i, j)`.
+//! shifted right by 21 identifies its row `(i, j)`. Also the counting sort
+//! (`group_by_bucket`) that the passes bucketing by row, slab or vertex share.
 
 use glam::{DVec3, UVec3, Vec3};
 
@@ -89,6 +90,30 @@ pub(crate) fn floor_i64(x: f64) -> i64 {
 pub(crate) fn below_index(x: f64, top: u32) -> u32 {
     let t = x as u32;
     (t - u32::from(t > 0 && f64::from(t) == x)).min(top)
+}
+
+/// A counting sort: the values of `items` grouped by their bucket (`< buckets`), in their order
+/// within each bucket, and where each bucket starts (`buckets + 1` offsets). `items` is walked
+/// twice, to count and to place. The bucketing of triangles by slab, points by grid row and
+/// triangles by vertex shares it.
+pub(crate) fn group_by_bucket<T: Copy + Default>(
+    buckets: usize,
+    items: impl Iterator<Item = (usize, T)> + Clone,
+) -> (Vec<u32>, Vec<T>) {
+    let mut starts = vec![0u32; buckets + 1];
+    for (b, _) in items.clone() {
+        starts[b + 1] += 1;
+    }
+    for b in 0..buckets {
+        starts[b + 1] += starts[b];
+    }
+    let mut fill = starts.clone();
+    let mut out = vec![T::default(); starts[buckets] as usize];
+    for (b, value) in items {
+        out[fill[b] as usize] = value;
+        fill[b] += 1;
+    }
+    (starts, out)
 }
 
 /// Packs `(i, j, k)` into a key (each below `2^21`).

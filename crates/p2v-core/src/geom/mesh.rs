@@ -8,8 +8,7 @@ use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::geom::active::group_by_bucket;
-use crate::geom::grid::floor_i64;
+use crate::geom::grid::{floor_i64, group_by_bucket};
 
 /// An indexed triangle mesh: positions and counter-clockwise (outward) triangles.
 #[derive(Debug, Clone, Default, PartialEq)]
