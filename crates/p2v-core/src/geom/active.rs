@@ -266,8 +266,8 @@ pub fn active_counts(mesh: &TriMesh, grid: Grid, block: u32) -> Vec<u32> {
     assert!(block > 0 && res.is_multiple_of(block), "blocks of {block} voxels do not tile {res}");
     let n = (res / block) as usize;
     let (starts, bucketed, spans) = triangles_by_slab(mesh, res, block, &|_| true);
-    // Per coordinate, its block: read per active voxel, where divisions by a block size the
-    // compiler does not know cost more than the rest of the count.
+    // Per coordinate, its block: read per active voxel instead of divisions by a block size
+    // the compiler does not know (igea pyramid-512, one thread: finest count 0.124 -> 0.119 s).
     let block_of: Vec<usize> = (0..res).map(|c| (c / block) as usize).collect();
     let per_slab: Vec<Vec<u32>> = (0..n)
         .into_par_iter()
@@ -623,10 +623,10 @@ impl RowTest<'_> {
 /// Whether the projections `p` of a triangle's corners on an axis all lie beyond the box's
 /// half width `r` on one side, strictly: `min(p) > r || max(p) < -r`, the separating-axis
 /// test as it is written, with `min` and `max` as plain comparisons (one instruction each)
-/// instead of `f64::min` and `f64::max`, whose NaN handling took most of the test's
-/// instructions. They agree on every non-NaN value but for the sign of a zero, which no
-/// comparison sees, and a finite mesh in grid units gives no NaN. igea pivot-512, one
-/// thread: 5.64 G instructions with `f64::min`, 5.36 G compared corner by corner, 5.10 G so.
+/// instead of `f64::min` and `f64::max`, which pay for NaN handling at every comparison. They
+/// agree on every non-NaN value but for the sign of a zero, which no comparison sees, and a
+/// finite mesh in grid units gives no NaN. igea pivot-512, one thread: 5.64 G instructions
+/// with `f64::min`, 5.36 G compared corner by corner, 5.10 G so.
 #[inline]
 fn apart(p: [f64; 3], r: f64) -> bool {
     let min = |a: f64, b: f64| if a < b { a } else { b };
