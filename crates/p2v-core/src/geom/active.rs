@@ -425,8 +425,10 @@ const NEIGHBOURS_BY_DISTANCE: [([i32; 3], u8); 26] = {
 /// voxels around it; such a triangle intersects one of those voxels, which is then active
 /// and lists it. Neighbours farther than the best distance so far are skipped, so a voxel
 /// whose surface passes within `h/2` of its centre reads only its own list (the order in which
-/// the lists are read changes nothing but which far lists are skipped). Ties go to the
-/// smallest triangle index, like [`crate::geom::closest::MeshBvh::closest`].
+/// the lists are read changes nothing but which far lists are skipped), and a triangle whose
+/// plane is farther than the best so far is passed over ([`PreparedTriangles::nearest`]; igea
+/// pivot-512, one thread: 5.37 G → 5.01 G instructions). Ties go to the smallest triangle
+/// index, like [`crate::geom::closest::MeshBvh::closest`].
 fn closest_near<'a>(
     grid: Grid,
     tris: &PreparedTriangles,
@@ -435,19 +437,10 @@ fn closest_near<'a>(
     list_of: impl Fn(UVec3) -> Option<&'a [u32]>,
 ) -> Hit {
     let h = grid.h();
-    let c = grid.cell_center(idx).as_vec3();
-    let mut best =
-        Hit { point: c, triangle: u32::MAX, feature: Feature::Face, dist_sq: f32::INFINITY };
-    let consider = |t: u32, best: &mut Hit| {
-        let (p, feature) = tris.closest(t, c);
-        let d = (p - c).length_squared();
-        if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
-            *best = Hit { point: p, triangle: t, feature, dist_sq: d };
-        }
-    };
+    let mut nearest = tris.nearest(grid.cell_center(idx).as_vec3());
     // The own list holds each triangle once.
     for &t in own {
-        consider(t, &mut best);
+        nearest.offer(t);
     }
     // A triangle across several of the voxels is in several lists; a second look at it could
     // not change `best`, so it is skipped. Most voxels read no neighbour, and skip nothing.
@@ -458,7 +451,7 @@ fn closest_near<'a>(
     let quarter = 0.25 * h * h;
     let box_dist_sq = [1.0, 2.0, 3.0].map(|axes| (quarter * axes) as f32);
     for &(off, axes) in &NEIGHBOURS_BY_DISTANCE {
-        if box_dist_sq[axes as usize - 1] > best.dist_sq {
+        if box_dist_sq[axes as usize - 1] > nearest.best.dist_sq {
             break;
         }
         let n = idx.as_ivec3() + glam::IVec3::from(off);
@@ -472,12 +465,12 @@ fn closest_near<'a>(
             for &t in list {
                 if !seen.contains(&t) {
                     seen.push(t);
-                    consider(t, &mut best);
+                    nearest.offer(t);
                 }
             }
         }
     }
-    best
+    nearest.best
 }
 
 /// The corners of triangle `t` of `mesh` (normalized frame) in the units of the grid of
@@ -825,6 +818,63 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Every active voxel's hit is the closest point of the whole mesh to its centre, as a
+    /// search of every triangle finds it ([`crate::geom::closest::MeshBvh::closest`], equal to
+    /// a brute-force scan): the same point, triangle, feature and distance, bit for bit. On a
+    /// real mesh, the soup, and a cube on grid planes, where the centres on a face's diagonal
+    /// and beside its edges are as far from two triangles (ties, in planes as far as the hit).
+    #[test]
+    fn hits_are_the_closest_points_of_the_whole_mesh() {
+        use crate::geom::closest::test_meshes::shared_obj;
+        use crate::geom::closest::{MeshBvh, closest_on_triangle};
+        let mut cube = TriMesh::default();
+        for i in 0..8u32 {
+            let corner = |bit: u32| if i >> bit & 1 == 1 { 0.25 } else { -0.25 };
+            cube.positions.push(Vec3::new(corner(0), corner(1), corner(2)));
+        }
+        cube.triangles = vec![
+            [0, 2, 1],
+            [1, 2, 3],
+            [4, 5, 6],
+            [5, 7, 6],
+            [0, 1, 4],
+            [1, 5, 4],
+            [2, 6, 3],
+            [3, 6, 7],
+            [0, 4, 2],
+            [2, 4, 6],
+            [1, 3, 5],
+            [3, 7, 5],
+        ];
+        let soup = soup(5, 300, 0.05, 64.0, 3);
+        let mut ties = 0;
+        for (name, mesh) in [("spot", shared_obj("spot.obj")), ("soup", soup), ("cube", cube)] {
+            let tris = PreparedTriangles::new(&mesh);
+            let bvh = MeshBvh::build(&mesh);
+            for res in [8u32, 12, 37, 64] {
+                let grid = Grid::new(res).expect("grid");
+                let found = ActiveHits::find_where(&mesh, &tris, grid, |_| true);
+                assert!(!found.is_empty(), "{name} at {res}");
+                for (&key, hit) in found.keys.iter().zip(&found.hits) {
+                    let c = grid.cell_center(unpack(key)).as_vec3();
+                    let want = bvh.closest(c, f32::INFINITY).expect("a hit");
+                    let bits = |h: &Hit| {
+                        (h.point.to_array().map(f32::to_bits), h.triangle, h.feature, h.dist_sq)
+                    };
+                    assert_eq!(bits(hit), bits(&want), "{name} at {res}, voxel {key}");
+                    if name == "cube" {
+                        let equal = (0..mesh.triangles.len()).filter(|&t| {
+                            let (p, _) = closest_on_triangle(c, mesh.corners(t));
+                            (p - c).length_squared() == want.dist_sq
+                        });
+                        ties += usize::from(equal.count() > 1);
+                    }
+                }
+            }
+        }
+        assert!(ties > 100, "{ties} ties");
     }
 
     /// The counts per block are the reference's active voxels counted per block, for blocks

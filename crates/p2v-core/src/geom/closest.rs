@@ -90,16 +90,40 @@ pub fn closest_on_triangle(q: Vec3, tri: [Vec3; 3]) -> (Vec3, Feature) {
 /// triangle; built in parallel.
 pub struct PreparedTriangles {
     tris: Vec<PreparedTriangle>,
+    /// Largest absolute corner coordinate, as [`MeshBvh`] keeps it.
+    scale: f32,
 }
 
 impl PreparedTriangles {
     /// Prepares the triangles of `mesh`, in mesh order.
     pub fn new(mesh: &TriMesh) -> PreparedTriangles {
-        let tris = (0..mesh.triangles.len())
+        let tris: Vec<PreparedTriangle> = (0..mesh.triangles.len())
             .into_par_iter()
             .map(|t| PreparedTriangle::new(mesh.corners(t)))
             .collect();
-        PreparedTriangles { tris }
+        // A maximum of magnitudes: the same in any order.
+        let scale = tris
+            .par_iter()
+            .map(|t| t.corners.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element())))
+            .reduce(|| 0.0, f32::max);
+        PreparedTriangles { tris, scale }
+    }
+
+    /// A search for the closest of the triangles that will be offered to `q`
+    /// ([`Nearest::offer`]).
+    pub fn nearest(&self, q: Vec3) -> Nearest<'_> {
+        Nearest {
+            tris: self,
+            q,
+            tol: PRUNE_ABS * self.scale.max(q.abs().max_element()),
+            bound: f32::INFINITY,
+            best: Hit {
+                point: q,
+                triangle: u32::MAX,
+                feature: Feature::Face,
+                dist_sq: f32::INFINITY,
+            },
+        }
     }
 
     /// [`closest_on_triangle`] of `q` on triangle `t`.
@@ -116,6 +140,52 @@ impl PreparedTriangles {
         let tri = &self.tris[t as usize];
         (tri.normal, tri.corners[0])
     }
+}
+
+/// The closest of the triangles offered to a query point, one at a time
+/// ([`PreparedTriangles::nearest`]): the smallest `dist_sq`, then the smallest triangle index,
+/// whatever the order of the offers, as a scan of [`closest_on_triangle`] over them would find.
+/// A triangle whose plane lies farther than the best distance so far, by more than the rounding
+/// slack that [`MeshBvh`] prunes with, could neither beat nor tie it, and is passed over
+/// without its closest point: one dot product instead of the whole test.
+pub struct Nearest<'a> {
+    tris: &'a PreparedTriangles,
+    q: Vec3,
+    /// Absolute rounding slack of distances at `q` ([`PRUNE_ABS`]).
+    tol: f32,
+    /// [`prune_bound`] of the best distance so far.
+    bound: f32,
+    /// The best hit so far: triangle `u32::MAX` and an infinite distance before the first.
+    pub best: Hit,
+}
+
+impl Nearest<'_> {
+    /// Considers triangle `t`.
+    #[inline]
+    pub fn offer(&mut self, t: u32) {
+        let tri = &self.tris.tris[t as usize];
+        // Zero normal (degenerate): never skipped.
+        let h = tri.normal.dot(self.q - tri.corners[0]);
+        if h * h > self.bound {
+            return;
+        }
+        let (point, feature) = tri.closest(self.q);
+        let d = (point - self.q).length_squared();
+        let best = &self.best;
+        if d < best.dist_sq || (d == best.dist_sq && t < best.triangle) {
+            self.best = Hit { point, triangle: t, feature, dist_sq: d };
+            self.bound = prune_bound(d, self.tol);
+        }
+    }
+}
+
+/// The squared distance past which a candidate's rounded distance can neither beat nor tie
+/// the rounded best one `best_d`, with `tol` the absolute slack at the query
+/// ([`PRUNE_REL`], [`PRUNE_ABS`]).
+#[inline]
+fn prune_bound(best_d: f32, tol: f32) -> f32 {
+    let r = best_d.sqrt() * (1.0 + PRUNE_REL) + tol;
+    r * r
 }
 
 /// A triangle with the f64-derived unit normals that make its closest-point test robust.
@@ -329,10 +399,7 @@ impl MeshBvh {
         // Rounding slack: a box is pruned only when even the rounded distances of its triangles
         // could not tie the best one, which keeps the result equal to a brute-force scan.
         let tol = PRUNE_ABS * self.scale.max(q.abs().max_element());
-        let bound_of = |d: f32| {
-            let r = d.sqrt() * (1.0 + PRUNE_REL) + tol;
-            r * r
-        };
+        let bound_of = |d: f32| prune_bound(d, tol);
 
         let mut best: Option<Hit> = None;
         let mut best_d = max_dist_sq;
