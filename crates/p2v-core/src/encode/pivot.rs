@@ -353,12 +353,12 @@ pub(crate) fn compute_pivots_with(
                 }
                 None => normals.sign(c, &hit),
             };
-            let closest = pivot_of(grid, active.keys[v], normals, &hit, s, opts);
+            let closest = || pivot_of(grid, active.keys[v], normals, &hit, s, opts);
             let token = match (opts.plane, lists) {
                 (PlaneRule::PatchFit, Some(lists)) => {
-                    fitted_pivot(mesh, face_normals, lists, v, s, opts).unwrap_or(closest)
+                    fitted_pivot(mesh, face_normals, lists, v, s, opts).unwrap_or_else(closest)
                 }
-                _ => closest,
+                _ => closest(),
             };
             let internal = overlaps.zip(whole).is_some_and(|(o, whole)| {
                 let lo = grid.vertex_pos(unpack(active.keys[v])).as_vec3();
