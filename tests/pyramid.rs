@@ -168,6 +168,53 @@ fn issue_19_the_default_budget_holds_on_the_closed_corpus() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// Where the default budget loses to pivot-256 (torus.STL and round.stl: curved the same way
+/// everywhere, with `N₂₅₆ ≈ N₅₁₂ / 4`, so that a fifth of pivot-512's tokens is 0.8 of
+/// pivot-256's and a fifth of their surface must take the coarsest level), the budgeted
+/// pyramid with as many tokens as pivot-256 has the lower p2s at 512 (`p2v rd`: 0.949× and
+/// 0.597×; on every closed file of the corpus but rabbit.obj, whose inner walls rule its p2s,
+/// 0.51–0.98×). 100,000 samples a side: torus's margin is 5 %.
+#[test]
+fn issue_19_at_pivot_256s_token_count_the_pyramid_has_the_lower_error() {
+    let failures: Vec<String> = ["torus.STL", "round.stl"]
+        .par_iter()
+        .filter_map(|name| {
+            let path = p2v_tests::corpus_dir().join(name);
+            let mesh = p2v_core::io::read_mesh(&path).and_then(TriMesh::clean).expect("load").0;
+            let unit =
+                p2v_core::Normalization::fit(&mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
+                    .expect("fit")
+                    .apply(&mesh);
+            let uniform = tokens(&mesh, Preset::Pivot { res: 256 }, Score::Error);
+            let budget = p2v_core::format::Budget::Tokens(uniform.len() as u64);
+            let levels = vec![128, 256, 512];
+            let pyramid = tokens(&mesh, Preset::Budgeted { levels, budget }, Score::Error);
+            let (at_512, open_uniform, _) = decoded(&uniform, Some(512));
+            let (lifted, boundary, non_manifold) = decoded(&pyramid, None);
+            let (p2s_256, p2s_pyramid) = (p2s(&unit, &at_512, 100_000), p2s(&unit, &lifted, 100_000));
+            println!(
+                "{name}: pivot-256 {} tokens, p2s {:.4e}; pyramid {} tokens, p2s {:.4e}",
+                uniform.len(),
+                p2s_256,
+                pyramid.len(),
+                p2s_pyramid
+            );
+            let fails = pyramid.len() > uniform.len()
+                || p2s_pyramid >= p2s_256
+                || boundary + non_manifold + open_uniform > 0;
+            fails.then(|| {
+                format!(
+                    "{name}: pyramid {} tokens, p2s {p2s_pyramid:.4e}, {} open edges; pivot-256 {} tokens, p2s {p2s_256:.4e}",
+                    pyramid.len(),
+                    boundary + non_manifold,
+                    uniform.len()
+                )
+            })
+        })
+        .collect();
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
 fn custom(levels: &[u32], ratios: &[f64]) -> Preset {
     Preset::Pyramid { levels: levels.to_vec(), ratios: ratios.to_vec() }
 }
