@@ -440,7 +440,7 @@ fn closest_near<'a>(
     let mut nearest = tris.nearest(grid.cell_center(idx).as_vec3());
     // The own list holds each triangle once.
     for &t in own {
-        nearest.offer(t);
+        nearest.offer(tris, t);
     }
     // A triangle across several of the voxels is in several lists; a second look at it could
     // not change `best`, so it is skipped. Most voxels read no neighbour, and skip nothing.
@@ -465,7 +465,7 @@ fn closest_near<'a>(
             for &t in list {
                 if !seen.contains(&t) {
                     seen.push(t);
-                    nearest.offer(t);
+                    nearest.offer(tris, t);
                 }
             }
         }

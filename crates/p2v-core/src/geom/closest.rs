@@ -111,19 +111,8 @@ impl PreparedTriangles {
 
     /// A search for the closest of the triangles that will be offered to `q`
     /// ([`Nearest::offer`]).
-    pub fn nearest(&self, q: Vec3) -> Nearest<'_> {
-        Nearest {
-            tris: self,
-            q,
-            tol: PRUNE_ABS * self.scale.max(q.abs().max_element()),
-            bound: f32::INFINITY,
-            best: Hit {
-                point: q,
-                triangle: u32::MAX,
-                feature: Feature::Face,
-                dist_sq: f32::INFINITY,
-            },
-        }
+    pub fn nearest(&self, q: Vec3) -> Nearest {
+        Nearest::new(q, self.scale, f32::INFINITY)
     }
 
     /// [`closest_on_triangle`] of `q` on triangle `t`.
@@ -145,25 +134,40 @@ impl PreparedTriangles {
 /// The closest of the triangles offered to a query point, one at a time
 /// ([`PreparedTriangles::nearest`]): the smallest `dist_sq`, then the smallest triangle index,
 /// whatever the order of the offers, as a scan of [`closest_on_triangle`] over them would find.
-/// A triangle whose plane lies farther than the best distance so far, by more than the rounding
-/// slack that [`MeshBvh`] prunes with, could neither beat nor tie it, and is passed over
-/// without its closest point: one dot product instead of the whole test.
-pub struct Nearest<'a> {
-    tris: &'a PreparedTriangles,
+/// A triangle whose plane lies farther than the best distance so far, by more than the
+/// rounding slack of both distances, could neither beat nor tie it, and is passed over without
+/// its closest point: one dot product instead of the whole test. [`MeshBvh`] prunes its boxes
+/// by the same bound.
+pub struct Nearest {
     q: Vec3,
     /// Absolute rounding slack of distances at `q` ([`PRUNE_ABS`]).
     tol: f32,
     /// [`prune_bound`] of the best distance so far.
     bound: f32,
-    /// The best hit so far: triangle `u32::MAX` and an infinite distance before the first.
+    /// The best hit so far: triangle `u32::MAX` and the distance searched within before the
+    /// first.
     pub best: Hit,
 }
 
-impl Nearest<'_> {
-    /// Considers triangle `t`.
+impl Nearest {
+    /// A search within `sqrt(max_dist_sq)` of `q` (inclusive) among triangles whose corners are
+    /// at most `scale` in magnitude.
+    fn new(q: Vec3, scale: f32, max_dist_sq: f32) -> Nearest {
+        let tol = PRUNE_ABS * scale.max(q.abs().max_element());
+        let best =
+            Hit { point: q, triangle: u32::MAX, feature: Feature::Face, dist_sq: max_dist_sq };
+        Nearest { q, tol, bound: prune_bound(max_dist_sq, tol), best }
+    }
+
+    /// Considers triangle `t` of `tris`.
     #[inline]
-    pub fn offer(&mut self, t: u32) {
-        let tri = &self.tris.tris[t as usize];
+    pub fn offer(&mut self, tris: &PreparedTriangles, t: u32) {
+        self.consider(&tris.tris[t as usize], t);
+    }
+
+    /// Considers `tri`, triangle `t` of its mesh.
+    #[inline]
+    fn consider(&mut self, tri: &PreparedTriangle, t: u32) {
         // Zero normal (degenerate): never skipped.
         let h = tri.normal.dot(self.q - tri.corners[0]);
         if h * h > self.bound {
@@ -176,6 +180,11 @@ impl Nearest<'_> {
             self.best = Hit { point, triangle: t, feature, dist_sq: d };
             self.bound = prune_bound(d, self.tol);
         }
+    }
+
+    /// The best hit, if any triangle was within the distance searched.
+    fn found(&self) -> Option<Hit> {
+        (self.best.triangle != u32::MAX).then_some(self.best)
     }
 }
 
@@ -398,16 +407,11 @@ impl MeshBvh {
         };
         // Rounding slack: a box is pruned only when even the rounded distances of its triangles
         // could not tie the best one, which keeps the result equal to a brute-force scan.
-        let tol = PRUNE_ABS * self.scale.max(q.abs().max_element());
-        let bound_of = |d: f32| prune_bound(d, tol);
-
-        let mut best: Option<Hit> = None;
-        let mut best_d = max_dist_sq;
-        let mut bound = bound_of(best_d);
+        let mut nearest = Nearest::new(q, self.scale, max_dist_sq);
         stack.clear();
         stack.push((0, box_dist_sq(0)));
         while let Some((n, d)) = stack.pop() {
-            if d > bound {
+            if d > nearest.bound {
                 continue;
             }
             let node = &nodes[n as usize];
@@ -417,38 +421,20 @@ impl MeshBvh {
                 // Push the farther child first so the nearer one is explored first.
                 let ((near, dn), (far, df)) =
                     if dl <= dr { ((l, dl), (r, dr)) } else { ((r, dr), (l, dl)) };
-                if df <= bound {
+                if df <= nearest.bound {
                     stack.push((far, df));
                 }
-                if dn <= bound {
+                if dn <= nearest.bound {
                     stack.push((near, dn));
                 }
                 continue;
             }
             let first = node.first_index as usize;
             for slot in first..first + node.prim_count as usize {
-                let tri = &self.tris[slot];
-                // The distance to the plane bounds the distance to the triangle from below:
-                // one dot product rejects most triangles of a leaf (zero normal: never).
-                let h = tri.normal.dot(q - tri.corners[0]);
-                if h * h > bound {
-                    continue;
-                }
-                let t = self.bvh.primitive_indices[slot];
-                let (point, feature) = tri.closest(q);
-                let dist_sq = (q - point).length_squared();
-                let better = match best {
-                    None => dist_sq <= best_d,
-                    Some(b) => dist_sq < best_d || (dist_sq == best_d && t < b.triangle),
-                };
-                if better {
-                    best = Some(Hit { point, triangle: t, feature, dist_sq });
-                    best_d = dist_sq;
-                    bound = bound_of(best_d);
-                }
+                nearest.consider(&self.tris[slot], self.bvh.primitive_indices[slot]);
             }
         }
-        best
+        nearest.found()
     }
 }
 
