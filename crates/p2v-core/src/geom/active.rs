@@ -553,7 +553,12 @@ impl TriangleBox {
 
     /// The test along the row of voxels with centres `(cx, cy, ·)`; `None` when no voxel of
     /// the row can meet the triangle.
-    #[inline]
+    ///
+    /// Always inlined, as is [`RowTest::overlaps`]: left to the compiler, whether they were
+    /// inlined changed with unrelated moves of code between modules (igea pivot-512, one
+    /// thread: this function alone 260 M or 436 M instructions); inlined into the overlap
+    /// loops, pivot-512 takes 5.04 G → 4.87 G, pyramid-512 12.01 G → 11.73 G.
+    #[inline(always)]
     fn row(&self, cx: f64, cy: f64) -> Option<RowTest<'_>> {
         let vx = self.tri.map(|p| p.x - cx);
         let vy = self.tri.map(|p| p.y - cy);
@@ -589,7 +594,7 @@ struct RowTest<'a> {
 impl RowTest<'_> {
     /// Whether the closed voxel of the row with centre `z = cz` meets the triangle.
     /// Closed: a separating axis must separate strictly.
-    #[inline]
+    #[inline(always)]
     fn overlaps(&self, cz: f64) -> bool {
         let t = self.test;
         let plane = self.plane_xy + t.normal.z * (cz - t.tri[0].z);
