@@ -427,8 +427,9 @@ const NEIGHBOURS_BY_DISTANCE: [([i32; 3], u8); 26] = {
 /// whose surface passes within `h/2` of its centre reads only its own list (the order in which
 /// the lists are read changes nothing but which far lists are skipped), and a triangle whose
 /// plane is farther than the best so far is passed over ([`PreparedTriangles::nearest`]; igea
-/// pivot-512, one thread: 5.37 G → 5.01 G instructions). Ties go to the smallest triangle
-/// index, like [`crate::geom::closest::MeshBvh::closest`].
+/// pivot-512, one thread: the closest-point tests 0.57 G → 0.41 G instructions, for 0.05 G of
+/// plane tests). Ties go to the smallest triangle index, like
+/// [`crate::geom::closest::MeshBvh::closest`].
 fn closest_near<'a>(
     grid: Grid,
     tris: &PreparedTriangles,
@@ -443,7 +444,7 @@ fn closest_near<'a>(
         nearest.offer(tris, t);
     }
     // A triangle across several of the voxels is in several lists; a second look at it could
-    // not change `best`, so it is skipped. Most voxels read no neighbour, and skip nothing.
+    // not change the best hit, so it is skipped. Most voxels read no neighbour, and skip nothing.
     let mut seen: SmallVec<[u32; 32]> = SmallVec::new();
     // Neighbours nearest first: once one's box is farther than the best distance so far, so
     // are all after it. The squared distance from the centre to a neighbour's closed box is
