@@ -835,25 +835,9 @@ mod tests {
     fn hits_are_the_closest_points_of_the_whole_mesh() {
         use crate::geom::closest::test_meshes::shared_obj;
         use crate::geom::closest::{MeshBvh, closest_on_triangle};
-        let mut cube = TriMesh::default();
-        for i in 0..8u32 {
-            let corner = |bit: u32| if i >> bit & 1 == 1 { 0.25 } else { -0.25 };
-            cube.positions.push(Vec3::new(corner(0), corner(1), corner(2)));
-        }
-        cube.triangles = vec![
-            [0, 2, 1],
-            [1, 2, 3],
-            [4, 5, 6],
-            [5, 7, 6],
-            [0, 1, 4],
-            [1, 5, 4],
-            [2, 6, 3],
-            [3, 6, 7],
-            [0, 4, 2],
-            [2, 4, 6],
-            [1, 3, 5],
-            [3, 7, 5],
-        ];
+        // The unit cube moved onto the grid planes ±0.25 of every resolution below.
+        let mut cube = crate::io::tests::cube();
+        cube.positions.iter_mut().for_each(|p| *p = *p * 0.5 - 0.25);
         let soup = soup(5, 300, 0.05, 64.0, 3);
         let mut ties = 0;
         for (name, mesh) in [("spot", shared_obj("spot.obj")), ("soup", soup), ("cube", cube)] {

@@ -90,17 +90,20 @@ pub fn closest_on_triangle(q: Vec3, tri: [Vec3; 3]) -> (Vec3, Feature) {
 /// triangle; built in parallel.
 pub struct PreparedTriangles {
     tris: Vec<PreparedTriangle>,
-    /// Largest absolute corner coordinate, as [`MeshBvh`] keeps it.
+    /// Largest absolute corner coordinate: the scale of the rounding errors of the triangle
+    /// test.
     scale: f32,
 }
 
 impl PreparedTriangles {
     /// Prepares the triangles of `mesh`, in mesh order.
     pub fn new(mesh: &TriMesh) -> PreparedTriangles {
-        let tris: Vec<PreparedTriangle> = (0..mesh.triangles.len())
-            .into_par_iter()
-            .map(|t| PreparedTriangle::new(mesh.corners(t)))
-            .collect();
+        Self::of((0..mesh.triangles.len()).into_par_iter().map(|t| mesh.corners(t)))
+    }
+
+    /// Prepares the triangles `corners`, in their order.
+    fn of(corners: impl IndexedParallelIterator<Item = [Vec3; 3]>) -> PreparedTriangles {
+        let tris: Vec<PreparedTriangle> = corners.map(PreparedTriangle::new).collect();
         // A maximum of magnitudes: the same in any order.
         let scale = tris
             .par_iter()
@@ -288,11 +291,9 @@ fn on_segment(q: Vec3, t: [Vec3; 3], e: u8) -> (Vec3, Feature) {
 pub struct MeshBvh {
     bvh: Bvh2,
     /// The triangle in each BVH primitive slot (`bvh.primitive_indices` order).
-    tris: Vec<PreparedTriangle>,
+    tris: PreparedTriangles,
     /// For each mesh triangle, its slot in `tris`.
     slot_of: Vec<u32>,
-    /// Largest absolute corner coordinate: the scale of the rounding errors of the triangle test.
-    scale: f32,
 }
 
 /// Relative error allowed on the square root of the best distance when pruning. The squared
@@ -316,9 +317,9 @@ impl MeshBvh {
     /// When a triangle has a vertex index out of range (see [`TriMesh::validate`]).
     pub fn build(mesh: &TriMesh) -> MeshBvh {
         let tris: Vec<[Vec3; 3]> = (0..mesh.triangles.len()).map(|t| mesh.corners(t)).collect();
-        let scale = tris.iter().flatten().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
         if tris.is_empty() {
-            return MeshBvh { bvh: Bvh2::default(), tris: Vec::new(), slot_of: Vec::new(), scale };
+            let empty = PreparedTriangles::of(tris.into_par_iter());
+            return MeshBvh { bvh: Bvh2::default(), tris: empty, slot_of: Vec::new() };
         }
         let prims: Vec<Triangle> = tris
             .iter()
@@ -332,17 +333,14 @@ impl MeshBvh {
             ..BvhBuildParams::medium_build()
         };
         let bvh = build_bvh2_from_tris(&prims, params, &mut Duration::default());
-        let prepared: Vec<PreparedTriangle> = bvh
-            .primitive_indices
-            .iter()
-            .map(|&t| PreparedTriangle::new(tris[t as usize]))
-            .collect();
+        let prepared =
+            PreparedTriangles::of(bvh.primitive_indices.par_iter().map(|&t| tris[t as usize]));
         let mut slot_of = vec![0u32; tris.len()];
         for (slot, &t) in bvh.primitive_indices.iter().enumerate() {
             slot_of[t as usize] = slot as u32;
         }
-        debug_assert_eq!(prepared.len(), tris.len(), "obvhs must keep one slot per triangle");
-        MeshBvh { bvh, tris: prepared, slot_of, scale }
+        debug_assert_eq!(prepared.tris.len(), tris.len(), "obvhs must keep one slot per triangle");
+        MeshBvh { bvh, tris: prepared, slot_of }
     }
 
     /// The nearest point of the mesh within `sqrt(max_dist_sq)` of `q` (inclusive), or `None`.
@@ -375,17 +373,17 @@ impl MeshBvh {
     /// # Panics
     /// When `t >= self.len()`.
     pub fn triangle(&self, t: u32) -> [Vec3; 3] {
-        self.tris[self.slot_of[t as usize] as usize].corners
+        self.tris.tris[self.slot_of[t as usize] as usize].corners
     }
 
     /// Number of triangles.
     pub fn len(&self) -> usize {
-        self.tris.len()
+        self.tris.tris.len()
     }
 
     /// Whether the mesh had no triangles.
     pub fn is_empty(&self) -> bool {
-        self.tris.is_empty()
+        self.tris.tris.is_empty()
     }
 
     /// Depth-first branch-and-bound, nearer child first, with a caller-owned stack of
@@ -407,7 +405,7 @@ impl MeshBvh {
         };
         // Rounding slack: a box is pruned only when even the rounded distances of its triangles
         // could not tie the best one, which keeps the result equal to a brute-force scan.
-        let mut nearest = Nearest::new(q, self.scale, max_dist_sq);
+        let mut nearest = Nearest::new(q, self.tris.scale, max_dist_sq);
         stack.clear();
         stack.push((0, box_dist_sq(0)));
         while let Some((n, d)) = stack.pop() {
@@ -431,7 +429,7 @@ impl MeshBvh {
             }
             let first = node.first_index as usize;
             for slot in first..first + node.prim_count as usize {
-                nearest.consider(&self.tris[slot], self.bvh.primitive_indices[slot]);
+                nearest.consider(&self.tris.tris[slot], self.bvh.primitive_indices[slot]);
             }
         }
         nearest.found()
