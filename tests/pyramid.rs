@@ -43,6 +43,18 @@ fn decoded(tokens: &TokenSet, res: Option<u32>) -> (TriMesh, usize, usize) {
     (mesh, t.boundary_edges, t.non_manifold_edges)
 }
 
+/// `mesh` in the normalized frame the encoder works in.
+fn unit_frame(mesh: &TriMesh) -> TriMesh {
+    p2v_core::Normalization::fit(mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
+        .expect("fit")
+        .apply(mesh)
+}
+
+/// The mesh at `path`, cleaned as the CLI cleans it.
+fn load_path(path: &std::path::Path) -> TriMesh {
+    p2v_core::io::read_mesh(path).and_then(TriMesh::clean).expect("load").0
+}
+
 fn preset(name: &str) -> Preset {
     name.parse().expect("preset")
 }
@@ -63,10 +75,7 @@ fn issue_19_pyramid_512_beats_pivot_256_lifted_to_512_with_fewer_tokens() {
         .par_iter()
         .map(|&name| {
             let mesh = load(name);
-            let unit =
-                p2v_core::Normalization::fit(&mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
-                    .expect("fit")
-                    .apply(&mesh);
+            let unit = unit_frame(&mesh);
             let pivot_512 = tokens(&mesh, Preset::Pivot { res: 512 }, Score::Error).len();
             let uniform = tokens(&mesh, Preset::Pivot { res: 256 }, Score::Error);
             let p2s_256_at_512 = p2s(&unit, &decoded(&uniform, Some(512)).0, P2S_SAMPLES);
@@ -151,7 +160,7 @@ fn issue_19_the_default_budget_holds_on_the_closed_corpus() {
     let failures: Vec<String> = files
         .par_iter()
         .filter_map(|path| {
-            let mesh = p2v_core::io::read_mesh(path).and_then(TriMesh::clean).expect("load").0;
+            let mesh = load_path(path);
             let count = |preset| tokens(&mesh, preset, Score::Error).len();
             let (pivot_512, pivot_256) =
                 (count(Preset::Pivot { res: 512 }), count(Preset::Pivot { res: 256 }));
@@ -180,11 +189,8 @@ fn issue_19_at_pivot_256s_token_count_the_pyramid_has_the_lower_error() {
         .par_iter()
         .filter_map(|name| {
             let path = p2v_tests::corpus_dir().join(name);
-            let mesh = p2v_core::io::read_mesh(&path).and_then(TriMesh::clean).expect("load").0;
-            let unit =
-                p2v_core::Normalization::fit(&mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
-                    .expect("fit")
-                    .apply(&mesh);
+            let mesh = load_path(&path);
+            let unit = unit_frame(&mesh);
             let uniform = tokens(&mesh, Preset::Pivot { res: 256 }, Score::Error);
             let budget = p2v_core::format::Budget::Tokens(uniform.len() as u64);
             let levels = vec![128, 256, 512];
@@ -277,9 +283,7 @@ fn a_finer_ratio_costs_tokens_and_lowers_the_chamfer_distance() {
     use p2v_core::eval::metrics::{chamfer, sample_surface};
     for name in ["spot.obj", "fandisk.obj"] {
         let mesh = load(name);
-        let unit = p2v_core::Normalization::fit(&mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
-            .expect("fit")
-            .apply(&mesh);
+        let unit = unit_frame(&mesh);
         let reference = sample_surface(&unit, 100_000, 3).expect("samples");
         let rows: Vec<(usize, f64)> = [[0.85, 0.10, 0.05], [0.5, 0.35, 0.15], [0.2, 0.3, 0.5]]
             .iter()
