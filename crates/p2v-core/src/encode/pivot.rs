@@ -21,7 +21,6 @@
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use smallvec::SmallVec;
 
 use crate::encode::overlap::{InnerWalls, Overlaps};
 use crate::encode::sign::Pseudonormals;
@@ -340,7 +339,7 @@ pub(crate) fn compute_pivots_with(
     let h = grid.h() as f32;
     let (tokens, mut internal): (Vec<(Vec3, i8, u8)>, Vec<bool>) = (0..active.len())
         .into_par_iter()
-        .map(|v| {
+        .map_init(ClipBuffers::default, |bufs, v| {
             let hit = active.hits[v];
             let c = grid.cell_center(unpack(active.keys[v])).as_vec3();
             let s = match winding {
@@ -356,7 +355,8 @@ pub(crate) fn compute_pivots_with(
             let closest = || pivot_of(grid, active.keys[v], normals, &hit, s, opts);
             let token = match (opts.plane, lists) {
                 (PlaneRule::PatchFit, Some(lists)) => {
-                    fitted_pivot(mesh, face_normals, lists, v, s, opts).unwrap_or_else(closest)
+                    fitted_pivot(mesh, face_normals, lists, v, s, opts, bufs)
+                        .unwrap_or_else(closest)
                 }
                 _ => closest(),
             };
@@ -443,11 +443,12 @@ fn fitted_pivot(
     v: usize,
     s: f32,
     opts: &PivotOptions,
+    bufs: &mut ClipBuffers,
 ) -> Option<(Vec3, i8, u8)> {
     let grid = active.grid;
     let idx = unpack(active.keys[v]);
     let (lo, h) = (grid.vertex_pos(idx), grid.h());
-    let (q, n) = patch_plane(mesh, face_normals, active.triangles_of(v), lo, h)?;
+    let (q, n) = patch_plane(mesh, face_normals, active.triangles_of(v), lo, h, bufs)?;
     let c = grid.cell_center(idx);
     let side = (c - q).dot(n);
     // The centre must lie clearly on the side its sign says, or the decoded normal flips.
@@ -479,15 +480,13 @@ pub(crate) fn patch_plane(
     tris: &[u32],
     lo: DVec3,
     h: f64,
+    bufs: &mut ClipBuffers,
 ) -> Option<(DVec3, DVec3)> {
     let inset = PATCH_INSET * h;
     let (core_lo, core_hi) = (lo + 0.25 * h, lo + 0.75 * h);
     let mut whole = Moments::default();
     let mut core = Moments::default();
-    // Two buffer pairs, for the clip to the inset box and the clip of its piece to the core,
-    // made once per voxel: a polygon returned by value would be copied whole (400 bytes).
-    let mut inset_bufs = Default::default();
-    let mut core_bufs = Default::default();
+    let ClipBuffers { inset: inset_bufs, core: core_bufs } = bufs;
     for &t in tris {
         let n = face_normals[t as usize];
         if n == DVec3::ZERO {
@@ -499,7 +498,7 @@ pub(crate) fn patch_plane(
         let poly: &[DVec3] = if within(&corners, box_lo, box_hi) {
             &corners
         } else {
-            clip_to_box(&corners, box_lo, box_hi, &mut inset_bufs)
+            clip_to_box(&corners, box_lo, box_hi, inset_bufs)
         };
         let Some((min, max)) = bounds(poly) else {
             continue;
@@ -508,7 +507,7 @@ pub(crate) fn patch_plane(
         if min.cmpge(core_lo).all() && max.cmple(core_hi).all() {
             core.add(poly, n);
         } else if min.cmple(core_hi).all() && max.cmpge(core_lo).all() {
-            core.add(clip_to_box(poly, core_lo, core_hi, &mut core_bufs), n);
+            core.add(clip_to_box(poly, core_lo, core_hi, core_bufs), n);
         }
     }
     let w = PATCH_RIM_WEIGHT;
@@ -553,10 +552,27 @@ fn within(poly: &[DVec3], lo: DVec3, hi: DVec3) -> bool {
     poly.iter().all(|p| p.cmpge(lo).all() && p.cmple(hi).all())
 }
 
-/// A convex polygon of [`clip_to_box`], on the stack up to 16 vertices (it is made per triangle
-/// and voxel): a triangle clipped to a box has at most 3 + 6, that polygon clipped to a second
-/// box 9 + 6, unless rounding makes it a little concave.
-type Polygon = SmallVec<[DVec3; 16]>;
+/// A convex polygon of [`clip_to_box`].
+type Polygon = Vec<DVec3>;
+
+/// [`patch_plane`]'s buffer pairs, for the clip to the inset box and the clip of its piece to
+/// the core: made once per thread's share of the voxels and reused, so that no voxel allocates
+/// and no polygon is returned by value. Plain vectors: a `SmallVec` on the stack of each voxel
+/// paid for telling its inline storage from the heap at every vertex pushed (igea pyramid-512,
+/// one thread: 11.57 G → 11.44 G instructions; its pivots stage 0.305 → 0.265 s on two). A
+/// triangle clipped to a box has at most 3 + 6 vertices, that polygon clipped to a second box
+/// 9 + 6, unless rounding makes it a little concave; beyond that a buffer grows once.
+pub(crate) struct ClipBuffers {
+    inset: [Polygon; 2],
+    core: [Polygon; 2],
+}
+
+impl Default for ClipBuffers {
+    fn default() -> Self {
+        let buf = || Vec::with_capacity(16);
+        ClipBuffers { inset: [buf(), buf()], core: [buf(), buf()] }
+    }
+}
 
 /// The convex polygon `poly` clipped to the box `[lo, hi]` (Sutherland–Hodgman, one axis-aligned
 /// half-space at a time; a half-space holding every vertex is skipped, which changes nothing,
@@ -982,7 +998,8 @@ mod tests {
         let mesh = TriMesh::new(positions, vec![[0, 1, 2], [0, 2, 3]]).expect("mesh");
         let normals = [0, 1].map(|t| face_normal(&mesh.corners(t).map(Vec3::as_dvec3)));
         let (q, m) =
-            patch_plane(&mesh, &normals, &[0, 1], DVec3::splat(0.3), 0.4).expect("a plane");
+            patch_plane(&mesh, &normals, &[0, 1], DVec3::splat(0.3), 0.4, &mut Default::default())
+                .expect("a plane");
         let q0 = mesh.positions[0].as_dvec3();
         assert!((m - n).length() < 1e-6, "{m} vs {n}");
         assert!((q - q0).dot(n).abs() < 1e-6);
