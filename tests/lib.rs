@@ -1,7 +1,7 @@
 //! Shared helpers of the integration tests: where the real meshes are, loading them, and exact
 //! point-to-surface distances.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use p2v_core::eval::metrics::{p2s_to_mesh, sample_surface};
 use p2v_core::geom::closest::MeshBvh;
@@ -25,9 +25,13 @@ pub fn corpus_dir() -> PathBuf {
 
 /// Loads and cleans `name` from [`meshes_dir`].
 pub fn load(name: &str) -> TriMesh {
-    let path = meshes_dir().join(name);
-    let raw = io::read_mesh(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
-    raw.clean().unwrap_or_else(|e| panic!("{name}: {e}")).0
+    load_path(&meshes_dir().join(name))
+}
+
+/// Loads the mesh at `path` and cleans it, as the CLI does.
+pub fn load_path(path: &Path) -> TriMesh {
+    let raw = io::read_mesh(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    raw.clean().unwrap_or_else(|e| panic!("{}: {e}", path.display())).0
 }
 
 /// Mean exact point-to-surface distance between two meshes (same frame), the average of both

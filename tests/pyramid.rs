@@ -11,7 +11,7 @@ use p2v_core::format::TokenSet;
 use p2v_core::{
     DecodeOptions, EncodeOptions, Preset, Stages, decode::decode_with, encode::encode_with,
 };
-use p2v_tests::{WATERTIGHT, load, p2s};
+use p2v_tests::{WATERTIGHT, load, load_path, p2s};
 use rayon::prelude::*;
 
 /// Samples per side for p2s: enough for a mean stable to a few percent.
@@ -48,11 +48,6 @@ fn unit_frame(mesh: &TriMesh) -> TriMesh {
     p2v_core::Normalization::fit(mesh, p2v_core::geom::normalize::DEFAULT_MARGIN)
         .expect("fit")
         .apply(mesh)
-}
-
-/// The mesh at `path`, cleaned as the CLI cleans it.
-fn load_path(path: &std::path::Path) -> TriMesh {
-    p2v_core::io::read_mesh(path).and_then(TriMesh::clean).expect("load").0
 }
 
 fn preset(name: &str) -> Preset {

@@ -556,12 +556,13 @@ fn within(poly: &[DVec3], lo: DVec3, hi: DVec3) -> bool {
 type Polygon = Vec<DVec3>;
 
 /// [`patch_plane`]'s buffer pairs, for the clip to the inset box and the clip of its piece to
-/// the core: made once per thread's share of the voxels and reused, so that no voxel allocates
-/// and no polygon is returned by value. Plain vectors: a `SmallVec` on the stack of each voxel
-/// paid for telling its inline storage from the heap at every vertex pushed (igea pyramid-512,
-/// one thread: 11.57 G → 11.44 G instructions; its pivots stage 0.305 → 0.265 s on two). A
-/// triangle clipped to a box has at most 3 + 6 vertices, that polygon clipped to a second box
-/// 9 + 6, unless rounding makes it a little concave; beyond that a buffer grows once.
+/// the core: made once per run of voxels that rayon hands a thread (`map_init`) and reused, so
+/// that no voxel allocates and no polygon is returned by value. Plain vectors: a `SmallVec` on
+/// the stack of each voxel paid for telling its inline storage from the heap at every vertex
+/// pushed (igea pyramid-512, one thread: 11.57 G → 11.44 G instructions; its pivots stage
+/// 0.305 → 0.265 s on two). A triangle clipped to a box has at most 3 + 6 vertices, that
+/// polygon clipped to a second box 9 + 6, unless rounding makes it a little concave; beyond
+/// that a buffer grows once.
 pub(crate) struct ClipBuffers {
     inset: [Polygon; 2],
     core: [Polygon; 2],
