@@ -267,11 +267,11 @@ fn row_at<const ROW: bool>(
     let (mut present, mut unmoved) = (0u8, 0u8);
     // A row's voxels lie in `z` order, so one search per row finds both of its voxels.
     let z = (voxel.z as i32 + lo[2]) as u32;
-    for dx in lo[0]..=hi[0] {
-        for dy in lo[1]..=hi[1] {
+    for dx in lo[0]..hi[0] + 1 {
+        for dy in lo[1]..hi[1] + 1 {
             let (i, j) = ((voxel.x as i32 + dx) as u32, (voxel.y as i32 + dy) as u32);
             let mut run = index.row_from(keys, i, j, z);
-            for dz in lo[2]..=hi[2] {
+            for dz in lo[2]..hi[2] + 1 {
                 let v = UVec3::new(i, j, (voxel.z as i32 + dz) as u32);
                 if run.start < run.end && keys[run.start] == pack(v) {
                     let s = slot([dx, dy, dz]);

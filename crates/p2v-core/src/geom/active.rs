@@ -503,12 +503,15 @@ pub(crate) fn overlapping_voxels(
 ) {
     let (first, last) = candidate_box(tri, res);
     let test = TriangleBox::new(tri);
-    for i in first.x.max(xs.start)..=last.x.min(xs.end.saturating_sub(1)) {
-        for j in first.y..=last.y {
+    // Half-open ranges here and in `refine::row_at`: an inclusive range's iterator tests a flag
+    // of its own at every step (igea, one thread: pivot-512 4.75 G → 4.73 G instructions,
+    // pyramid-512 11.44 G → 11.31 G).
+    for i in first.x.max(xs.start)..(last.x + 1).min(xs.end) {
+        for j in first.y..last.y + 1 {
             let Some(row) = test.row(f64::from(i) + 0.5, f64::from(j) + 0.5) else {
                 continue;
             };
-            for k in first.z..=last.z {
+            for k in first.z..last.z + 1 {
                 let cz = f64::from(k) + 0.5;
                 if keep(UVec3::new(i, j, k)) && row.overlaps(cz) {
                     emit(UVec3::new(i, j, k));
