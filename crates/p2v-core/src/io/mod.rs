@@ -265,8 +265,22 @@ pub fn write_colored_glb(mesh: &TriMesh, colors: &[[u8; 4]], path: &Path) -> Res
 ///
 /// On Unix the new file gets the usual permissions (`0o666` less the umask), not the private
 /// mode of temporary files.
+///
+/// A symbolic link is followed: the file it leads to is replaced, not the link. A path that
+/// is neither a file nor a folder (a device such as `/dev/null`, a named pipe) is written
+/// into as it is, since renaming a file over it would replace the device itself; that write
+/// is not atomic.
 pub fn write_atomic(path: &Path, f: impl FnOnce(&mut dyn Write) -> Result<()>) -> Result<()> {
+    let target = link_target(path)?;
+    let path = target.as_path();
     check_output(path)?;
+    if std::fs::metadata(path).is_ok_and(|m| !m.is_file() && !m.is_dir()) {
+        let file =
+            std::fs::OpenOptions::new().write(true).open(path).map_err(|e| Error::io(path, e))?;
+        let mut out = BufWriter::new(file);
+        f(&mut out)?;
+        return out.flush().map_err(|e| Error::io(path, e));
+    }
     let dir = parent_dir(path);
     let mut builder = tempfile::Builder::new();
     let prefix = temp_prefix(path);
@@ -325,6 +339,20 @@ pub fn create_folder(path: &Path) -> Result<()> {
 const TEMP_RANDOM_CHARS: usize = 6;
 /// Extension of the temporary files of [`write_atomic`].
 const TEMP_SUFFIX: &str = ".tmp";
+
+/// Where `path` leads: the end of its chain of symbolic links, which may not exist yet, and
+/// the file that [`write_atomic`] replaces; an error past as many links as the system follows
+/// (40), a loop among them.
+pub fn link_target(path: &Path) -> Result<std::path::PathBuf> {
+    let mut at = path.to_path_buf();
+    for _ in 0..=40 {
+        match std::fs::read_link(&at) {
+            Ok(next) => at = parent_dir(&at).join(next),
+            Err(_) => return Ok(at),
+        }
+    }
+    Err(Error::new(ErrorKind::Io, format!("{}: too many levels of symbolic links", path.display())))
+}
 
 /// The directory `path` is in (`.` for a bare file name).
 fn parent_dir(path: &Path) -> &Path {
@@ -704,6 +732,49 @@ pub(crate) mod tests {
             .expect("write new");
         assert_eq!(std::fs::read(&path).expect("read new"), b"new");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+    }
+
+    /// A link is written through, a loop of links refused, and a device or pipe written into
+    /// rather than replaced by a file (`-o /dev/null`).
+    #[cfg(unix)]
+    #[test]
+    fn atomic_writes_follow_links_and_keep_devices() {
+        use std::os::unix::fs::{FileTypeExt, symlink};
+        let dir = tempfile::tempdir().expect("temp dir");
+        let write = |path: &Path, bytes: &'static [u8]| {
+            write_atomic(path, |w| w.write_all(bytes).map_err(|e| Error::io(path, e)))
+        };
+        std::fs::create_dir(dir.path().join("sub")).expect("folder");
+        let (link, chained) = (dir.path().join("link.p2v"), dir.path().join("sub/chained.p2v"));
+        symlink("sub/target.p2v", &link).expect("link");
+        symlink("../link.p2v", &chained).expect("link to the link");
+        // Dangling first: the file is made where the link points.
+        write(&link, b"first").expect("through a dangling link");
+        write(&chained, b"second").expect("through two links");
+        for l in [&link, &chained] {
+            assert!(std::fs::symlink_metadata(l).expect("link").file_type().is_symlink());
+        }
+        assert_eq!(std::fs::read(dir.path().join("sub/target.p2v")).expect("target"), b"second");
+
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        symlink("b", &a).expect("link");
+        symlink("a", &b).expect("link");
+        let err = write(&a, b"x").expect_err("a loop");
+        assert!(err.to_string().contains("too many levels of symbolic links"), "{err}");
+        assert!(std::fs::symlink_metadata(&a).expect("link").file_type().is_symlink());
+
+        // A named pipe stands for a device: the test must not risk the machine's `/dev/null`.
+        let fifo = dir.path().join("pipe.p2v");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status().expect("mkfifo runs");
+        assert!(made.success());
+        let reader = std::thread::spawn({
+            let fifo = fifo.clone();
+            move || std::fs::read(fifo).expect("read the pipe")
+        });
+        write(&fifo, b"through").expect("into the pipe");
+        // Before the join, which would wait for ever on a pipe that a file replaced.
+        assert!(std::fs::metadata(&fifo).expect("pipe").file_type().is_fifo());
+        assert_eq!(reader.join().expect("reader"), b"through");
     }
 
     /// Outputs that cannot be made fail with the output and why, before `f` runs, whether or
