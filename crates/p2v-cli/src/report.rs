@@ -1,8 +1,10 @@
 //! Progress display and the report every command prints: human-readable on stdout by default,
 //! one JSON object with `--json`.
 
+use std::io::Write;
 use std::time::Duration;
 
+use anyhow::Context;
 use indicatif::{ProgressBar, ProgressState, ProgressStyle};
 use p2v_core::{StageTime, Stages};
 use serde_json::{Map, Value, json};
@@ -110,15 +112,21 @@ impl Report {
         self.root.insert(key.to_string(), Value::Object(m));
     }
 
-    /// Prints the report on stdout.
-    pub fn print(&self, global: &Global) {
+    /// Prints the report on stdout. A stdout that cannot take it (a closed pipe, a full disk)
+    /// is an error of the command, not a panic of `println!`.
+    pub fn print(&self, global: &Global) -> anyhow::Result<()> {
+        let mut out = String::new();
         if global.json {
-            println!("{}", Value::Object(self.root.clone()));
+            out = Value::Object(self.root.clone()).to_string();
+            out.push('\n');
         } else {
-            let mut out = String::new();
             write_text(&mut out, &self.root, 0, false);
-            print!("{out}");
         }
+        let mut stdout = std::io::stdout().lock();
+        stdout
+            .write_all(out.as_bytes())
+            .and_then(|()| stdout.flush())
+            .context("cannot write the report to standard output")
     }
 }
 

@@ -272,6 +272,22 @@ fn pyramid_encode_reports_its_levels_and_draws_its_map() {
     assert!(String::from_utf8_lossy(&no_map.stderr).contains("pyramid"));
 }
 
+/// A report that stdout cannot take (a full disk here; a closed pipe alike) is an error of the
+/// command, not a panic.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_report_that_stdout_refuses_fails_cleanly() {
+    let full = std::fs::OpenOptions::new().write(true).open("/dev/full").expect("/dev/full");
+    let res = Command::new(env!("CARGO_BIN_EXE_p2v"))
+        .args(["info", s(&meshes().join("spot.obj"))])
+        .stdout(full)
+        .output()
+        .expect("run p2v");
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success() && !stderr.contains("panicked"), "{stderr}");
+    assert!(stderr.starts_with("error: cannot write the report to standard output"), "{stderr}");
+}
+
 /// `p2v` with extra environment variables.
 fn p2v_env(args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_p2v"));

@@ -74,6 +74,6 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         );
     }
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }

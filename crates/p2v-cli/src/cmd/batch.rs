@@ -139,7 +139,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("seconds", seconds);
     report.set("files_per_minute", (encoded + failed) as f64 / (seconds / 60.0).max(1e-9));
     report.set("failures", failures_path.display().to_string());
-    report.print(global);
+    report.print(global)?;
     anyhow::ensure!(
         failed == 0,
         "{failed} of {} files failed: see {}",

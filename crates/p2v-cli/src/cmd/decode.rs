@@ -66,6 +66,6 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("field", decoded.field);
     report.set("mesh", mesh);
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }

@@ -80,6 +80,6 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     }
     report.set("pivots_moved", encoded.pivot_stats);
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }

@@ -46,6 +46,6 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report_mesh(&mut report, "reference_mesh", &reference);
     report_mesh(&mut report, "candidate_mesh", &candidate);
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }

@@ -20,7 +20,7 @@ pub struct Args {
 pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     let is_tokens = args.file.extension().is_some_and(|e| e.eq_ignore_ascii_case("p2v"));
     let report = if is_tokens { token_info(&args.file)? } else { mesh_info(&args.file, global)? };
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }
 

@@ -90,6 +90,6 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("decode_res", args.decode_res);
     report.set("curves", &curves);
     report.set("files", written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>());
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }

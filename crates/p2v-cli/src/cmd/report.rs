@@ -111,6 +111,6 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     }
     out.set("files", written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>());
     out.set("wall_seconds", report.wall_seconds);
-    out.print(global);
+    out.print(global)?;
     Ok(())
 }

@@ -98,7 +98,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.timings("encode_timings", &encode_times);
     report.timings("decode_timings", &stages.times);
     report.timings("check_timings", &checks.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }
 

@@ -165,7 +165,7 @@ fn run_encode(a: EncodeCmd, global: &Global) -> anyhow::Result<()> {
     report.set("latent_floats", latents.mean.len());
     report.set("stages", stage_report(&runs));
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }
 
@@ -192,7 +192,7 @@ fn run_decode(a: DecodeCmd, global: &Global) -> anyhow::Result<()> {
     report.set("tokens", tokens.len());
     report.set("stages", stage_report(&runs));
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }
 
@@ -304,6 +304,6 @@ fn run_roundtrip(a: RoundtripCmd, global: &Global) -> anyhow::Result<()> {
         report.set("output", out.display().to_string());
     }
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }

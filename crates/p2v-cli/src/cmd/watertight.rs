@@ -63,6 +63,6 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     report.set("conversion", out.stats);
     report_mesh(&mut report, "mesh", &out.mesh);
     report.timings("timings", &stages.times);
-    report.print(global);
+    report.print(global)?;
     Ok(())
 }
