@@ -270,6 +270,22 @@ fn pyramid_encode_reports_its_levels_and_draws_its_map() {
     let no_map = p2v(&["encode", s(&spot), "-o", s(&tokens), "--res", "64", "--map-out", s(&map)]);
     assert!(!no_map.status.success());
     assert!(String::from_utf8_lossy(&no_map.stderr).contains("pyramid"));
+
+    // A map that is not GLB, or that would replace the tokens (here through `..`), is refused
+    // before the work.
+    let glb_tokens = dir.path().join("tokens.glb");
+    let same = dir.path().join("sub/../tokens.glb");
+    std::fs::create_dir(dir.path().join("sub")).expect("folder");
+    for (out, map, says) in [
+        (&tokens, dir.path().join("map.xyz"), "--map-out writes GLB"),
+        (&glb_tokens, same, "--map-out names the token output too"),
+    ] {
+        let args = ["encode", s(&spot), "-o", s(out), "--levels", "32,64", "--ratios", "0.5,0.5"];
+        let res = p2v(&[&args[..], &["--map-out", s(&map)]].concat());
+        assert_clean_failure(&res, &glb_tokens, says);
+        assert!(String::from_utf8_lossy(&res.stderr).contains(says), "{res:?}");
+        assert!(!map.exists());
+    }
 }
 
 /// A report that stdout cannot take (a full disk here; a closed pipe alike) is an error of the

@@ -8,7 +8,7 @@ use p2v_core::encode::pyramid::level_map_mesh;
 use p2v_core::format::SourceInfo;
 use p2v_core::io;
 
-use super::{EncodeArgs, check_output, load_mesh};
+use super::{EncodeArgs, check_output, load_mesh, same_file};
 use crate::Global;
 use crate::report::{Progress, Report};
 
@@ -39,6 +39,20 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
     opts.memory_limit = global.memory_limit();
     for path in std::iter::once(&args.output).chain(&args.map_out) {
         check_output(path)?;
+    }
+    if let Some(map) = &args.map_out {
+        let ext = map.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        anyhow::ensure!(
+            ext.as_deref() == Some("glb"),
+            "cannot write {}: --map-out writes GLB, name it .glb",
+            map.display()
+        );
+        // The map would replace the tokens just written.
+        anyhow::ensure!(
+            !same_file(map, &args.output),
+            "cannot write {}: --map-out names the token output too",
+            map.display()
+        );
     }
     let progress = Progress::new(global, "encode");
     let mut stages = progress.stages();

@@ -393,6 +393,18 @@ pub fn check_output(path: &Path) -> anyhow::Result<()> {
     io::check_output(path).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// Whether the outputs `a` and `b`, whose folders exist ([`check_output`]), are the same file:
+/// through `..`, the current folder or links ([`io::link_target`]), whether or not the file
+/// exists yet.
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    let resolve = |p: &Path| {
+        let p = io::link_target(p).ok()?;
+        let dir = p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        Some(std::fs::canonicalize(dir).ok()?.join(p.file_name()?))
+    };
+    matches!((resolve(a), resolve(b)), (Some(x), Some(y)) if x == y)
+}
+
 /// Makes the output folder `path` (and its parents) before any work is done, so that a run of
 /// minutes does not end on a file in its way.
 pub fn create_output_folder(path: &Path) -> anyhow::Result<()> {
