@@ -324,10 +324,11 @@ pub fn check_decodable(tokens: &TokenSet, opts: &DecodeOptions) -> anyhow::Resul
 /// How to measure (SPEC §6 defaults).
 #[derive(Debug, clap::Args)]
 pub struct MetricArgs {
-    /// Surface samples per mesh.
+    /// Surface samples per mesh (at most 10,000,000).
     #[arg(long, value_name = "N", default_value_t = MetricOptions::default().samples)]
     samples: usize,
-    /// Points per side of the earth mover's distance.
+    /// Points per side of the earth mover's distance (at most 16,384: its time grows with the
+    /// square of the count).
     #[arg(long, value_name = "N", default_value_t = MetricOptions::default().emd_points)]
     emd_points: usize,
     /// Seed of the sampling.

@@ -113,7 +113,7 @@ struct RoundtripCmd {
     /// Write the mesh decoded through the VAE here (.obj, .ply or .glb).
     #[arg(short, long)]
     output: Option<PathBuf>,
-    /// Surface samples per mesh for the metrics.
+    /// Surface samples per mesh for the metrics (at most 10,000,000).
     #[arg(long, default_value_t = MetricOptions::default().samples, value_name = "N")]
     samples: usize,
     /// Macro-blocks per axis (default as for `p2v vae encode`).

@@ -91,14 +91,36 @@ impl Default for MetricOptions {
     }
 }
 
+/// Most surface samples per mesh [`MetricOptions::validate`] accepts, 100 times SPEC §6's: a
+/// larger count is refused up front rather than ending in a failed allocation (`p2v eval` of
+/// two meshes with 1,000,000 samples each peaked at 166 MB, so about 1.7 GB at this limit).
+pub const MAX_SAMPLES: usize = 10_000_000;
+
+/// Most EMD points per side [`MetricOptions::validate`] accepts, 8 times SPEC §6's: the
+/// auction's time grows with about the square of the count (`p2v eval` of spot against suzanne,
+/// two threads: 4.4 s with 2,048 points, 7.3 s with 8,192), so 200,000 would run for hours.
+pub const MAX_EMD_POINTS: usize = 16_384;
+
 impl MetricOptions {
-    /// Checks that the counts are positive, `emd_points <= samples`, and every τ is positive
-    /// and finite.
+    /// Checks that the counts are positive, `emd_points <= samples`, neither above its limit
+    /// ([`MAX_SAMPLES`], [`MAX_EMD_POINTS`]), and every τ is positive and finite.
     pub fn validate(&self) -> Result<()> {
         if self.samples == 0 || self.emd_points == 0 || self.emd_points > self.samples {
             return Err(Error::options(format!(
                 "need 0 < emd_points ({}) <= samples ({})",
                 self.emd_points, self.samples
+            )));
+        }
+        if self.samples > MAX_SAMPLES {
+            return Err(Error::options(format!(
+                "samples ({}) must be at most {MAX_SAMPLES}",
+                self.samples
+            )));
+        }
+        if self.emd_points > MAX_EMD_POINTS {
+            return Err(Error::options(format!(
+                "emd_points ({}) must be at most {MAX_EMD_POINTS}: the EMD's time grows with its square",
+                self.emd_points
             )));
         }
         if let Some(t) = self.taus.iter().find(|t| !(t.is_finite() && **t > 0.0)) {
@@ -441,12 +463,17 @@ mod tests {
             MetricOptions { emd_points: 0, ..small_options() },
             MetricOptions { taus: vec![0.01, -1.0], ..small_options() },
             MetricOptions { taus: vec![f64::NAN], ..small_options() },
+            MetricOptions { samples: MAX_SAMPLES + 1, ..small_options() },
+            MetricOptions { emd_points: MAX_EMD_POINTS + 1, samples: 1 << 20, ..small_options() },
         ];
         for opts in &bad {
             assert!(opts.validate().is_err(), "{opts:?}");
             assert!(compare_point_sets(&s, &s, opts).is_err(), "{opts:?}");
         }
         assert!(MetricOptions::default().validate().is_ok());
+        let at_limits =
+            MetricOptions { samples: MAX_SAMPLES, emd_points: MAX_EMD_POINTS, ..small_options() };
+        assert!(at_limits.validate().is_ok());
         // Fewer points than the EMD needs.
         assert!(compare_point_sets(&s, &s, &small_options()).is_err());
     }
