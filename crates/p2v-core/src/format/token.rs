@@ -167,6 +167,11 @@ impl TokenSet {
         {
             return Err(Error::token("the normalization transform is not finite"));
         }
+        // The encoder's own range (`Normalization::fit`): a file that says otherwise was not
+        // made by it.
+        if !(0.0..0.5).contains(&m.margin) {
+            return Err(Error::token(format!("margin {} is not in [0, 0.5)", m.margin)));
+        }
         if !m.pivot.is_valid() {
             return Err(Error::token(format!("pivot options out of range: {:?}", m.pivot)));
         }
@@ -424,6 +429,11 @@ mod tests {
         let mut bad_sign = t.clone();
         bad_sign.signs[0] = 0;
         assert!(bad_sign.to_bytes().is_err());
+        for margin in [-1.0, 0.5, f64::NAN] {
+            let mut bad_margin = t.clone();
+            bad_margin.meta.margin = margin;
+            assert!(bad_margin.validate().is_err(), "margin {margin}");
+        }
         let mut outside = t;
         outside.pivots[1].x = 0.7;
         assert!(outside.validate().is_err());
