@@ -61,6 +61,11 @@ fn truncated_and_garbage_meshes_fail_cleanly() {
             assert_eq!(stderr.matches(s(&input)).count(), 1, "{kind} {name}: {stderr}");
         }
     }
+    // A parser whose message spans lines (ply-rs quotes the line it failed on).
+    let input = dir.path().join("format.ply");
+    std::fs::write(&input, "ply\nformat foo 1.0\nelement vertex 3\nend_header\n").expect("write");
+    let res = p2v(&["encode", s(&input), "-o", s(&out), "--res", "32", "--quiet"]);
+    assert_clean_failure(&res, &out, "a PLY of an unknown format");
 }
 
 #[test]

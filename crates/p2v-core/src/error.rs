@@ -137,15 +137,43 @@ pub fn join_messages(outer: &str, inner: &str) -> String {
     }
 }
 
-/// `error` and its chain of sources on one line for people, joined by [`join_messages`].
+/// `error` and its chain of sources on one line for people, joined by [`join_messages`], every
+/// run of white space (line breaks of a parser's message) made one space. A source that the
+/// message before it quotes as [`one_line`] makes is not said again.
 pub fn chain_line(error: &(dyn std::error::Error + 'static)) -> String {
-    let mut line = error.to_string();
+    let flat = |text: String| text.split_whitespace().collect::<Vec<_>>().join(" ");
+    let mut line = flat(error.to_string());
     let mut source = error.source();
     while let Some(inner) = source {
-        line = join_messages(&line, &inner.to_string());
+        if !line.ends_with(&one_line(inner)) {
+            line = join_messages(&line, &flat(inner.to_string()));
+        }
         source = inner.source();
     }
     line
+}
+
+/// `e`'s message on one short line: parser messages quote whole input lines, tabs and all.
+pub(crate) fn one_line(e: &dyn fmt::Display) -> String {
+    const MAX_CHARS: usize = 200;
+    let text = e.to_string();
+    let mut out = String::new();
+    let mut chars = 0;
+    for word in text.split_whitespace() {
+        if chars > 0 {
+            out.push(' ');
+            chars += 1;
+        }
+        for c in word.chars() {
+            if chars == MAX_CHARS {
+                out.push('…');
+                return out;
+            }
+            out.push(c);
+            chars += 1;
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -22,7 +22,7 @@ use std::fmt;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use crate::error::{Error, ErrorKind, Result};
+use crate::error::{Error, ErrorKind, Result, one_line};
 use crate::geom::mesh::TriMesh;
 
 /// A mesh file format, chosen by file extension.
@@ -481,29 +481,6 @@ fn no_faces(label: &str, vertices: usize) -> Error {
             format!("no faces: the file holds {vertices} vertices and no faces (points only)"),
         )
     }
-}
-
-/// `e`'s message on one short line: parser messages quote whole input lines, tabs and all.
-fn one_line(e: &dyn fmt::Display) -> String {
-    const MAX_CHARS: usize = 200;
-    let text = e.to_string();
-    let mut out = String::new();
-    let mut chars = 0;
-    for word in text.split_whitespace() {
-        if chars > 0 {
-            out.push(' ');
-            chars += 1;
-        }
-        for c in word.chars() {
-            if chars == MAX_CHARS {
-                out.push('…');
-                return out;
-            }
-            out.push(c);
-            chars += 1;
-        }
-    }
-    out
 }
 
 /// Appends the triangles of one triangle strip to `out`, with every odd triangle's first two
