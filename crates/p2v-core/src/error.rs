@@ -137,11 +137,13 @@ pub fn join_messages(outer: &str, inner: &str) -> String {
     }
 }
 
-/// `error` and its chain of sources on one line for people, joined by [`join_messages`], every
-/// run of white space (line breaks of a parser's message) made one space. A source that the
+/// `error` and its chain of sources on one line for people, joined by [`join_messages`], the
+/// lines of a message (a parser's quoting its input) joined by one space. A source that the
 /// message before it quotes as [`one_line`] makes is not said again.
 pub fn chain_line(error: &(dyn std::error::Error + 'static)) -> String {
-    let flat = |text: String| text.split_whitespace().collect::<Vec<_>>().join(" ");
+    let flat = |text: String| {
+        text.lines().map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(" ")
+    };
     let mut line = flat(error.to_string());
     let mut source = error.source();
     while let Some(inner) = source {
@@ -208,5 +210,16 @@ mod tests {
         let io = std::io::Error::other("gone");
         let e = Error::io(std::path::Path::new("/m/x.p2v"), io).context("cannot write /m/x.p2v");
         assert_eq!(chain_line(&e), "cannot write /m/x.p2v: gone");
+    }
+
+    #[test]
+    fn a_chain_is_one_line_and_a_quoted_source_is_not_repeated() {
+        let parser = std::io::Error::other("Line 2: bad.\n\tString: 'x\n'\n");
+        let quoted = format!("/m/x.ply: bad header: {}", one_line(&parser));
+        let e = Error::with_source(ErrorKind::MeshFormat, quoted, parser);
+        assert_eq!(chain_line(&e), "/m/x.ply: bad header: Line 2: bad. String: 'x '");
+        // Not quoted: said once, on the same line; spaces within a line are kept.
+        let e = Error::with_source(ErrorKind::Io, "/a  b/x.ply", std::io::Error::other("a\nb"));
+        assert_eq!(chain_line(&e), "/a  b/x.ply: a b");
     }
 }
