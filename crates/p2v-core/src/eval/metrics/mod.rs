@@ -97,8 +97,9 @@ impl Default for MetricOptions {
 pub const MAX_SAMPLES: usize = 10_000_000;
 
 /// Most EMD points per side [`MetricOptions::validate`] accepts, 8 times SPEC §6's: the
-/// auction's time grows with about the square of the count (`p2v eval` of spot against suzanne,
-/// two threads: 4.4 s with 2,048 points, 7.3 s with 8,192), so 200,000 would run for hours.
+/// auction's time grows at least with the square of the count (`p2v eval` of spot against
+/// suzanne, two threads: 4.4 s with 2,048 points, 7.3 s with 8,192), so 200,000 would take half
+/// an hour or more by the square alone (a run of it was stopped after 60 s).
 pub const MAX_EMD_POINTS: usize = 16_384;
 
 impl MetricOptions {
