@@ -115,13 +115,13 @@ impl Report {
     /// Prints the report on stdout. A stdout that cannot take it (a closed pipe, a full disk)
     /// is an error of the command, not a panic of `println!`.
     pub fn print(&self, global: &Global) -> anyhow::Result<()> {
-        let mut out = String::new();
-        if global.json {
-            out = Value::Object(self.root.clone()).to_string();
-            out.push('\n');
+        let out = if global.json {
+            format!("{}\n", Value::Object(self.root.clone()))
         } else {
+            let mut out = String::new();
             write_text(&mut out, &self.root, 0, false);
-        }
+            out
+        };
         let mut stdout = std::io::stdout().lock();
         stdout
             .write_all(out.as_bytes())

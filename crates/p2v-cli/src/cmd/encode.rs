@@ -41,9 +41,8 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<()> {
         check_output(path)?;
     }
     if let Some(map) = &args.map_out {
-        let ext = map.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
         anyhow::ensure!(
-            ext.as_deref() == Some("glb"),
+            matches!(io::MeshFormat::from_path(map), Ok(io::MeshFormat::Glb)),
             "cannot write {}: --map-out writes GLB, name it .glb",
             map.display()
         );
